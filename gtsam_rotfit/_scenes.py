@@ -10,9 +10,9 @@ name                    what
 ======================  =====================================================
 ``paper``               the paper's section 7: a curved 11 x 11 grid seen by a
                         stereo rig converging at 10 degrees; sigma in pixels
-``wide-baseline``       the same grid seen by a rig converging at 60 degrees
-                        (baseline 20 instead of 3.5): depth error ~1.4x the
-                        lateral one instead of ~11x; sigma in pixels
+``wide-baseline``       the same grid seen by a rig converging at 40 degrees
+                        (baseline 13.7 instead of 3.5): depth error ~3x the
+                        lateral one instead of ~12x; sigma in pixels
 ``lidar-precise-range`` a range sensor 25 m from an object rotating about
                         its centre; range noise 0.1x the lateral (angular)
                         noise; sigma = angular noise in mrad
@@ -252,7 +252,7 @@ class StereoScene(_FixedGeometry):
         Rotation axis through the origin (normalized; default (1, 2, 2)).
     angle_deg : float
         Rotation angle, degrees (default 10, the paper's).
-    scene : dict
+    paper_scene : dict
         Keyword arguments of :func:`gtsam_rotfit.stereo.paper_scene` (e.g.
         ``convergence_deg``, ``distance``, ``grid_points``).
     small_sigma : float
@@ -263,7 +263,7 @@ class StereoScene(_FixedGeometry):
     name: str = "paper"
     axis: tuple = (1.0, 2.0, 2.0)
     angle_deg: float = 10.0
-    scene: dict = field(default_factory=dict)
+    paper_scene: dict = field(default_factory=dict)
     small_sigma: float = 0.25
     sigma_unit = "px"
 
@@ -271,7 +271,7 @@ class StereoScene(_FixedGeometry):
     def source(self):
         from .experiment import StereoSource
 
-        return StereoSource(tuple(self.axis), float(self.angle_deg), dict(self.scene))
+        return StereoSource(tuple(self.axis), float(self.angle_deg), dict(self.paper_scene))
 
     @cached_property
     def _geometry(self):
@@ -291,7 +291,7 @@ class StereoScene(_FixedGeometry):
     def describe(self) -> dict:
         out = dict(self.source.describe())
         out.update({"scene": self.name, "sigma_unit": self.sigma_unit, "axis": list(self.axis),
-                    "angle_deg": self.angle_deg, "paper_scene": dict(self.scene)})
+                    "angle_deg": self.angle_deg, "paper_scene": dict(self.paper_scene)})
         return out
 
 
@@ -465,8 +465,8 @@ class CubeScene:
 # ----------------------------------------------------------------- registry
 _FACTORIES = {
     "paper": lambda **kw: StereoScene(name="paper", **kw),
-    "wide-baseline": lambda scene=None, **kw: StereoScene(
-        name="wide-baseline", scene={"convergence_deg": 60.0, **(scene or {})}, **kw),
+    "wide-baseline": lambda paper_scene=None, **kw: StereoScene(
+        name="wide-baseline", paper_scene={"convergence_deg": 40.0, **(paper_scene or {})}, **kw),
     "lidar-precise-range": lambda **kw: RangeScene(name="lidar-precise-range", **{"range_ratio": 0.1, **kw}),
     "lidar-noisy-range": lambda **kw: RangeScene(name="lidar-noisy-range", **{"range_ratio": 10.0, **kw}),
     "anisotropic": lambda **kw: CubeScene(name="anisotropic", **kw),
