@@ -93,6 +93,8 @@ def as_rotation(out, name: str = "estimator") -> np.ndarray:
         obj = obj.matrix()
     try:
         a = np.array(obj, dtype=np.float64)
+        if a.ndim == 0:
+            raise TypeError
     except (TypeError, ValueError):
         raise ValueError(
             f"Expected `{name}` to return a rotation (3x3 matrix, RotationEstimate, gtsam.Rot3 or quaternion "
