@@ -21,7 +21,7 @@ name                    what
                         in a 100-unit cube, a random rotation, and on each
                         side one covariance with eigenvalues 0.5, 0.5, 2.0
                         in a random orientation, new in every trial;
-                        sigma scales the covariance (sigma = 1: as published)
+                        sigma scales the covariance (sigma = 1: as stated)
 ``anisotropic-per-point`` the same with a random orientation per point
 ``isotropic``           the cube with covariance sigma^2 I on both sides:
                         the isotropic SVD is the ML estimator there
@@ -65,15 +65,7 @@ from functools import cached_property
 
 import numpy as np
 
-__all__ = [
-    "SCENES",
-    "SceneDraw",
-    "StereoScene",
-    "RangeScene",
-    "CubeScene",
-    "get_scene",
-    "kcr_squared",
-]
+__all__ = ["SCENES", "SceneDraw", "StereoScene", "RangeScene", "CubeScene", "get_scene", "kcr_squared"]
 
 
 # ----------------------------------------------------------------- results
@@ -113,13 +105,8 @@ class SceneDraw:
                 a.setflags(write=False)
             object.__setattr__(self, name, a)
 
-    @property
-    def trials(self) -> int:
-        return self.r.shape[0]
-
-    @property
-    def n_points(self) -> int:
-        return self.r.shape[1]
+    trials = property(lambda self: self.r.shape[0], doc="n, the number of trials")
+    n_points = property(lambda self: self.r.shape[1], doc="N, the number of point pairs")
 
     @property
     def kcr(self) -> float:
@@ -192,6 +179,7 @@ def _check_draw_args(sigma, n):
 def _check_rng(rng):
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"Expected `rng` to be a numpy.random.Generator, got {type(rng).__name__}")
+    return rng
 
 
 # ----------------------------------------------------------------- fixed geometry
@@ -223,8 +211,7 @@ class _FixedGeometry:
 
     def draw(self, sigma: float, n: int, rng: np.random.Generator) -> SceneDraw:
         """``n`` trials at noise ``sigma``: Gaussian errors of covariance sigma^2 V0."""
-        sigma, n = _check_draw_args(sigma, n)
-        _check_rng(rng)
+        (sigma, n), rng = _check_draw_args(sigma, n), _check_rng(rng)
         P, Pp, _, V0, V0p, _, _ = self._geometry
         r = P + sigma * _gaussian(rng, V0, n)
         rp = Pp + sigma * _gaussian(rng, V0p, n)
@@ -283,8 +270,7 @@ class StereoScene(_FixedGeometry):
 
     def draw(self, sigma: float, n: int, rng: np.random.Generator) -> SceneDraw:
         """``n`` trials at pixel noise ``sigma`` (triangulated points and their predicted covariances)."""
-        sigma, n = _check_draw_args(sigma, n)
-        _check_rng(rng)
+        (sigma, n), rng = _check_draw_args(sigma, n), _check_rng(rng)
         d = self.source.draw(sigma, n, rng)
         return self._broadcast(n, sigma, d.r, d.r_prime, d.cov, d.cov_prime)
 
@@ -442,8 +428,7 @@ class CubeScene:
 
     def draw(self, sigma: float, n: int, rng: np.random.Generator) -> SceneDraw:
         """``n`` trials at noise ``sigma``, each with its own points, rotation and covariances."""
-        sigma, n = _check_draw_args(sigma, n)
-        _check_rng(rng)
+        (sigma, n), rng = _check_draw_args(sigma, n), _check_rng(rng)
         N = int(self.n_points)
         P = rng.uniform(-0.5, 0.5, (n, N, 3)) * self.side
         R = _random_rotations(rng, (n,))

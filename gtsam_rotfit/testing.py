@@ -37,9 +37,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Efficiency", "efficiency", "assert_efficient", "SCENES"]
+__all__ = ["Efficiency", "efficiency", "assert_efficient", "SCENES", "get_scene"]
 
-from ._scenes import SCENES  # noqa: E402  (names of the standard scenes)
+from ._scenes import SCENES, get_scene  # noqa: E402  (the standard scenes, by name)
 
 # Two estimators that agree to their convergence tolerances (~1e-10 in the
 # rotation) differ in |Δq|^2 by ~1e-10 of it: a paired difference below this
@@ -188,7 +188,6 @@ def efficiency(estimator, scene="paper", *, sigma: float | None = None, trials: 
         A peer whose optional package is missing.
     """
     from ._peers import as_rotation, resolve
-    from ._scenes import get_scene
 
     est = resolve(estimator, name)
     sc = get_scene(scene, **scene_params)
