@@ -59,10 +59,11 @@ def test_svd_is_rejected_against_fns():
 @pytest.mark.slow
 @pytest.mark.parametrize("scene", SCENES)
 def test_fns_and_svd_on_every_scene_slow(scene):
-    """2000 trials: FNS at the bound within 4 SE (~0.9 percent); SVD above FNS
+    """2000 trials: FNS at the bound within 4 SE (SE 0.5-0.8 / sqrt(T) for
+    |Δq|^2 ~ a weighted chi-square with 3 dof: 1.1-1.8 percent); SVD above FNS
     by more than 8 paired SE on the anisotropic scenes."""
     res = _fns(scene, 2000, 8)
-    assert res.se < 0.015
+    assert res.se < 0.02
     if scene != "isotropic":
         _check_svd_worse(scene, 2000, 8, k=8.0)
 
