@@ -41,10 +41,11 @@ __all__ = ["Efficiency", "efficiency", "assert_efficient", "SCENES", "get_scene"
 
 from ._scenes import SCENES, get_scene  # noqa: E402  (the standard scenes, by name)
 
-# Two estimators that agree to their convergence tolerances (~1e-10 in the
-# rotation) differ in |Δq|^2 by ~1e-10 of it: a paired difference below this
-# fraction of the reference's mean |Δq|^2 is round-off, not a loss.
-_PAIRED_ROUNDOFF = 1e-8
+# Two estimators that agree to their convergence tolerances (|δq| ~ 1e-10)
+# differ in |Δq|^2 by 2 |Δq| |δq|, a fraction 2 |δq| / |Δq| of it: up to ~1e-6
+# for the smallest errors (|Δq| ~ 1e-4). A mean paired difference below this
+# fraction of the reference's mean |Δq|^2 is convergence noise, not a loss.
+_PAIRED_ROUNDOFF = 1e-6
 # Fewer trials than this and the normal approximation behind "k standard
 # errors" (the mean of ~chi-square(3) variables) is poor.
 MIN_TRIALS = 30
@@ -238,7 +239,8 @@ def assert_efficient(estimator, scene="paper", *, sigma: float | None = None, tr
 
     ``against="fns"`` (or any other estimator): on the same draws, the mean
     of |Δq|^2 - |Δq_ref|^2 is not significantly positive: <= k SE of the
-    paired difference (plus 1e-8 of the reference's mean |Δq|^2 for round-off).
+    paired difference (plus 1e-6 of the reference's mean |Δq|^2: the estimators'
+    convergence tolerances).
     Pairing removes most of the Monte Carlo spread, so this detects much
     smaller losses than the bound check, and it holds at any noise level.
 

@@ -79,7 +79,9 @@ def test_svd_attains_the_bound_on_the_isotropic_scene():
     res = assert_efficient(gr.svd_rotation, "isotropic", trials=200, seed=7)
     assert_efficient(gr.svd_rotation, "isotropic", trials=200, seed=7, against="fns")
     fns = efficiency("fns", "isotropic", trials=200, seed=7)
-    assert np.allclose(res.sq_error, fns.sq_error, rtol=1e-6, atol=0)
+    # FNS stops within |δq| ~ 1e-10 of the SVD solution: |Δq|^2 (~2e-5) changes by
+    # 2 |Δq| |δq| < 1e-11 per trial
+    assert np.allclose(res.sq_error, fns.sq_error, rtol=0, atol=1e-11)
 
 
 def _biased(r, r_prime, cov, cov_prime):
