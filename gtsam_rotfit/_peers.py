@@ -411,7 +411,9 @@ def open3d_gicp(r, r_prime, cov, cov_prime, *, initial="svd", tol: float = 1e-10
     Open3D estimates a full rigid motion: the translation is a free parameter
     here although the data have none, so its rotation error is compared with a
     bound (the rotation-only KCR bound) that it cannot reach when translation
-    and rotation are correlated.
+    and rotation are correlated (measured on the paper's scene: E / E_KCR
+    1.53, where the bound on the rotation with a free translation is 1.46 x
+    the rotation-only one).
 
     Parameters
     ----------
