@@ -14,27 +14,27 @@ marginal covariances, optionally robust: :class:`GncTlsParams`).
 """
 
 from . import stereo
-from ._fns import fns
-from ._kcr import KCRBound, kcr_bound
-from ._renormalization import renormalization
-from ._svd import svd_rotation
-from .exceptions import ConvergenceWarning, DegenerateGeometryError, RotfitError
-from .pose_estimate import PoseEstimate
-from .result import RotationEstimate
+from .estimators.fns import fns
+from .estimators.kcr import KCRBound, kcr_bound
+from .estimators.renormalization import renormalization
+from .estimators.svd import svd_rotation
+from .core.exceptions import ConvergenceWarning, DegenerateGeometryError, RotfitError
+from .core.pose_estimate import PoseEstimate
+from .core.results import RotationEstimate
 
 # The GTSAM side (factors, fits, GNC) imports gtsam and scipy, ~0.3-0.8 s: it
 # is loaded on first use (PEP 562), so that `import gtsam_rotfit` for the numpy
 # estimators -- and `gtsam-rotfit --help` -- stay fast.
 _LAZY = {
-    "PointPairFactor": ".factors",
-    "PointSetFactor": ".factors",
-    "fit_pose": ".fit",
-    "fit_rotation": ".fit",
-    "PointPairBetweenFactor": ".pose_factors",
-    "PointSetBetweenFactor": ".pose_factors",
-    "PosePointPairFactor": ".pose_factors",
-    "PosePointSetFactor": ".pose_factors",
-    "GncTlsParams": ".robust",
+    "PointPairFactor": ".factors.rotation",
+    "PointSetFactor": ".factors.rotation",
+    "fit_pose": ".factors.fit",
+    "fit_rotation": ".factors.fit",
+    "PointPairBetweenFactor": ".factors.pose",
+    "PointSetBetweenFactor": ".factors.pose",
+    "PosePointPairFactor": ".factors.pose",
+    "PosePointSetFactor": ".factors.pose",
+    "GncTlsParams": ".factors.robust",
 }
 
 

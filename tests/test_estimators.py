@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 
 import gtsam_rotfit as gr
-from gtsam_rotfit import _fns, _linalg as la
-from gtsam_rotfit._quaternion_form import anchor, moment, residual, weights
-from gtsam_rotfit._validation import validate_pairs
+from gtsam_rotfit.estimators import fns as _fns
+from gtsam_rotfit.core import linalg as la
+from gtsam_rotfit.estimators.quaternion_form import anchor, moment, residual, weights
+from gtsam_rotfit.core.validation import validate_pairs
 
 from helpers import angle_between, make_problem, ml_reference, random_rotation, rotation_about
 
@@ -112,7 +113,7 @@ def test_fns_with_one_side_noise_free_equals_safeguard_optimum():
     p = make_problem(rng)
     V = np.zeros_like(p["V"])
     est = gr.fns(p["X"], p["rp"], V, p["Vp"])
-    from gtsam_rotfit import _newton
+    from gtsam_rotfit.estimators import newton as _newton
 
     data = validate_pairs(p["X"], p["rp"], V, p["Vp"])
     R_gn, t, _, ok = _newton.minimize(data, gr.svd_rotation(p["X"], p["rp"]).R, tol=1e-13)
@@ -149,8 +150,8 @@ def test_analytic_gradient_eq32_matches_numerical_gradient():
 
 
 def test_left_gradient_of_rotation_form_matches_numerical():
-    from gtsam_rotfit._cost import cost, cost_terms, gradient_left
-    from gtsam_rotfit._rotation import expmap
+    from gtsam_rotfit.estimators.cost import cost, cost_terms, gradient_left
+    from gtsam_rotfit.core.rotation import expmap
 
     rng = np.random.default_rng(7)
     p = make_problem(rng)
@@ -250,7 +251,7 @@ def test_gross_outliers_fns_still_reaches_the_stationary_point():
     """Non-robust FNS on data with 30% gross outliers: plain FNS breaks the
     'J must not grow' rule, the Newton safeguard must still converge (it once
     crawled linearly with the Fisher Hessian and gave up at 100 iterations)."""
-    from gtsam_rotfit._cost import cost_terms, gradient_left, information_left
+    from gtsam_rotfit.estimators.cost import cost_terms, gradient_left, information_left
 
     for seed in range(5):
         rng = np.random.default_rng(100 + seed)
@@ -272,7 +273,7 @@ def test_renormalization_N_matrix_is_the_noise_expectation():
     M (eq. 19) estimates N; each entry is compared within 5 standard errors
     of that mean. This fixes the sign of the n-vector (the digest of the
     paper prints the opposite one)."""
-    from gtsam_rotfit._renormalization import _N_matrix
+    from gtsam_rotfit.estimators.renormalization import _N_matrix
     from helpers import sample
 
     rng = np.random.default_rng(30)

@@ -147,7 +147,7 @@ def test_rotation_error_is_the_projected_quaternion(small_run):
     src = GaussianSource()
     t = src.truth()
     d = src.draw(1.0, 3, np.random.default_rng(0))
-    from gtsam_rotfit._rotation import matrix_to_quat
+    from gtsam_rotfit.core.rotation import matrix_to_quat
     from gtsam_rotfit.experiment import _quat_error_sq
 
     qb = matrix_to_quat(t.R)

@@ -11,7 +11,8 @@ import pytest
 from scipy.optimize import least_squares
 
 import gtsam_rotfit as gr
-from gtsam_rotfit.fit import STATIONARITY_TOL, centroid_pose
+from gtsam_rotfit.factors import fit as fit_module
+from gtsam_rotfit.factors.fit import STATIONARITY_TOL, centroid_pose
 
 try:
     from .test_factors_common import Scene, angle
@@ -68,7 +69,7 @@ def test_non_convergence_is_reported():
     rng = np.random.default_rng(2)
     scene = Scene(rng, 40)
     r, rp, V, Vp = scene.data(rng)
-    p = gr.fit.default_lm_params()
+    p = fit_module.default_lm_params()
     p.setMaxIterations(1)
     with pytest.warns(gr.ConvergenceWarning, match="not stationary"):
         est = gr.fit_rotation(r, rp, V, Vp, params=p, initial=_start_away(scene.R, 60.0, rng))
@@ -87,7 +88,7 @@ def test_stationarity_tolerance_is_met_at_the_result():
     g.add(gr.PointSetFactor(0, r, rp, V, Vp))
     v = gtsam.Values()
     v.insert(0, est.rot3)
-    s, _ = gr.fit.stationarity(g, v)
+    s, _ = fit_module.stationarity(g, v)
     assert s < STATIONARITY_TOL
 
 

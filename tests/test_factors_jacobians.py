@@ -16,10 +16,10 @@ import pytest
 from gtsam.utils.numerical_derivative import numericalDerivative11, numericalDerivative21, numericalDerivative22
 
 import gtsam_rotfit as gr
-from gtsam_rotfit._cost import cost
-from gtsam_rotfit._validation import validate_pairs
-from gtsam_rotfit._whitening import whiten
-from gtsam_rotfit import _linalg as la
+from gtsam_rotfit.estimators.cost import cost
+from gtsam_rotfit.core.validation import validate_pairs
+from gtsam_rotfit.factors.whitening import whiten
+from gtsam_rotfit.core import linalg as la
 
 try:
     from .test_factors_common import Scene, angle, random_rotation, stereo_covariances

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import gtsam_rotfit as gr
-from gtsam_rotfit.robust import tls_weights
+from gtsam_rotfit.factors.robust import tls_weights
 
 try:
     from .test_factors_common import Scene, angle, with_outliers

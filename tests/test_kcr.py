@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 import gtsam_rotfit as gr
-from gtsam_rotfit._quaternion_form import anchor, moment, weights
-from gtsam_rotfit._rotation import matrix_to_quat
-from gtsam_rotfit._validation import validate_pairs
+from gtsam_rotfit.estimators.quaternion_form import anchor, moment, weights
+from gtsam_rotfit.core.rotation import matrix_to_quat
+from gtsam_rotfit.core.validation import validate_pairs
 
 from helpers import make_problem, random_rotation, rotation_about, sample
 
@@ -92,7 +92,7 @@ def monte_carlo():
         out["fns"].append(_dq(q_true, f.R))
         out["svd"].append(_dq(q_true, gr.svd_rotation(r, rp).R))
         out["renormalization"].append(_dq(q_true, gr.renormalization(r, rp, base["V"], base["Vp"]).R))
-        from gtsam_rotfit._rotation import logmap
+        from gtsam_rotfit.core.rotation import logmap
 
         deltas.append(logmap(base["R"].T @ f.R))
     k = gr.kcr_bound(base["X"], base["Xp"], base["V"], base["Vp"], base["R"])

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from gtsam_rotfit import _linalg as la
-from gtsam_rotfit._renormalization import _exterior
-from gtsam_rotfit._rotation import expmap, logmap, matrix_to_quat, quat_to_matrix, skew
+from gtsam_rotfit.core import linalg as la
+from gtsam_rotfit.estimators.renormalization import _exterior
+from gtsam_rotfit.core.rotation import expmap, logmap, matrix_to_quat, quat_to_matrix, skew
 
 from helpers import random_rotation
 

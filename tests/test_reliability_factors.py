@@ -34,7 +34,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 import gtsam_rotfit as gr
-from gtsam_rotfit.fit import STATIONARITY_TOL
+from gtsam_rotfit.factors.fit import STATIONARITY_TOL
 
 from reliability_helpers import (
     EPS,

@@ -13,7 +13,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import gtsam_rotfit as gr
-from gtsam_rotfit import _linalg as la
+from gtsam_rotfit.core import linalg as la
 
 from reliability_helpers import angle_between, cost_independent, ml_eliminated, sample
 

@@ -19,7 +19,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import gtsam_rotfit as gr
-from gtsam_rotfit.exceptions import ConvergenceWarning, DegenerateGeometryError
+from gtsam_rotfit.core.exceptions import ConvergenceWarning, DegenerateGeometryError
 from gtsam_rotfit.stereo import (
     Camera,
     StereoRig,

@@ -92,7 +92,7 @@ def _print_report(results) -> None:
 
 
 def _draw(results, folder: Path, fmt: str, ellipsoid_scale) -> dict:
-    from .. import plotting
+    from ..experiment import plotting
 
     folder.mkdir(parents=True, exist_ok=True)
     paths = {"rms_plot": folder / f"rms.{fmt}"}
@@ -138,7 +138,7 @@ def _locate(message: str, pairs, path) -> str:
 
 def fit(args) -> int:
     import gtsam_rotfit as gr
-    from ..exceptions import RotfitError
+    from ..core.exceptions import RotfitError
     from ..io import FileFormatError, read_pairs
 
     try:
@@ -180,7 +180,7 @@ def _fit_report(est, n: int, args) -> dict:
     import numpy as np
     from scipy.stats import chi2
 
-    from .._rotation import logmap, matrix_to_quat
+    from ..core.rotation import logmap, matrix_to_quat
 
     pose = bool(args.pose)
     # 2J ~ chi-square with 3N - 3 (rotation: 3 parameters) or 3N - 6 (pose) degrees of freedom

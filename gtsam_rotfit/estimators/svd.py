@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._cost import cost
-from ._rotation import matrix_to_quat
-from ._validation import as_points, validate_pairs, check_observable, PairData
-from .result import RotationEstimate
+from .cost import cost
+from ..core.rotation import matrix_to_quat
+from ..core.validation import as_points, validate_pairs, check_observable, PairData
+from ..core.results import RotationEstimate
 
 __all__ = ["svd_rotation"]
 

@@ -6,9 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._cost import SingularCovarianceError, cost_terms, fisher_left, right_covariance
-from ._validation import as_rotation_matrix, validate_pairs
-from .exceptions import DegenerateGeometryError
+from .cost import SingularCovarianceError, cost_terms, fisher_left, right_covariance
+from ..core.validation import as_rotation_matrix, validate_pairs
+from ..core.exceptions import DegenerateGeometryError
 
 __all__ = ["kcr_bound", "KCRBound"]
 

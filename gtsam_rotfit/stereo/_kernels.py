@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _linalg as la
+from ..core import linalg as la
 
 def correct(F: np.ndarray, obs: np.ndarray, tol: float, max_iter: int, W: np.ndarray | None = None):
     """Optimal correction (Kanatani, Sugaya, Niitsuma, BMVC 2008), all points at once.

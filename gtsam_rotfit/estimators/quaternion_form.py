@@ -25,9 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _linalg as la
-from ._rotation import skew
-from ._validation import PairData
+from ..core import linalg as la
+from ..core.rotation import skew
+from ..core.validation import PairData
 
 
 @dataclass(frozen=True)

@@ -30,15 +30,15 @@ import warnings
 
 import numpy as np
 
-from . import _linalg as la
-from . import _newton
-from ._cost import SingularCovarianceError, cost_terms, fisher_left, gradient_left, right_covariance
-from ._quaternion_form import anchor, moment, moment_unweighted, residual, weights
-from ._rotation import matrix_to_quat, quat_to_matrix
-from ._validation import as_rotation_matrix, validate_pairs, PairData
-from .exceptions import ConvergenceWarning
-from .result import RotationEstimate
-from ._svd import _svd_R
+from ..core import linalg as la
+from . import newton as _newton
+from .cost import SingularCovarianceError, cost_terms, fisher_left, gradient_left, right_covariance
+from .quaternion_form import anchor, moment, moment_unweighted, residual, weights
+from ..core.rotation import matrix_to_quat, quat_to_matrix
+from ..core.validation import as_rotation_matrix, validate_pairs, PairData
+from ..core.exceptions import ConvergenceWarning
+from ..core.results import RotationEstimate
+from .svd import _svd_R
 
 __all__ = ["fns"]
 
@@ -110,7 +110,7 @@ def _second_start(data, R0, R, t, tol, max_iter, notes):
     > 4e5, noise ~1% of the extent) the Newton safeguard from FNS's best point
     fails in ~2 of 1000 draws, and from renormalization's answer it converges
     to the ML optimum. The lower-cost result is kept."""
-    from ._renormalization import _renorm_iterations
+    from .renormalization import _renorm_iterations
 
     try:
         R2, _, it_r, _ = _renorm_iterations(data, R0, tol, max_iter)

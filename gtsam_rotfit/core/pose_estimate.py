@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._rotation import logmap, matrix_to_quat
-from .result import freeze_estimate
+from .rotation import logmap, matrix_to_quat
+from .results import freeze_estimate
 
 __all__ = ["PoseEstimate"]
 

@@ -26,11 +26,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _linalg as la
-from ._quaternion_form import anchor, moment, weights
-from ._rotation import quat_to_matrix
-from ._validation import validate_pairs
-from ._fns import _check_params, _initial_rotation, _run
+from ..core import linalg as la
+from .quaternion_form import anchor, moment, weights
+from ..core.rotation import quat_to_matrix
+from ..core.validation import validate_pairs
+from .fns import _check_params, _initial_rotation, _run
 
 __all__ = ["renormalization"]
 

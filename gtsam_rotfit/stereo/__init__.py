@@ -78,12 +78,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _linalg as la
-from . import _stereo_kernels as _k
-from ._rotation import project_to_rotation, skew
-from ._validation import _shape, as_points, as_rotation_matrix
-from .result import _frozen
-from .exceptions import ConvergenceWarning, DegenerateGeometryError
+from ..core import linalg as la
+from . import _kernels as _k
+from ..core.rotation import project_to_rotation, skew
+from ..core.validation import _shape, as_points, as_rotation_matrix
+from ..core.results import _frozen
+from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
 
 __all__ = [
     "Camera",

@@ -71,7 +71,7 @@ RESULTS_VERSION = 1
 def _true_rotation(axis, angle_deg) -> np.ndarray:
     """Rotation by ``angle_deg`` about ``axis`` (normalized here), via the
     quaternion of eq. (3)-(5)."""
-    from ._rotation import quat_to_matrix
+    from ..core.rotation import quat_to_matrix
 
     half = 0.5 * math.radians(angle_deg)
     l = np.asarray(axis, dtype=float)
@@ -218,7 +218,7 @@ class StereoSource:
 
     @cached_property
     def _setup(self):
-        from . import stereo
+        from .. import stereo
 
         scene = stereo.paper_scene(**self.scene)
         R = _true_rotation(self.axis, self.angle_deg)
@@ -245,7 +245,7 @@ class StereoSource:
 
     def draw(self, sigma: float, n: int, rng: np.random.Generator) -> Draw:
         """``n`` trials at pixel noise ``sigma``; randomness only from ``rng``."""
-        from . import stereo
+        from .. import stereo
 
         scene, (x1, x2), (x1p, x2p), truth = self._setup
         N = truth.points.shape[0]
@@ -312,7 +312,7 @@ class _Block:
 
 def _run_block(source, methods, sigma_index, sigma, start, n, seed) -> _Block:
     """Trials [start, start + n) of noise level ``sigma``."""
-    from ._rotation import matrix_to_quat
+    from ..core.rotation import matrix_to_quat
 
     t0 = time.perf_counter()
     truth = source.truth()
@@ -329,7 +329,7 @@ def _run_block(source, methods, sigma_index, sigma, start, n, seed) -> _Block:
     tm = np.zeros(M)
     with warnings.catch_warnings():
         # Non-convergence is recorded per trial in `converged`, not shouted per trial.
-        from .exceptions import ConvergenceWarning
+        from ..core.exceptions import ConvergenceWarning
 
         warnings.simplefilter("ignore", ConvergenceWarning)
         for t in range(n):
@@ -674,7 +674,7 @@ def run_experiment(config: ExperimentConfig | None = None, *, rng: np.random.Gen
     -------
     ExperimentResults
     """
-    from . import kcr_bound
+    from .. import kcr_bound
 
     config = ExperimentConfig() if config is None else config
     if not isinstance(config, ExperimentConfig):

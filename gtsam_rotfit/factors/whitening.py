@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 
-from ._cost import SingularCovarianceError
+from ..estimators.cost import SingularCovarianceError
 
 # Sigma_a is treated as singular when a Cholesky pivot squared falls below
 # this fraction of trace/3: its condition number would exceed ~1e13, beyond

@@ -29,11 +29,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _linalg as la
-from ._factor_base import GuardedFactor, SetFactorMixin, check_key, rot3_at, unit_or_robust_noise
-from ._validation import PairData, validate_pairs
-from ._rotation import skew
-from ._whitening import commutator_right, commutator_right_dense, whiten, whiten_dense
+from ..core import linalg as la
+from ._guard import GuardedFactor, SetFactorMixin, check_key, rot3_at, unit_or_robust_noise
+from ..core.validation import PairData, validate_pairs
+from ..core.rotation import skew
+from .whitening import commutator_right, commutator_right_dense, whiten, whiten_dense
 
 __all__ = ["PointPairFactor", "PointSetFactor"]
 
@@ -145,7 +145,7 @@ class RotationPairModel:
 
 
 def _rotation_matrix(R) -> np.ndarray:
-    from ._validation import as_rotation_matrix
+    from ..core.validation import as_rotation_matrix
 
     return as_rotation_matrix(R)
 

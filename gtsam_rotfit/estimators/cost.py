@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _linalg as la
-from ._validation import SINGULAR_RTOL, PairData
+from ..core import linalg as la
+from ..core.validation import SINGULAR_RTOL, PairData
 
 
 @dataclass(frozen=True)

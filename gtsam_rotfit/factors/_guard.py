@@ -171,7 +171,7 @@ class SetFactorMixin:
 
     def with_weights(self, weights):
         """A copy with other per-pair weights (no re-validation of the data)."""
-        from .factors import check_weights
+        from .rotation import check_weights
 
         new = type(self).__new__(type(self))
         new._init(*self._keys, self._model.data, check_weights(weights, self.n))

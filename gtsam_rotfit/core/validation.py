@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _linalg as la
+from . import linalg as la
 from .exceptions import DegenerateGeometryError
 
 # Relative tolerances. Symmetry: a covariance computed in floating point (e.g.
@@ -233,7 +233,7 @@ def as_rotation_matrix(R, name: str = "R") -> np.ndarray:
         R = R.matrix()
     a = np.array(R, dtype=np.float64)
     if a.shape == (4,):
-        from ._rotation import quat_to_matrix
+        from .rotation import quat_to_matrix
 
         nq = np.linalg.norm(a)
         if not np.isfinite(nq) or abs(nq - 1.0) > 1e-6:

@@ -38,13 +38,13 @@ import gtsam
 import numpy as np
 from scipy.stats import chi2
 
-from ._validation import PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
-from .exceptions import ConvergenceWarning, DegenerateGeometryError
-from .factors import PointPairFactor, PointSetFactor
-from .pose_estimate import PoseEstimate
-from .pose_factors import PosePointPairFactor, PosePointSetFactor
-from ._rotation import matrix_to_quat
-from .result import RotationEstimate
+from ..core.validation import PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
+from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
+from .rotation import PointPairFactor, PointSetFactor
+from ..core.pose_estimate import PoseEstimate
+from .pose import PosePointPairFactor, PosePointSetFactor
+from ..core.rotation import matrix_to_quat
+from ..core.results import RotationEstimate
 from .robust import GncTlsParams, gnc_tls
 
 __all__ = ["fit_rotation", "fit_pose", "default_lm_params", "STATIONARITY_TOL"]
@@ -294,7 +294,7 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
     lm = _lm_params(params)
     _robust_mode(robust)  # fail fast on a bad argument
     if initial is None:
-        from ._fns import fns_from_data
+        from ..estimators.fns import fns_from_data
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)  # a start only; LM decides
@@ -315,7 +315,7 @@ def centroid_pose(r, r_prime, cov, cov_prime):
     and the centroids' covariances are ignored), but a good start. Returns
     (R, t).
     """
-    from ._fns import fns
+    from ..estimators.fns import fns
 
     r = np.asarray(r, dtype=float)
     rp = np.asarray(r_prime, dtype=float)

@@ -46,7 +46,7 @@ def plot_rms(results, path=None, *, ax=None):
     -------
     matplotlib.figure.Figure
     """
-    from .experiment import METHOD_LABELS
+    from ..experiment import METHOD_LABELS
 
     ratio_ax = None
     if ax is None:

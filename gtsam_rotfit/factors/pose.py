@@ -40,19 +40,19 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _linalg as la
-from ._factor_base import GuardedFactor, SetFactorMixin, check_key, pose3_at, unit_or_robust_noise
-from ._validation import PairData
-from ._rotation import skew
-from ._whitening import commutator_right, commutator_right_dense, whiten, whiten_dense
-from .factors import check_weights, flatten, pair_inputs, set_inputs
+from ..core import linalg as la
+from ._guard import GuardedFactor, SetFactorMixin, check_key, pose3_at, unit_or_robust_noise
+from ..core.validation import PairData
+from ..core.rotation import skew
+from .whitening import commutator_right, commutator_right_dense, whiten, whiten_dense
+from .rotation import check_weights, flatten, pair_inputs, set_inputs
 
 __all__ = ["PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor"]
 
 
 def _as_pose(T):
     """(R, t) of a gtsam.Pose3 (or a 4x4 matrix)."""
-    from ._validation import as_rotation_matrix
+    from ..core.validation import as_rotation_matrix
 
     if hasattr(T, "rotation") and hasattr(T, "translation"):
         return T.rotation().matrix(), np.asarray(T.translation(), dtype=float)

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._rotation import logmap
+from .rotation import logmap
 
 __all__ = ["RotationEstimate"]
 

@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._cost import cost_terms, gradient_left, information_left
-from ._rotation import expmap
-from ._validation import PairData
+from .cost import cost_terms, gradient_left, information_left
+from ..core.rotation import expmap
+from ..core.validation import PairData
 
 # Difference step, as a fraction of the rotation's standard deviation
 # sqrt(tr F^-1): truncation error ~(h/sd)^2, round-off ~eps / (h/sd), both

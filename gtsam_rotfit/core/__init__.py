@@ -1,0 +1,1 @@
+"""The numpy-only shared core: linear algebra, rotations, validation, result types, exceptions."""

@@ -1,0 +1,1 @@
+"""The numpy estimators (SVD, renormalization, FNS) and the KCR bound."""
