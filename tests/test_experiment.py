@@ -22,9 +22,9 @@ from gtsam_rotfit.experiment import (
     ExperimentConfig,
     ExperimentResults,
     Truth,
-    _rms_and_se,
     run_experiment,
 )
+from gtsam_rotfit.experiment.runner import _rms_and_se
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,7 +148,7 @@ def test_rotation_error_is_the_projected_quaternion(small_run):
     t = src.truth()
     d = src.draw(1.0, 3, np.random.default_rng(0))
     from gtsam_rotfit.core.rotation import matrix_to_quat
-    from gtsam_rotfit.experiment import _quat_error_sq
+    from gtsam_rotfit.experiment.runner import _quat_error_sq
 
     qb = matrix_to_quat(t.R)
     for k in range(3):
