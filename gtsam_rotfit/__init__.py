@@ -19,7 +19,7 @@ from .estimators.kcr import KCRBound, kcr_bound
 from .estimators.renormalization import renormalization
 from .estimators.svd import svd_rotation
 from .core.exceptions import ConvergenceWarning, DegenerateGeometryError, RotfitError
-from .core.pose_estimate import PoseEstimate
+from .core.results import PoseEstimate
 from .core.results import RotationEstimate
 
 # The GTSAM side (factors, fits, GNC) imports gtsam and scipy, ~0.3-0.8 s: it

@@ -15,6 +15,7 @@ import pytest
 
 import gtsam_rotfit as gr
 from gtsam_rotfit.estimators import fns as _fns
+from gtsam_rotfit.estimators.iteration import unweighted_start
 from gtsam_rotfit.core import linalg as la
 from gtsam_rotfit.estimators.quaternion_form import anchor, moment, residual, weights
 from gtsam_rotfit.core.validation import validate_pairs
@@ -113,13 +114,13 @@ def test_fns_with_one_side_noise_free_equals_safeguard_optimum():
     p = make_problem(rng)
     V = np.zeros_like(p["V"])
     est = gr.fns(p["X"], p["rp"], V, p["Vp"])
-    from gtsam_rotfit.estimators import newton as _newton
+    from gtsam_rotfit.estimators import newton
 
     data = validate_pairs(p["X"], p["rp"], V, p["Vp"])
-    R_gn, t, _, ok = _newton.minimize(data, gr.svd_rotation(p["X"], p["rp"]).R, tol=1e-13)
-    assert ok and est.converged
-    assert angle_between(est.R, R_gn) < 1e-9
-    assert est.cost == pytest.approx(t.J, rel=1e-12)
+    gn = newton.minimize(data, gr.svd_rotation(p["X"], p["rp"]).R, tol=1e-13)
+    assert gn.converged and est.converged
+    assert angle_between(est.R, gn.R) < 1e-9
+    assert est.cost == pytest.approx(gn.terms.J, rel=1e-12)
 
 
 def _J_of_q(a, q):
@@ -200,8 +201,8 @@ def test_ill_conditioned_covariances_unweighted_start_is_guarded():
     r, rp = X + sample(rng, V), X @ R.T + sample(rng, Vp)
     data = validate_pairs(r, rp, V, Vp)
     # plain FNS from eq. (34) breaks the "J must not grow" rule here
-    _, _, _, status = _fns._fns_iterations(data, _fns._unweighted_start(data), 1e-10, 100)
-    assert status == "cost increased"
+    out = _fns.fns_iterations(data, unweighted_start(data), 1e-10, 100)
+    assert out.status == "cost increased"
     a = gr.fns(r, rp, V, Vp, initial="unweighted")
     b = gr.fns(r, rp, V, Vp)
     assert a.converged and b.converged

@@ -15,7 +15,7 @@ import numpy as np
 # (row, col) of each of the 6 stored components
 SYM_INDEX = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 # full 3x3 index -> component
-_FULL = np.array([[0, 3, 4], [3, 1, 5], [4, 5, 2]])
+FULL_INDEX = np.array([[0, 3, 4], [3, 1, 5], [4, 5, 2]])
 
 
 def to_sym6(cov: np.ndarray) -> np.ndarray:
@@ -28,7 +28,7 @@ def to_sym6(cov: np.ndarray) -> np.ndarray:
 
 def from_sym6(S: np.ndarray) -> np.ndarray:
     """(6, N) -> (N, 3, 3)."""
-    return np.moveaxis(S[_FULL], -1, 0)
+    return np.moveaxis(S[FULL_INDEX], -1, 0)
 
 
 def det(S: np.ndarray) -> np.ndarray:
@@ -189,7 +189,7 @@ def left_multiply_matrix(A: np.ndarray) -> np.ndarray:
 
 def sum_full(S: np.ndarray) -> np.ndarray:
     """Sum over points of a (6, N) stack -> (3, 3)."""
-    return S.sum(axis=1)[_FULL]
+    return S.sum(axis=1)[FULL_INDEX]
 
 
 def min_principal_minors(S: np.ndarray):

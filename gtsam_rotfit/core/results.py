@@ -1,4 +1,5 @@
-"""The result type shared by every rotation estimator."""
+"""The result types of the estimators and fits: :class:`RotationEstimate`
+(r' = R r), :class:`PoseEstimate` (r' = R r + t) and :class:`KCRBound`."""
 
 from __future__ import annotations
 
@@ -6,12 +7,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .rotation import logmap
+from .rotation import logmap, matrix_to_quat
 
-__all__ = ["RotationEstimate"]
+__all__ = ["RotationEstimate", "PoseEstimate", "KCRBound"]
 
 
-def _frozen(a, dtype=float):
+def frozen_array(a, dtype=float):
+    """A read-only copy of ``a`` as an array of ``dtype`` (None stays None)."""
     if a is None:
         return None
     a = np.array(a, dtype=dtype, copy=True)
@@ -24,9 +26,9 @@ def freeze_estimate(obj, **arrays) -> None:
     ``arrays`` and of ``covariance``, a read-only bool ``inliers``, plain
     Python scalars for cost, iterations and converged."""
     for name, value in arrays.items():
-        object.__setattr__(obj, name, _frozen(value))
-    object.__setattr__(obj, "covariance", _frozen(obj.covariance))
-    object.__setattr__(obj, "inliers", _frozen(obj.inliers, dtype=bool))
+        object.__setattr__(obj, name, frozen_array(value))
+    object.__setattr__(obj, "covariance", frozen_array(obj.covariance))
+    object.__setattr__(obj, "inliers", frozen_array(obj.inliers, dtype=bool))
     object.__setattr__(obj, "cost", float(obj.cost))
     object.__setattr__(obj, "iterations", int(obj.iterations))
     object.__setattr__(obj, "converged", bool(obj.converged))
@@ -92,3 +94,94 @@ class RotationEstimate:
     def angle(self) -> float:
         """Rotation angle in radians, in [0, pi]."""
         return float(np.linalg.norm(self.rotvec))
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """An estimated rigid motion r' = R r + t.
+
+    Attributes
+    ----------
+    R : ndarray, shape (3, 3)
+        Rotation matrix (read-only).
+    t : ndarray, shape (3,)
+        Translation, in the units of the points.
+    cost : float
+        The minimized ML cost, 0.5 * sum_a e_a^T (V0'[a] + R V0[a] R^T)^-1 e_a
+        with e_a = r'_a - R r_a - t (2 * cost is chi-square with 3N - 6
+        degrees of freedom for absolute covariances).
+    iterations : int
+        Levenberg-Marquardt iterations (summed over GNC rounds when robust).
+    converged : bool
+        Whether the optimizer reached a stationary point (and, for GNC, the
+        weights settled). A non-converged result is also announced with a
+        :class:`~gtsam_rotfit.exceptions.ConvergenceWarning`.
+    method : str
+        ``"gtsam-lm"``, ``"gtsam-lm+gnc-tls"``, ``"gtsam-lm+robust"``.
+    covariance : ndarray, shape (6, 6) or None
+        Covariance in GTSAM's Pose3 tangent (omega, v), T_hat = T Exp(xi), from
+        ``gtsam.Marginals`` at the estimate.
+    message : str
+        Human-readable detail.
+    inliers : ndarray of bool, shape (N,), or None
+        For robust estimation: which pairs were judged inliers.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    cost: float
+    iterations: int
+    converged: bool
+    method: str
+    covariance: np.ndarray | None = None
+    message: str = ""
+    inliers: np.ndarray | None = field(default=None)
+
+    def __post_init__(self):
+        freeze_estimate(self, R=self.R, t=np.reshape(self.t, 3))
+
+    @property
+    def q(self) -> np.ndarray:
+        """Unit quaternion of R, scalar first, q0 >= 0."""
+        return matrix_to_quat(self.R)
+
+    @property
+    def pose3(self):
+        """The motion as a ``gtsam.Pose3``."""
+        import gtsam
+
+        return gtsam.Pose3(gtsam.Rot3(np.array(self.R)), np.array(self.t))
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """4x4 homogeneous matrix."""
+        T = np.eye(4)
+        T[:3, :3] = self.R
+        T[:3, 3] = self.t
+        return T
+
+    @property
+    def rotvec(self) -> np.ndarray:
+        """Axis times angle of R (radians)."""
+        return logmap(self.R)
+
+
+@dataclass(frozen=True)
+class KCRBound:
+    """The KCR lower bound at given values.
+
+    Attributes
+    ----------
+    rms : float
+        Bound on the RMS of |Delta q| (eq. 48-50): sqrt(tr M^-).
+    covariance : ndarray, shape (3, 3)
+        Lower bound on the covariance of the rotation error delta in GTSAM's
+        Rot3 tangent (R_hat = R Exp(delta)), radians^2.
+    rms_angle : float
+        sqrt(tr(covariance)), the bound on the RMS rotation angle error (rad);
+        equal to 2 * rms to first order.
+    """
+
+    rms: float
+    covariance: np.ndarray
+    rms_angle: float

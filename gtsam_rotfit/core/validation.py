@@ -28,7 +28,8 @@ PSD_RTOL = 1e-10
 SINGULAR_RTOL = 1e-13
 
 
-def _shape(a) -> str:
+def shape_of(a) -> str:
+    """The shape of ``a`` as text, e.g. "(4, 2)", for "Expected ..., got ..." messages."""
     return str(tuple(np.shape(a)))
 
 
@@ -39,9 +40,9 @@ def as_points(x, name: str, n: int | None = None) -> np.ndarray:
     except (TypeError, ValueError) as exc:
         raise ValueError(f"Expected `{name}` to be a numeric array of shape (N, 3), got {type(x).__name__}") from exc
     if a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"Expected `{name}` to have shape (N, 3), got {_shape(a)}")
+        raise ValueError(f"Expected `{name}` to have shape (N, 3), got {shape_of(a)}")
     if n is not None and a.shape[0] != n:
-        raise ValueError(f"Expected `{name}` to have shape ({n}, 3) to match `r`, got {_shape(a)}")
+        raise ValueError(f"Expected `{name}` to have shape ({n}, 3) to match `r`, got {shape_of(a)}")
     bad = ~np.isfinite(a).all(axis=1)
     if bad.any():
         i = int(np.argmax(bad))
@@ -66,7 +67,7 @@ def as_covariances(c, name: str, n: int) -> np.ndarray:
     if shared:
         a = a[None]
     elif a.shape != (n, 3, 3):
-        raise ValueError(f"Expected `{name}` to have shape ({n}, 3, 3) or (3, 3), got {_shape(a)}")
+        raise ValueError(f"Expected `{name}` to have shape ({n}, 3, 3) or (3, 3), got {shape_of(a)}")
     C = a.reshape(-1, 9).T.copy()  # one pass to contiguous component rows
     finite = np.isfinite(C).all(axis=0)
     if not finite.all():
@@ -240,7 +241,7 @@ def as_rotation_matrix(R, name: str = "R") -> np.ndarray:
             raise ValueError(f"Expected `{name}` as a unit quaternion (w, x, y, z), got norm {nq:.6g}")
         return quat_to_matrix(a)
     if a.shape != (3, 3):
-        raise ValueError(f"Expected `{name}` to be a 3x3 rotation matrix, a gtsam.Rot3 or a quaternion, got shape {_shape(a)}")
+        raise ValueError(f"Expected `{name}` to be a 3x3 rotation matrix, a gtsam.Rot3 or a quaternion, got shape {shape_of(a)}")
     if not np.isfinite(a).all():
         raise ValueError(f"Expected finite values in `{name}`, got {a.tolist()}")
     err = np.abs(a.T @ a - np.eye(3)).max()

@@ -1,6 +1,6 @@
 """Exact maximum-likelihood rotation by FNS (section 5).
 
-Symbols (besides those of :mod:`gtsam_rotfit._quaternion_form`):
+Symbols (besides those of :mod:`.quaternion_form`):
 
 ======  =================================================================
 p_a     W_a X_a q                                              (eq. 25)
@@ -10,11 +10,13 @@ L       sum_a [[p^T (V0'+V0) p, b^T], [b, [p]x (V0'+V0) [p]x^T]]  (eq. 31)
 ======  =================================================================
 
 The iteration solves (M - L) q' = lambda q' for the eigenvalue nearest zero
-(eq. 33; NOTES.md: not the algebraically smallest). It runs in the frame of an
-anchor rotation R0 (q0 near 1, see ``_quaternion_form``), re-anchoring if the
-residual rotation exceeds 60 degrees, and is guarded: J must not grow, and at
-the end the exact rotation-form gradient must vanish. If either fails, a
-safeguarded Newton iteration (``_newton``) takes over from the best point.
+(eq. 33; not the algebraically smallest, see ``docs/derivations.md``). It runs
+in the frame of an anchor rotation R0 (q0 near 1, see :mod:`.quaternion_form`),
+re-anchoring if the residual rotation exceeds 60 degrees, and is guarded by
+:func:`.iteration.run`: J must not grow, and at the end the exact rotation-form
+gradient must vanish. If either fails, a safeguarded Newton iteration
+(:mod:`.newton`) takes over from the best point, and if that fails a second
+start from renormalization.
 
 References
 ----------
@@ -26,21 +28,17 @@ surfaces to data with covariances", IEEE PAMI 22(11), 2000.
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 
 from ..core import linalg as la
-from . import newton as _newton
-from .cost import SingularCovarianceError, cost_terms, fisher_left, gradient_left, right_covariance
-from .quaternion_form import anchor, moment, moment_unweighted, residual, weights
-from ..core.rotation import matrix_to_quat, quat_to_matrix
-from ..core.validation import as_rotation_matrix, validate_pairs, PairData
-from ..core.exceptions import ConvergenceWarning
 from ..core.results import RotationEstimate
-from .svd import _svd_R
+from ..core.rotation import quat_to_matrix
+from ..core.validation import PairData, validate_pairs
+from .iteration import Iteration, IterationOutcome, check_params, initial_rotation, run
+from .quaternion_form import anchor, moment, residual, weights
+from .renormalization import RENORMALIZATION
 
-__all__ = ["fns"]
+__all__ = ["fns", "fns_from_data", "fns_iterations"]
 
 _IDENTITY_Q = np.array([1.0, 0.0, 0.0, 0.0])
 # Re-anchor when |q_l| = sin(Omega/2) exceeds sin(30 deg): residual rotation > 60 deg.
@@ -58,25 +56,9 @@ def _L_matrix(a, W, p) -> np.ndarray:
     return L
 
 
-def _unweighted_start(data: PairData) -> np.ndarray:
-    """Eq. (34): the smallest eigenvector of M0 = sum X_a^T X_a (original frame)."""
-    _, U = np.linalg.eigh(moment_unweighted(anchor(data, np.eye(3))))
-    return quat_to_matrix(U[:, 0])
-
-
-def _initial_rotation(data: PairData, initial) -> tuple[np.ndarray, str]:
-    if initial is None or (isinstance(initial, str) and initial == "svd"):
-        return _svd_R(data.r, data.rp), "svd"
-    if isinstance(initial, str):
-        if initial == "unweighted":
-            return _unweighted_start(data), "unweighted (eq. 34)"
-        raise ValueError(f"Expected `initial` to be None, 'svd', 'unweighted' or a rotation, got {initial!r}")
-    return as_rotation_matrix(initial, "initial"), "given"
-
-
-def _fns_iterations(data, R0, tol, max_iter):
-    """Plain FNS from R0. Returns (R_best, J_best, iterations, status) where
-    status is 'converged', 'max_iter' or 'cost increased'."""
+def fns_iterations(data: PairData, R0: np.ndarray, tol: float, max_iter: int) -> IterationOutcome:
+    """Plain FNS from R0: the lowest-cost point visited, its J, the
+    iterations and the status ('converged', 'max_iter' or 'cost increased')."""
     a = anchor(data, R0)
     q = _IDENTITY_Q.copy()
     J_best, R_best = np.inf, R0
@@ -86,7 +68,7 @@ def _fns_iterations(data, R0, tol, max_iter):
         p = la.matvec(W, Xq)  # eq. (25)
         J = 0.5 * la.dot_sum(p, Xq)  # eq. (18)
         if J > J_best * (1.0 + 1e-10) + 1e-300:
-            return R_best, J_best, it, "cost increased"
+            return IterationOutcome(R_best, J_best, it, "cost increased")
         J_best, R_best = J, quat_to_matrix(q) @ a.R0
         M = moment(a, W)  # eq. (19)
         L = _L_matrix(a, W, p)  # eq. (31)
@@ -97,89 +79,14 @@ def _fns_iterations(data, R0, tol, max_iter):
         dq = float(np.linalg.norm(q_new - q))
         q = q_new
         if dq < tol:
-            return quat_to_matrix(q) @ a.R0, J, it, "converged"
+            return IterationOutcome(quat_to_matrix(q) @ a.R0, J, it, "converged")
         if np.linalg.norm(q[1:]) > _REANCHOR:
             a = anchor(data, quat_to_matrix(q) @ a.R0)
             q = _IDENTITY_Q.copy()
-    return quat_to_matrix(q) @ a.R0, J_best, max_iter, "max_iter"
+    return IterationOutcome(quat_to_matrix(q) @ a.R0, J_best, max_iter, "max_iter")
 
 
-def _second_start(data, R0, R, t, tol, max_iter, notes):
-    """Second safeguard start, from the renormalization estimate: in the
-    hardest corner of the property tests (N = 3-4, covariance condition
-    > 4e5, noise ~1% of the extent) the Newton safeguard from FNS's best point
-    fails in ~2 of 1000 draws, and from renormalization's answer it converges
-    to the ML optimum. The lower-cost result is kept."""
-    from .renormalization import _renorm_iterations
-
-    try:
-        R2, _, it_r, _ = _renorm_iterations(data, R0, tol, max_iter)
-        R2, t2, it_n, ok = _newton.minimize(data, R2, tol=min(tol, 1e-10), max_iter=max_iter)
-    except (FloatingPointError, SingularCovarianceError, np.linalg.LinAlgError):
-        notes.append("second start from renormalization failed (singular weights)")
-        return R, t, False
-    notes.append(
-        f"second start from renormalization ({it_r} iterations): Newton "
-        f"{'converged' if ok else 'did not converge'} in {it_n} iterations"
-    )
-    if ok and t2.J <= t.J * (1.0 + 1e-12):
-        return R2, t2, True
-    return R, t, False
-
-
-def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, method: str, iterate,
-           safeguard: bool) -> RotationEstimate:
-    """Run an iterative quaternion-form estimator with the shared guards.
-
-    With ``safeguard`` (FNS, whose fixed point is the ML solution) the result
-    must be a stationary point of J, else the Newton safeguard finishes; without it
-    (renormalization, whose fixed point is not exactly ML) the estimator's own
-    answer and convergence status are reported as they are."""
-    try:
-        R, _, iters, status = iterate(data, R0, tol, max_iter)
-    except FloatingPointError:
-        R, iters, status = R0, 0, "singular weights"
-    notes = [f"{method}: {status} after {iters} iterations"]
-    t = cost_terms(data, R)
-    F = fisher_left(data, t)
-    g = gradient_left(t)
-    try:
-        step = float(np.linalg.norm(np.linalg.solve(F, g)))
-    except np.linalg.LinAlgError:
-        step = np.inf
-    # The Newton step |F^-1 grad J| measures the distance (rad) to the stationary
-    # point; FNS's |dq| < tol corresponds to ~2 tol rad. Allow 100x that.
-    converged = status == "converged"
-    if safeguard and not (converged and step < 100.0 * tol + 1e-12):
-        R, t, it2, converged = _newton.minimize(data, R, tol=min(tol, 1e-10), max_iter=max_iter)
-        iters += it2
-        notes.append(
-            f"safeguard: Newton with line search {'converged' if converged else 'did not converge'} "
-            f"in {it2} iterations"
-        )
-        if not converged:
-            R, t, converged = _second_start(data, R0, R, t, tol, max_iter, notes)
-        F = fisher_left(data, t)
-    cov = None
-    if np.isfinite(F).all():
-        cov, w_F, U_F = right_covariance(F, R)  # right (body-frame) tangent, as gtsam.Rot3
-        if cov is None:
-            notes.append(
-                f"the information matrix is numerically singular (eigenvalue ratio {max(w_F[0], 0.0) / w_F[-1]:.2g}): "
-                f"the rotation about the axis {np.array2string(R.T @ U_F[:, 0], precision=6)} (body frame) is not "
-                "determined in floating point (pair covariances spanning more than ~1e14?); no covariance"
-            )
-    else:
-        notes.append("the information matrix is not finite; no covariance")
-    if cov is None:
-        converged = False
-    message = "; ".join(notes)
-    if not converged:
-        warnings.warn(f"{message}; the result may be inaccurate", ConvergenceWarning, stacklevel=3)
-    return RotationEstimate(
-        R=R, q=matrix_to_quat(R), cost=t.J, iterations=iters, converged=converged,
-        method=method, covariance=cov, message=message,
-    )
+FNS = Iteration("fns", fns_iterations)
 
 
 def fns(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-10, max_iter: int = 100) -> RotationEstimate:
@@ -226,20 +133,6 @@ def fns(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-10, max_ite
 
 def fns_from_data(data: PairData, *, initial=None, tol: float = 1e-10, max_iter: int = 100) -> RotationEstimate:
     """:func:`fns` on already validated pairs (no second validation)."""
-    _check_params(tol, max_iter)
-    R0, _ = _initial_rotation(data, initial)
-    return _run(data, R0, tol, max_iter, "fns", _fns_iterations)
-
-
-def _run(data, R0, tol, max_iter, method, iterate, safeguard=True):
-    try:
-        return _solve(data, R0, tol, max_iter, method, iterate, safeguard)
-    except SingularCovarianceError as exc:
-        raise ValueError(str(exc)) from None
-
-
-def _check_params(tol, max_iter):
-    if not (np.isfinite(tol) and tol > 0):
-        raise ValueError(f"Expected `tol` > 0, got {tol!r}")
-    if int(max_iter) != max_iter or max_iter < 1:
-        raise ValueError(f"Expected `max_iter` to be a positive integer, got {max_iter!r}")
+    check_params(tol, max_iter)
+    R0, _ = initial_rotation(data, initial)
+    return run(data, R0, tol, max_iter, FNS, restart=RENORMALIZATION)

@@ -2,36 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from .cost import SingularCovarianceError, cost_terms, fisher_left, right_covariance
 from ..core.validation import as_rotation_matrix, validate_pairs
 from ..core.exceptions import DegenerateGeometryError
+from ..core.results import KCRBound
 
 __all__ = ["kcr_bound", "KCRBound"]
-
-
-@dataclass(frozen=True)
-class KCRBound:
-    """The KCR lower bound at given values.
-
-    Attributes
-    ----------
-    rms : float
-        Bound on the RMS of |Delta q| (eq. 48-50): sqrt(tr M^-).
-    covariance : ndarray, shape (3, 3)
-        Lower bound on the covariance of the rotation error delta in GTSAM's
-        Rot3 tangent (R_hat = R Exp(delta)), radians^2.
-    rms_angle : float
-        sqrt(tr(covariance)), the bound on the RMS rotation angle error (rad);
-        equal to 2 * rms to first order.
-    """
-
-    rms: float
-    covariance: np.ndarray
-    rms_angle: float
 
 
 def kcr_bound(r, r_prime, cov, cov_prime, R) -> KCRBound:

@@ -18,9 +18,11 @@ trusted without a line search: J cannot resolve such steps in floating point
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from .cost import cost_terms, gradient_left, information_left
+from .cost import CostTerms, cost_terms, gradient_left, information_left
 from ..core.rotation import expmap
 from ..core.validation import PairData
 
@@ -72,14 +74,25 @@ def newton_step(data: PairData, R: np.ndarray, t):
     return w, sd
 
 
-def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int = 100):
-    """Returns (R, terms, iterations, converged); see the module docstring."""
+@dataclass(frozen=True)
+class NewtonResult:
+    """The end of :func:`minimize`: the rotation, its cost terms, the
+    iterations used and whether the full step fell below ``tol``."""
+
+    R: np.ndarray
+    terms: CostTerms
+    iterations: int
+    converged: bool
+
+
+def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int = 100) -> NewtonResult:
+    """Safeguarded Newton from ``R``; see the module docstring."""
     t = cost_terms(data, R)
     for it in range(1, max_iter + 1):
         try:
             w, sd = newton_step(data, R, t)
         except np.linalg.LinAlgError:
-            return R, t, it, False
+            return NewtonResult(R, t, it, False)
         step = float(np.linalg.norm(w))
         trusted = step < _TRUST_FRACTION * sd
         alpha = min(1.0, _MAX_STEP / step) if step > 0 else 1.0
@@ -91,8 +104,8 @@ def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int
                 break
             alpha *= 0.5
             if alpha * step < 1e-3 * tol:
-                return R, t, it, False  # J does not decrease along a step it should resolve
+                return NewtonResult(R, t, it, False)  # J does not decrease along a step it should resolve
         R, t = R_new, t_new
         if step < tol:
-            return R, t, it, True
-    return R, t, max_iter, False
+            return NewtonResult(R, t, it, True)
+    return NewtonResult(R, t, max_iter, False)

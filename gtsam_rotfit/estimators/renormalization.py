@@ -1,6 +1,6 @@
 """Ohta-Kanatani renormalization (appendix A.2).
 
-Symbols (besides those of :mod:`gtsam_rotfit._quaternion_form`):
+Symbols (besides those of :mod:`.quaternion_form`):
 
 ==========  ===============================================================
 n           sum_a (W_a ; Vplus_a), the matrix inner product          (eq. 55)
@@ -30,14 +30,14 @@ from ..core import linalg as la
 from .quaternion_form import anchor, moment, weights
 from ..core.rotation import quat_to_matrix
 from ..core.validation import validate_pairs
-from .fns import _check_params, _initial_rotation, _run
+from .iteration import Iteration, IterationOutcome, check_params, initial_rotation, run
 
-__all__ = ["renormalization"]
+__all__ = ["renormalization", "renormalization_iterations", "RENORMALIZATION"]
 
 
 def _exterior(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """[A x B] for symmetric stacks (6, N) -> (6, N)."""
-    F = la._FULL
+    F = la.FULL_INDEX
     out = []
     for i, j in la.SYM_INDEX:
         i1, i2, j1, j2 = (i + 1) % 3, (i + 2) % 3, (j + 1) % 3, (j + 2) % 3
@@ -49,7 +49,7 @@ def _exterior(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 
 def _N_matrix(a, W) -> np.ndarray:
-    F = la._FULL
+    F = la.FULL_INDEX
     Vp, Vm = a.Vplus, a.Vminus
     n = (W[:3] * Vp[:3]).sum() + 2.0 * (W[3:] * Vp[3:]).sum()
 
@@ -65,7 +65,8 @@ def _N_matrix(a, W) -> np.ndarray:
     return N
 
 
-def _renorm_iterations(data, R0, tol, max_iter):
+def renormalization_iterations(data, R0: np.ndarray, tol: float, max_iter: int) -> IterationOutcome:
+    """Plain renormalization from W = I, c = 0 in the frame of R0."""
     a = anchor(data, R0)
     n = data.n
     W = np.zeros((6, n))
@@ -83,10 +84,10 @@ def _renorm_iterations(data, R0, tol, max_iter):
         q = q_new
         scale = float(np.abs(np.linalg.eigvalsh(M)).max())
         if it > 1 and dq < tol and abs(lam[0]) <= 1e-10 * scale:
-            return quat_to_matrix(q) @ a.R0, None, it, "converged"
+            return IterationOutcome(quat_to_matrix(q) @ a.R0, None, it, "converged")
         c += lam[0] / float(q @ N @ q)  # eq. (57)
         W = weights(a, q)
-    return quat_to_matrix(q) @ a.R0, None, max_iter, "max_iter"
+    return IterationOutcome(quat_to_matrix(q) @ a.R0, None, max_iter, "max_iter")
 
 
 def renormalization(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-10, max_iter: int = 100):
@@ -115,6 +116,11 @@ def renormalization(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e
         another method's answer.
     """
     data = validate_pairs(r, r_prime, cov, cov_prime)
-    _check_params(tol, max_iter)
-    R0, _ = _initial_rotation(data, initial)
-    return _run(data, R0, tol, max_iter, "renormalization", _renorm_iterations, safeguard=False)
+    check_params(tol, max_iter)
+    R0, _ = initial_rotation(data, initial)
+    return run(data, R0, tol, max_iter, RENORMALIZATION)
+
+
+#: The plain iteration as :func:`.iteration.run` takes it: reported as it is
+#: (no Newton safeguard: its fixed point is not exactly the ML solution).
+RENORMALIZATION = Iteration("renormalization", renormalization_iterations, safeguard=False)

@@ -5,19 +5,18 @@ from __future__ import annotations
 import numpy as np
 
 from .cost import cost
-from ..core.rotation import matrix_to_quat
+from ..core.rotation import matrix_to_quat, project_to_rotation
 from ..core.validation import as_points, validate_pairs, check_observable, PairData
 from ..core.results import RotationEstimate
 
-__all__ = ["svd_rotation"]
+__all__ = ["svd_rotation", "svd_rotation_matrix"]
 
 
-def _svd_R(r: np.ndarray, rp: np.ndarray) -> np.ndarray:
-    """r, rp of shape (3, N)."""
-    N = rp @ r.T  # eq. (51): sum_a r'_a r_a^T
-    U, _, Vt = np.linalg.svd(N)  # eq. (52)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    return U @ D @ Vt  # eq. (53)
+def svd_rotation_matrix(r: np.ndarray, rp: np.ndarray) -> np.ndarray:
+    """The isotropic estimate from (3, N) points r, rp: the rotation nearest to
+    N = sum_a r'_a r_a^T (eq. 51), U diag(1, 1, det(U V^T)) V^T from the SVD
+    N = U S V^T (eq. 52-53)."""
+    return project_to_rotation(rp @ r.T)  # eq. (51)-(53)
 
 
 def svd_rotation(r, r_prime, cov=None, cov_prime=None) -> RotationEstimate:
@@ -48,7 +47,7 @@ def svd_rotation(r, r_prime, cov=None, cov_prime=None) -> RotationEstimate:
         raise ValueError("Expected both `cov` and `cov_prime` or neither, got only one")
     if cov is not None:
         data = validate_pairs(r, r_prime, cov, cov_prime)
-        R = _svd_R(data.r, data.rp)
+        R = svd_rotation_matrix(data.r, data.rp)
         J = cost(data, R)
     else:
         a = as_points(r, "r")
@@ -57,6 +56,6 @@ def svd_rotation(r, r_prime, cov=None, cov_prime=None) -> RotationEstimate:
             raise ValueError(f"Expected at least 3 point pairs, got {a.shape[0]}")
         z = np.zeros((6, a.shape[0]))
         check_observable(PairData(a.T, b.T, z, z))
-        R = _svd_R(a.T, b.T)
+        R = svd_rotation_matrix(a.T, b.T)
         J = 0.5 * float(((b.T - R @ a.T) ** 2).sum())
     return RotationEstimate(R=R, q=matrix_to_quat(R), cost=J, iterations=0, converged=True, method="svd")

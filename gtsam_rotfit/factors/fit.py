@@ -33,6 +33,7 @@ first order in the noise; both match the Monte Carlo spread of the estimates
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -41,7 +42,7 @@ from scipy.stats import chi2
 from ..core.validation import PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
 from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
 from .rotation import PointPairFactor, PointSetFactor
-from ..core.pose_estimate import PoseEstimate
+from ..core.results import PoseEstimate
 from .pose import PosePointPairFactor, PosePointSetFactor
 from ..core.rotation import matrix_to_quat
 from ..core.results import RotationEstimate
@@ -142,15 +143,27 @@ def _polish(graph, values):
     return values, s, steps
 
 
-def _optimize(graph, initial_value, lm):
+@dataclass(frozen=True)
+class _LMRun:
+    """One Levenberg-Marquardt run and its polish: the values, LM's
+    iterations, the remaining Gauss-Newton step in standard deviations and the
+    polish steps taken."""
+
+    values: gtsam.Values
+    iterations: int
+    step: float
+    polish_steps: int
+
+
+def _optimize(graph, initial_value, lm) -> _LMRun:
     opt = gtsam.LevenbergMarquardtOptimizer(graph, _values(initial_value), lm)
     values = opt.optimize()
     iters = int(opt.iterations())
     if iters >= lm.getMaxIterations():  # respect the iteration budget: no polish
         s, _ = stationarity(graph, values)
-        return values, iters, s, 0
+        return _LMRun(values, iters, s, 0)
     values, s, steps = _polish(graph, values)
-    return values, iters, s, steps
+    return _LMRun(values, iters, s, steps)
 
 
 def _marginal(graph, values):
@@ -186,14 +199,31 @@ class _Problem:
         ]
 
 
-def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
-    """Returns (x, cost, iterations, converged, covariance, message, inliers, method)."""
+@dataclass(frozen=True)
+class _Solution:
+    """What :func:`_solve` found: the state (gtsam.Rot3 or gtsam.Pose3) and
+    the fields of the estimate."""
+
+    state: object
+    cost: float
+    iterations: int
+    converged: bool
+    covariance: np.ndarray | None
+    message: str
+    inliers: np.ndarray | None
+    method: str
+
+
+def _solve(problem: _Problem, x0, robust, lm, min_pairs: int) -> _Solution:
+    """Build the graph for ``robust``, run LM (and GNC), check stationarity and
+    compute the marginal covariance."""
     mode = _robust_mode(robust)
     notes = []
     inliers = None
     if mode is None:
         graph = _graph([problem.base])
-        values, iters, s, steps = _optimize(graph, x0, lm)
+        run = _optimize(graph, x0, lm)
+        iters = run.iterations
         converged = True
         method = "gtsam-lm"
     elif isinstance(mode, GncTlsParams):
@@ -201,30 +231,32 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
 
         def solve(w, x):
             g = _graph([problem.base.with_weights(w)])
-            vals, it, _, _ = _optimize(g, x, lm)
-            total[0] += it
-            return problem.get(vals)
+            inner = _optimize(g, x, lm)
+            total[0] += inner.iterations
+            return problem.get(inner.values)
 
         x_ls = solve(np.ones(problem.data.n), x0)
         res = gnc_tls(solve, problem.distances, x_ls, problem.data.n, mode, min_pairs)
         graph = _graph([problem.base.with_weights(res.inliers.astype(float))])
-        values, iters, s, steps = _optimize(graph, res.state, lm)
-        iters += total[0]
+        run = _optimize(graph, res.state, lm)
+        iters = run.iterations + total[0]
         converged = res.converged
         inliers = res.inliers
         notes.append(res.message)
         method = "gtsam-lm+gnc-tls"
     else:
         graph = _graph(problem.pair_factors(mode))
-        values, iters, s, steps = _optimize(graph, x0, lm)
+        run = _optimize(graph, x0, lm)
+        iters = run.iterations
         converged = True
         method = "gtsam-lm+robust"
-        x = problem.get(values)
+        x = problem.get(run.values)
         inliers = problem.distances(x) <= chi2.ppf(_KERNEL_INLIER_PROBABILITY, 3)
         notes.append(
             f"robust kernel: {int(np.count_nonzero(~inliers))} of {problem.data.n} pairs beyond the "
             f"{_KERNEL_INLIER_PROBABILITY} chi-square(3) quantile reported as outliers"
         )
+    values, s, steps = run.values, run.step, run.polish_steps
     # (for GNC, iters sums the inner solves and says nothing about the budget)
     hit_max = iters >= lm.getMaxIterations() and not isinstance(mode, GncTlsParams)
     notes.insert(0, f"LM: {iters} iterations{' (the maximum)' if hit_max else ''}, "
@@ -238,7 +270,7 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
     message = "; ".join(notes) + note
     if not converged:
         warnings.warn(f"{message}; the result may be inaccurate", ConvergenceWarning, stacklevel=3)
-    return problem.get(values), graph.error(values), iters, converged, cov, message, inliers, method
+    return _Solution(problem.get(values), graph.error(values), iters, converged, cov, message, inliers, method)
 
 
 def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None) -> RotationEstimate:
@@ -302,10 +334,11 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
     else:
         R0 = as_rotation_matrix(initial, "initial")
     problem = _Problem(data, pose=False)
-    rot, J, iters, conv, C, msg, inl, method = _solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3)
-    R = rot.matrix()
-    return RotationEstimate(R=R, q=matrix_to_quat(R), cost=J, iterations=iters, converged=conv, method=method,
-                            covariance=C, message=msg, inliers=inl)
+    sol = _solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3)
+    R = sol.state.matrix()
+    return RotationEstimate(R=R, q=matrix_to_quat(R), cost=sol.cost, iterations=sol.iterations,
+                            converged=sol.converged, method=sol.method, covariance=sol.covariance,
+                            message=sol.message, inliers=sol.inliers)
 
 
 def centroid_pose(r, r_prime, cov, cov_prime):
@@ -368,6 +401,8 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
             raise ValueError(f"Expected `initial` to be a gtsam.Pose3 or a 4x4 matrix, got shape {a.shape}")
         T0 = gtsam.Pose3(gtsam.Rot3(as_rotation_matrix(a[:3, :3], "initial")), a[:3, 3])
     problem = _Problem(data, pose=True)
-    T, J, iters, conv, C, msg, inl, method = _solve(problem, T0, robust, lm, min_pairs=3)
-    return PoseEstimate(R=T.rotation().matrix(), t=np.asarray(T.translation()), cost=J, iterations=iters,
-                        converged=conv, method=method, covariance=C, message=msg, inliers=inl)
+    sol = _solve(problem, T0, robust, lm, min_pairs=3)
+    T = sol.state
+    return PoseEstimate(R=T.rotation().matrix(), t=np.asarray(T.translation()), cost=sol.cost,
+                        iterations=sol.iterations, converged=sol.converged, method=sol.method,
+                        covariance=sol.covariance, message=sol.message, inliers=sol.inliers)

@@ -41,11 +41,13 @@ from __future__ import annotations
 import numpy as np
 
 from ..core import linalg as la
-from ._guard import GuardedFactor, SetFactorMixin, check_key, pose3_at, unit_or_robust_noise
+from ._guard import (
+    GuardedFactor, SetFactorMixin, check_key, check_weights, flatten, pair_inputs, pose3_at, set_inputs,
+    unit_or_robust_noise,
+)
 from ..core.validation import PairData
 from ..core.rotation import skew
 from .whitening import commutator_right, commutator_right_dense, whiten, whiten_dense
-from .rotation import check_weights, flatten, pair_inputs, set_inputs
 
 __all__ = ["PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor"]
 

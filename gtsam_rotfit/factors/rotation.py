@@ -30,58 +30,15 @@ from __future__ import annotations
 import numpy as np
 
 from ..core import linalg as la
-from ._guard import GuardedFactor, SetFactorMixin, check_key, rot3_at, unit_or_robust_noise
-from ..core.validation import PairData, validate_pairs
+from ._guard import (
+    GuardedFactor, SetFactorMixin, check_key, check_weights, flatten, pair_inputs, rot3_at, set_inputs,
+    unit_or_robust_noise,
+)
+from ..core.validation import PairData
 from ..core.rotation import skew
 from .whitening import commutator_right, commutator_right_dense, whiten, whiten_dense
 
 __all__ = ["PointPairFactor", "PointSetFactor"]
-
-
-def pair_inputs(r, r_prime, cov, cov_prime, names=("r", "r_prime", "cov", "cov_prime")) -> PairData:
-    """Validate one pair: points of shape (3,), covariances (3, 3)."""
-    for x, name in zip((r, r_prime), names[:2]):
-        if np.shape(x) != (3,):
-            raise ValueError(f"Expected `{name}` to have shape (3,) (one point), got {np.shape(x)}")
-    for c, name in zip((cov, cov_prime), names[2:]):
-        if np.shape(c) != (3, 3):
-            raise ValueError(f"Expected `{name}` to have shape (3, 3) (one covariance), got {np.shape(c)}")
-    return validate_pairs(
-        np.reshape(r, (1, 3)), np.reshape(r_prime, (1, 3)), np.reshape(cov, (1, 3, 3)),
-        np.reshape(cov_prime, (1, 3, 3)), min_points=1, check_geometry=False,
-    )
-
-
-def set_inputs(r, r_prime, cov, cov_prime) -> PairData:
-    """Validate N >= 1 pairs: (N, 3) points, (N, 3, 3) or (3, 3) covariances."""
-    return validate_pairs(r, r_prime, cov, cov_prime, min_points=1, check_geometry=False)
-
-
-def check_weights(weights, n: int) -> np.ndarray | None:
-    """Per-pair weights (N,), finite and >= 0; returns their square roots."""
-    if weights is None:
-        return None
-    w = np.array(weights, dtype=np.float64, copy=True)
-    if w.shape != (n,):
-        raise ValueError(f"Expected `weights` to have shape ({n},), got {w.shape}")
-    if not (np.isfinite(w).all() and (w >= 0).all()):
-        i = int(np.argmax(~(np.isfinite(w) & (w >= 0))))
-        raise ValueError(f"Expected finite non-negative `weights`, got {w[i]!r} at index {i}")
-    return np.sqrt(w)
-
-
-def flatten(z: np.ndarray, z_D_x: np.ndarray | None, sqrt_w: np.ndarray | None):
-    """(3, N) residuals and (P, 3, N) Jacobians -> (3N,) and (3N, P), pair-major,
-    each pair scaled by its sqrt weight."""
-    if sqrt_w is not None:
-        z = z * sqrt_w
-        if z_D_x is not None:
-            z_D_x = z_D_x * sqrt_w
-    zv = z.T.ravel()
-    if z_D_x is None:
-        return zv, None
-    P = z_D_x.shape[0]
-    return zv, np.transpose(z_D_x, (2, 1, 0)).reshape(-1, P)
 
 
 class RotationPairsModel:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core.validation import _shape
+from ..core.validation import shape_of
 
 
 def as_matrix(a, name: str, shape: tuple) -> np.ndarray:
@@ -17,7 +17,7 @@ def as_matrix(a, name: str, shape: tuple) -> np.ndarray:
     except (TypeError, ValueError) as exc:
         raise ValueError(f"Expected `{name}` to be a numeric array of shape {shape}, got {type(a).__name__}") from exc
     if m.shape != shape:
-        raise ValueError(f"Expected `{name}` to have shape {shape}, got {_shape(m)}")
+        raise ValueError(f"Expected `{name}` to have shape {shape}, got {shape_of(m)}")
     if not np.isfinite(m).all():
         raise ValueError(f"Expected finite values in `{name}`, got {m.tolist()}")
     return m
@@ -31,7 +31,7 @@ def as_vector3(a, name: str) -> np.ndarray:
     if v.shape in ((3, 1), (1, 3)):
         v = v.reshape(3)
     if v.shape != (3,):
-        raise ValueError(f"Expected `{name}` to have shape (3,) or (3, 1), got {_shape(v)}")
+        raise ValueError(f"Expected `{name}` to have shape (3,) or (3, 1), got {shape_of(v)}")
     if not np.isfinite(v).all():
         raise ValueError(f"Expected finite values in `{name}`, got {v.tolist()}")
     return v
@@ -58,13 +58,13 @@ def as_pixels(x, name: str, n: int | None = None) -> np.ndarray:
     elif a.ndim == 3 and a.shape[1] == 1 and a.shape[2] == 2:  # OpenCV's (N, 1, 2)
         a = a[:, 0]
     if a.ndim != 2 or a.shape[1] != 2:
-        raise ValueError(f"Expected `{name}` to have shape (N, 2) of pixel coordinates, got {_shape(a)}")
+        raise ValueError(f"Expected `{name}` to have shape (N, 2) of pixel coordinates, got {shape_of(a)}")
     if n is not None and a.shape[0] != n:
         raise ValueError(
-            f"Expected `{name}` to have shape ({n}, 2), one point per point of `x1`, got {_shape(a)}"
+            f"Expected `{name}` to have shape ({n}, 2), one point per point of `x1`, got {shape_of(a)}"
         )
     if a.shape[0] == 0:
-        raise ValueError(f"Expected at least one correspondence in `{name}`, got shape {_shape(a)}")
+        raise ValueError(f"Expected at least one correspondence in `{name}`, got shape {shape_of(a)}")
     bad = ~np.isfinite(a).all(axis=1)
     if bad.any():
         i = int(np.argmax(bad))
@@ -87,7 +87,7 @@ def as_sigma(sigma, n: int):
     if s.ndim == 0:
         pass
     elif s.shape != (n,):
-        raise ValueError(f"Expected `sigma` to be a scalar or of shape ({n},), got {_shape(s)}")
+        raise ValueError(f"Expected `sigma` to be a scalar or of shape ({n},), got {shape_of(s)}")
     if not (np.isfinite(s).all() and (s > 0).all()):
         raise ValueError(f"Expected `sigma` (pixels) to be positive and finite, got {s if s.ndim == 0 else s[~(s > 0) | ~np.isfinite(s)][:5]}")
     return float(s) if s.ndim == 0 else s

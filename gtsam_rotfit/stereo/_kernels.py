@@ -197,7 +197,7 @@ def _outer6(v) -> np.ndarray:
 
 def sandwich(S: np.ndarray, M: np.ndarray) -> np.ndarray:
     """S M S for symmetric stacks S, M in sym6 layout -> (6, N)."""
-    F = la._FULL
+    F = la.FULL_INDEX
     T = [[sum(S[F[i, k]] * M[F[k, j]] for k in range(3)) for j in range(3)] for i in range(3)]
     return np.stack([sum(T[i][k] * S[F[k, j]] for k in range(3)) for i, j in la.SYM_INDEX])
 

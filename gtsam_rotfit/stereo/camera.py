@@ -14,7 +14,7 @@ import numpy as np
 
 from ..core.rotation import project_to_rotation, skew
 from ..core.validation import as_points, as_rotation_matrix
-from ..core.results import _frozen
+from ..core.results import frozen_array
 from ._inputs import as_f0, as_image_size, as_intrinsics, as_pixels, as_vector3, normalized
 
 __all__ = ["Camera", "StereoRig", "DEFAULT_F0"]
@@ -61,17 +61,17 @@ class Camera:
     image_size: tuple | None = None
 
     def __post_init__(self):
-        object.__setattr__(self, "K", _frozen(as_intrinsics(self.K, "K")))
+        object.__setattr__(self, "K", frozen_array(as_intrinsics(self.K, "K")))
         R = project_to_rotation(as_rotation_matrix(self.R, "R"))
-        object.__setattr__(self, "R", _frozen(R))
-        object.__setattr__(self, "t", _frozen(as_vector3(self.t, "t")))
+        object.__setattr__(self, "R", frozen_array(R))
+        object.__setattr__(self, "t", frozen_array(as_vector3(self.t, "t")))
         if self.dist is not None:
             d = np.array(self.dist, dtype=np.float64).ravel()
             if d.size not in (4, 5, 8, 12, 14) or not np.isfinite(d).all():
                 raise ValueError(
                     f"Expected `dist` to hold 4, 5, 8, 12 or 14 finite OpenCV distortion coefficients, got {d.tolist()}"
                 )
-            object.__setattr__(self, "dist", None if not d.any() else _frozen(d))
+            object.__setattr__(self, "dist", None if not d.any() else frozen_array(d))
         object.__setattr__(self, "image_size", as_image_size(self.image_size))
 
     def projection_matrix(self, f0: float | None = None) -> np.ndarray:

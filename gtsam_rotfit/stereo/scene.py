@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.results import _frozen
+from ..core.results import frozen_array
 from ._inputs import as_image_size
 from .camera import DEFAULT_F0, StereoRig
 
@@ -111,6 +111,6 @@ def paper_scene(
     rig = StereoRig.from_paper(
         R1, t1, R2, t2, focal_length, f0=f0, principal_point=(w / 2, hgt / 2), image_size=(w, hgt)
     )
-    points = _frozen(points)
+    points = frozen_array(points)
     return PaperScene(points, rig, (n, n), center)
 

@@ -177,8 +177,19 @@ def _epipole_error(idx):
     )
 
 
-def _run_correction(F_paper, x1, x2, f0, tol, max_iter, W=None):
-    """Returns hat (4, N) f0-scaled, squared error (px^2), iterations, converged."""
+@dataclass(frozen=True, eq=False)
+class _Corrected:
+    """The corrected points ``hat`` (4, N), f0-scaled, and per point the
+    squared correction (px^2), the iterations and whether they converged."""
+
+    hat: np.ndarray
+    squared_error: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+
+
+def _run_correction(F_paper, x1, x2, f0, tol, max_iter, W=None) -> _Corrected:
+    """The correction of observed pixels x1, x2 (N, 2) onto x^T F_paper x' = 0."""
     obs = np.stack([x1[:, 0], x1[:, 1], x2[:, 0], x2[:, 1]]) / f0   # eq. (35)
     # The normal n = (P_k F x', P_k F^T x) of the constraint vanishes only with
     # both points at their epipoles; |n| >= s2 * (distance to them), s2 the
@@ -202,7 +213,7 @@ def _run_correction(F_paper, x1, x2, f0, tol, max_iter, W=None):
             ConvergenceWarning,
             stacklevel=3,
         )
-    return hat, sq, iterations, converged
+    return _Corrected(hat, sq, iterations, converged)
 
 
 def correct_matches(
@@ -250,7 +261,8 @@ def correct_matches(
     tol, max_iter = _check_settings(tol, max_iter)
     Sinv = np.diag([f0, f0, 1.0])
     F_paper = normalized(Sinv @ F.T @ Sinv)  # paper convention, f0-scaled
-    hat, sq, it, conv = _run_correction(F_paper, x1, x2, f0, tol, max_iter)
+    cr = _run_correction(F_paper, x1, x2, f0, tol, max_iter)
+    hat, sq, it, conv = cr.hat, cr.squared_error, cr.iterations, cr.converged
     c1 = np.ascontiguousarray(hat[:2].T) * f0
     c2 = np.ascontiguousarray(hat[2:].T) * f0
     _readonly(c1, c2, sq, it, conv)
@@ -331,7 +343,8 @@ def triangulate(
     f0 = rig.f0
 
     F = rig.fundamental_matrix("paper")
-    hat, sq, iterations, converged = _run_correction(F, x1, x2, f0, tol, max_iter, W)
+    cr = _run_correction(F, x1, x2, f0, tol, max_iter, W)
+    hat, sq, iterations, converged = cr.hat, cr.squared_error, cr.iterations, cr.converged
 
     # rays: world direction R K^-1 diag(f0, f0, 1) x^ with unit camera z
     Sinv = np.diag([f0, f0, 1.0])

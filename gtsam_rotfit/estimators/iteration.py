@@ -1,0 +1,196 @@
+"""The iteration machinery shared by FNS and renormalization.
+
+Both estimators iterate on the quaternion form of the problem in the frame of
+an anchor rotation R0 (:mod:`.quaternion_form`); everything around their
+plain iteration is the same and lives here:
+
+* :func:`check_params` and :func:`initial_rotation`: the ``tol``/``max_iter``
+  rules and the anchor (the SVD estimate, the unweighted eq. (34), or a given
+  rotation), shared so that both estimators accept the same arguments;
+* :func:`run`: the guards. The plain iteration (an :class:`Iteration`) runs
+  from R0 and returns an :class:`IterationOutcome`; with ``safeguard`` (FNS,
+  whose fixed point is the ML solution) the result must then be a stationary
+  point of the rotation-form cost J (:mod:`.cost`), else the safeguarded
+  Newton iteration (:mod:`.newton`) finishes, and if that fails too a second
+  start (``restart``, e.g. renormalization) is tried. Without ``safeguard``
+  (renormalization, whose fixed point is not exactly ML) the estimator's own
+  answer and status are reported as they are. The covariance comes from the
+  Fisher information at the end point, in the Rot3 right tangent.
+
+Why the anchored solve makes 180 degrees safe, and why the stationarity test
+uses the rotation form: ``docs/derivations.md``.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..core.exceptions import ConvergenceWarning
+from ..core.results import RotationEstimate
+from ..core.rotation import matrix_to_quat, quat_to_matrix
+from ..core.validation import PairData, as_rotation_matrix
+from . import newton
+from .cost import SingularCovarianceError, cost_terms, fisher_left, gradient_left, right_covariance
+from .quaternion_form import anchor, moment_unweighted
+from .svd import svd_rotation_matrix
+
+__all__ = ["IterationOutcome", "Iteration", "check_params", "initial_rotation", "unweighted_start", "run"]
+
+
+@dataclass(frozen=True)
+class IterationOutcome:
+    """The end of a plain iteration.
+
+    Attributes
+    ----------
+    R : ndarray, shape (3, 3)
+        The rotation it ended at (for FNS: the lowest-cost point visited).
+    cost : float or None
+        J there, when the iteration computed it (FNS), else None.
+    iterations : int
+    status : str
+        ``"converged"``, ``"max_iter"`` or ``"cost increased"``.
+    """
+
+    R: np.ndarray
+    cost: float | None
+    iterations: int
+    status: str
+
+
+@dataclass(frozen=True)
+class Iteration:
+    """A plain quaternion-form iteration and how :func:`run` treats it.
+
+    Attributes
+    ----------
+    method : str
+        Its name in the result and the messages.
+    iterate : callable (data, R0, tol, max_iter) -> IterationOutcome
+    safeguard : bool
+        Whether the result must be a stationary point of J (Newton finishes
+        otherwise); True for FNS, False for renormalization.
+    """
+
+    method: str
+    iterate: Callable
+    safeguard: bool = True
+
+
+def check_params(tol, max_iter) -> None:
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"Expected `tol` > 0, got {tol!r}")
+    if int(max_iter) != max_iter or max_iter < 1:
+        raise ValueError(f"Expected `max_iter` to be a positive integer, got {max_iter!r}")
+
+
+def unweighted_start(data: PairData) -> np.ndarray:
+    """Eq. (34): the smallest eigenvector of M0 = sum X_a^T X_a (original frame)."""
+    _, U = np.linalg.eigh(moment_unweighted(anchor(data, np.eye(3))))
+    return quat_to_matrix(U[:, 0])
+
+
+def initial_rotation(data: PairData, initial) -> tuple[np.ndarray, str]:
+    """The anchor R0 and how it was chosen: None or 'svd' (the SVD estimate),
+    'unweighted' (eq. 34) or a rotation (3x3, gtsam.Rot3, quaternion)."""
+    if initial is None or (isinstance(initial, str) and initial == "svd"):
+        return svd_rotation_matrix(data.r, data.rp), "svd"
+    if isinstance(initial, str):
+        if initial == "unweighted":
+            return unweighted_start(data), "unweighted (eq. 34)"
+        raise ValueError(f"Expected `initial` to be None, 'svd', 'unweighted' or a rotation, got {initial!r}")
+    return as_rotation_matrix(initial, "initial"), "given"
+
+
+def _second_start(data, R0, R, t, tol, max_iter, notes, restart: Iteration):
+    """Second safeguard start, from the ``restart`` estimate (renormalization
+    for FNS): in the hardest corner of the property tests (N = 3-4,
+    covariance condition > 4e5, noise ~1% of the extent) the Newton safeguard
+    from FNS's best point fails in ~2 of 1000 draws, and from
+    renormalization's answer it converges to the ML optimum. The lower-cost
+    result is kept."""
+    try:
+        out = restart.iterate(data, R0, tol, max_iter)
+        nr = newton.minimize(data, out.R, tol=min(tol, 1e-10), max_iter=max_iter)
+    except (FloatingPointError, SingularCovarianceError, np.linalg.LinAlgError):
+        notes.append(f"second start from {restart.method} failed (singular weights)")
+        return R, t, False
+    notes.append(
+        f"second start from {restart.method} ({out.iterations} iterations): Newton "
+        f"{'converged' if nr.converged else 'did not converge'} in {nr.iterations} iterations"
+    )
+    if nr.converged and nr.terms.J <= t.J * (1.0 + 1e-12):
+        return nr.R, nr.terms, True
+    return R, t, False
+
+
+def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, it: Iteration,
+           restart: Iteration | None) -> RotationEstimate:
+    """Run an iterative quaternion-form estimator with the shared guards.
+
+    With ``it.safeguard`` (FNS, whose fixed point is the ML solution) the result
+    must be a stationary point of J, else the Newton safeguard finishes; without it
+    (renormalization, whose fixed point is not exactly ML) the estimator's own
+    answer and convergence status are reported as they are."""
+    method = it.method
+    try:
+        out = it.iterate(data, R0, tol, max_iter)
+        R, iters, status = out.R, out.iterations, out.status
+    except FloatingPointError:
+        R, iters, status = R0, 0, "singular weights"
+    notes = [f"{method}: {status} after {iters} iterations"]
+    t = cost_terms(data, R)
+    F = fisher_left(data, t)
+    g = gradient_left(t)
+    try:
+        step = float(np.linalg.norm(np.linalg.solve(F, g)))
+    except np.linalg.LinAlgError:
+        step = np.inf
+    # The Newton step |F^-1 grad J| measures the distance (rad) to the stationary
+    # point; FNS's |dq| < tol corresponds to ~2 tol rad. Allow 100x that.
+    converged = status == "converged"
+    if it.safeguard and not (converged and step < 100.0 * tol + 1e-12):
+        nr = newton.minimize(data, R, tol=min(tol, 1e-10), max_iter=max_iter)
+        R, t, it2, converged = nr.R, nr.terms, nr.iterations, nr.converged
+        iters += it2
+        notes.append(
+            f"safeguard: Newton with line search {'converged' if converged else 'did not converge'} "
+            f"in {it2} iterations"
+        )
+        if not converged and restart is not None:
+            R, t, converged = _second_start(data, R0, R, t, tol, max_iter, notes, restart)
+        F = fisher_left(data, t)
+    cov = None
+    if np.isfinite(F).all():
+        cov, w_F, U_F = right_covariance(F, R)  # right (body-frame) tangent, as gtsam.Rot3
+        if cov is None:
+            notes.append(
+                f"the information matrix is numerically singular (eigenvalue ratio {max(w_F[0], 0.0) / w_F[-1]:.2g}): "
+                f"the rotation about the axis {np.array2string(R.T @ U_F[:, 0], precision=6)} (body frame) is not "
+                "determined in floating point (pair covariances spanning more than ~1e14?); no covariance"
+            )
+    else:
+        notes.append("the information matrix is not finite; no covariance")
+    if cov is None:
+        converged = False
+    message = "; ".join(notes)
+    if not converged:
+        warnings.warn(f"{message}; the result may be inaccurate", ConvergenceWarning, stacklevel=3)
+    return RotationEstimate(
+        R=R, q=matrix_to_quat(R), cost=t.J, iterations=iters, converged=converged,
+        method=method, covariance=cov, message=message,
+    )
+
+
+def run(data: PairData, R0: np.ndarray, tol: float, max_iter: int, it: Iteration, *,
+        restart: Iteration | None = None) -> RotationEstimate:
+    """:func:`_solve` with a rotation-dependent singular covariance reported
+    as the ``ValueError`` of bad input."""
+    try:
+        return _solve(data, R0, tol, max_iter, it, restart)
+    except SingularCovarianceError as exc:
+        raise ValueError(str(exc)) from None
