@@ -1,40 +1,88 @@
 """gtsam_rotfit: optimal 3-D rotation (and pose) from point pairs with
 inhomogeneous, anisotropic noise, as numpy estimators and GTSAM factors.
 
-Estimators (numpy only): :func:`svd_rotation`, :func:`renormalization`,
-:func:`fns`; the accuracy bound :func:`kcr_bound`. The stereo noise model
-(optimal correction, triangulation, per-point covariances) is in
-:mod:`gtsam_rotfit.stereo`.
+The package, by concept (dependencies run downwards only: a subpackage imports
+nothing listed below it, and nothing imports this root):
 
-GTSAM factors: :class:`PointPairFactor`, :class:`PointSetFactor` (Rot3),
-:class:`PosePointPairFactor`, :class:`PosePointSetFactor` (Pose3),
-:class:`PointPairBetweenFactor`, :class:`PointSetBetweenFactor` (two Pose3);
-:func:`fit_rotation`, :func:`fit_pose` (GTSAM Levenberg-Marquardt with
-marginal covariances, optionally robust: :class:`GncTlsParams`).
+=========================  ====================================================
+:mod:`~.core`              numpy-only shared core: SoA 3x3 linear algebra,
+                           rotations, input validation, the result types
+                           (:class:`RotationEstimate`, :class:`PoseEstimate`,
+                           :class:`KCRBound`), the exceptions
+:mod:`~.estimators`        numpy estimators :func:`svd_rotation`,
+                           :func:`renormalization`, :func:`fns` (exact ML) and
+                           the bound :func:`kcr_bound`; their shared iteration
+                           machinery and the Newton safeguard
+:mod:`~.stereo`            the stereo noise model: cameras and rig, optimal
+                           correction and triangulation with per-point
+                           covariances, the paper's scene
+:mod:`~.factors`           the GTSAM side (imports gtsam): CustomFactors on
+                           Rot3/Pose3, :func:`fit_rotation`, :func:`fit_pose`,
+                           GNC-TLS (:class:`GncTlsParams`)
+:mod:`~.experiment`        the Monte Carlo experiment of section 7: config,
+                           data source, runner, results files, plots
+:mod:`~.io`                point-pair files (CSV, NPZ) for ``gtsam-rotfit fit``
+:mod:`~.cli`               the ``gtsam-rotfit`` command line
+=========================  ====================================================
+
+Which estimator when:
+
+===========================================  ===================================
+situation                                    use
+===========================================  ===================================
+identical isotropic noise on every point,    :func:`svd_rotation` (closed form)
+or a start for the others
+different anisotropic covariances per        :func:`fns` (exact ML, with its
+point (stereo, range sensors); numpy only    covariance)
+comparing with Ohta-Kanatani's method        :func:`renormalization` (near the
+                                             bound, not exactly ML)
+the best accuracy possible, or the           :func:`kcr_bound`
+covariance of a given estimate
+rotation and translation, or a covariance    :func:`fit_pose`, :func:`fit_rotation`
+from ``gtsam.Marginals``                     (GTSAM Levenberg-Marquardt)
+outliers among the pairs                     ``fit_rotation/fit_pose(...,
+                                             robust="gnc-tls")``
+a term in a larger factor graph (SLAM)       :class:`PointSetFactor`,
+                                             :class:`PosePointSetFactor`,
+                                             :class:`PointSetBetweenFactor`
+pixels from a calibrated stereo rig          :func:`stereo.triangulate`, then
+                                             one of the above
+===========================================  ===================================
+
+The derivations behind the code (corrected equations of the paper, the
+rotation form of the cost, the anchored solve, the covariances) are in
+``docs/derivations.md`` in the repository.
 """
 
+from importlib import metadata as _metadata
+
+from . import _moved  # the old module paths (gtsam_rotfit.fit, ...) as deprecated aliases
 from . import stereo
+from .core.exceptions import ConvergenceWarning, DegenerateGeometryError, RotfitError
+from .core.results import KCRBound, PoseEstimate, RotationEstimate
 from .estimators.fns import fns
-from .estimators.kcr import KCRBound, kcr_bound
+from .estimators.kcr import kcr_bound
 from .estimators.renormalization import renormalization
 from .estimators.svd import svd_rotation
-from .core.exceptions import ConvergenceWarning, DegenerateGeometryError, RotfitError
-from .core.results import PoseEstimate
-from .core.results import RotationEstimate
+
+try:
+    __version__ = _metadata.version("gtsam_rotfit")
+except _metadata.PackageNotFoundError:  # pragma: no cover - running from a source tree that is not installed
+    __version__ = "0+unknown"
 
 # The GTSAM side (factors, fits, GNC) imports gtsam and scipy, ~0.3-0.8 s: it
 # is loaded on first use (PEP 562), so that `import gtsam_rotfit` for the numpy
 # estimators -- and `gtsam-rotfit --help` -- stay fast.
 _LAZY = {
-    "PointPairFactor": ".factors.rotation",
-    "PointSetFactor": ".factors.rotation",
-    "fit_pose": ".factors.fit",
-    "fit_rotation": ".factors.fit",
-    "PointPairBetweenFactor": ".factors.pose",
-    "PointSetBetweenFactor": ".factors.pose",
-    "PosePointPairFactor": ".factors.pose",
-    "PosePointSetFactor": ".factors.pose",
-    "GncTlsParams": ".factors.robust",
+    "PointPairFactor": ".factors",
+    "PointSetFactor": ".factors",
+    "fit_pose": ".factors",
+    "fit_rotation": ".factors",
+    "PointPairBetweenFactor": ".factors",
+    "PointSetBetweenFactor": ".factors",
+    "PosePointPairFactor": ".factors",
+    "PosePointSetFactor": ".factors",
+    "GncTlsParams": ".factors",
 }
 
 
@@ -45,14 +93,14 @@ def __getattr__(name):
         value = getattr(importlib.import_module(_LAZY[name], __name__), name)
         globals()[name] = value
         return value
+    if name in _moved.MOVED_ATTRIBUTES:
+        return _moved.module(name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def __dir__():
     return sorted(set(globals()) | set(_LAZY))
 
-
-__version__ = "0.1.0"
 
 __all__ = [
     "svd_rotation",

@@ -211,6 +211,68 @@ def test_fit_chi2_check_flags_wrong_covariances(problem, tmp_path, capsys):
     assert "too large" in out
 
 
+@pytest.mark.filterwarnings("ignore::gtsam_rotfit.core.exceptions.ConvergenceWarning")
+@pytest.mark.parametrize("method", ["fns", "renormalization"])
+def test_fit_tol_and_max_iter_are_passed_to_the_iterative_methods(csv_file, problem, method, capsys):
+    import warnings
+
+    status, out, _ = run(["fit", str(csv_file), "--method", method, "--tol", "1e-3", "--max-iter", "2", "--json"],
+                         capsys)
+    doc = json.loads(out)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", gr.ConvergenceWarning)
+        ref = getattr(gr, method)(problem["r"], problem["rp"], problem["V"], problem["Vp"], tol=1e-3, max_iter=2)
+    assert status == 0 and doc["method"] == method
+    assert np.allclose(doc["matrix"], ref.R, atol=1e-15) and doc["iterations"] == ref.iterations
+    assert doc["converged"] is ref.converged and doc["message"] == ref.message
+
+
+@pytest.mark.filterwarnings("ignore::gtsam_rotfit.core.exceptions.ConvergenceWarning")
+@pytest.mark.parametrize("pose", [False, True])
+def test_fit_max_iter_is_the_lm_iteration_limit_of_gtsam_lm(csv_file, problem, pose, capsys):
+    import warnings
+
+    from gtsam_rotfit.factors.fit import default_lm_params
+
+    argv = ["fit", str(csv_file), "--max-iter", "1", "--json"] + (["--pose"] if pose else ["--method", "gtsam-lm"])
+    status, out, _ = run(argv, capsys)
+    doc = json.loads(out)
+    lm = default_lm_params()
+    lm.setMaxIterations(1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", gr.ConvergenceWarning)
+        ref = (gr.fit_pose if pose else gr.fit_rotation)(problem["r"], problem["rp"], problem["V"], problem["Vp"],
+                                                         params=lm)
+    assert status == 0 and doc["method"] == "gtsam-lm"
+    assert doc["iterations"] == ref.iterations <= 1 and doc["message"] == ref.message
+    if pose:  # the centroid start is not the optimum: LM uses its one iteration
+        assert "LM: 1 iterations (the maximum)" in doc["message"]
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--method", "svd", "--tol", "1e-6"], "--tol do not apply to --method svd"),
+    (["--method", "svd", "--max-iter", "5"], "--max-iter do not apply to --method svd"),
+    (["--method", "svd", "--tol", "1e-6", "--max-iter", "5"], "--tol and --max-iter do not apply"),
+    (["--method", "gtsam-lm", "--tol", "1e-6"], "--tol does not apply to gtsam-lm"),
+    (["--pose", "--tol", "1e-6"], "--tol does not apply to gtsam-lm"),
+])
+def test_fit_options_the_method_does_not_use_are_usage_errors(csv_file, argv, match, capsys):
+    """Not silently ignored: exit 2 with one line naming the option."""
+    status, out, err = run(["fit", str(csv_file), *argv], capsys)
+    assert status == 2 and out == ""
+    assert err.count("\n") == 1 and err.startswith("gtsam-rotfit fit: error: ") and match in err
+
+
+def test_fit_methods_are_the_experiments():
+    from gtsam_rotfit.cli.parser import FIT_METHODS, build_parser
+    from gtsam_rotfit.experiment import METHODS
+
+    assert sorted(FIT_METHODS) == sorted(METHODS) and FIT_METHODS[0] == "fns"
+    sub = build_parser()._subparsers._group_actions[0].choices
+    assert tuple(sub["experiment"]._option_string_actions["--methods"].choices) == METHODS
+    assert tuple(sub["fit"]._option_string_actions["--method"].choices) == FIT_METHODS
+
+
 def test_csv_columns_in_any_order_with_comments(problem, tmp_path):
     cols = list(CSV_COLUMNS)
     perm = np.random.default_rng(0).permutation(len(cols))

@@ -224,3 +224,24 @@ def test_fit_pose_rotation_part_equals_fit_rotation_when_t_is_zero_and_known():
     v = gtsam.Values()
     v.insert(0, gtsam.Pose3(est.rot3, np.zeros(3)))
     assert f.error(v) == pytest.approx(est.cost, rel=1e-12)
+
+
+@pytest.mark.parametrize("fit", ["fit_rotation", "fit_pose"])
+def test_fits_validate_their_input_once(fit, monkeypatch):
+    """Each covariance array goes through validation once (fit_pose used to
+    validate again inside its FNS start)."""
+    from gtsam_rotfit.core import validation
+
+    calls = []
+    real = validation.as_covariances
+
+    def counting(c, name, n):
+        calls.append(name)
+        return real(c, name, n)
+
+    monkeypatch.setattr(validation, "as_covariances", counting)
+    rng = np.random.default_rng(11)
+    r, rp, V, Vp = Scene(rng, 20).data(rng)
+    est = getattr(gr, fit)(r, rp, V, Vp)
+    assert est.converged
+    assert calls == ["cov", "cov_prime"]

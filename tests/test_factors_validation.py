@@ -97,10 +97,34 @@ def test_negative_key_raises():
         gr.PointSetFactor(-1, r, r, I3, I3)
 
 
-def test_numpy_integer_and_symbol_keys_are_accepted():
+@pytest.mark.parametrize("key, expected", [
+    (np.int64(3), 3),
+    (gtsam.symbol("R", 7), gtsam.symbol("R", 7)),
+    (gtsam.Symbol("R", 7), gtsam.symbol("R", 7)),  # the object, as GTSAM users pass it
+])
+def test_numpy_integer_and_symbol_keys_are_accepted(key, expected):
     r = _pts()
-    gr.PointSetFactor(np.int64(3), r, r, I3, I3)
-    gr.PointSetFactor(gtsam.symbol("R", 7), r, r, I3, I3)
+    R = gtsam.Rot3.Rz(0.3)
+    values = gtsam.Values()
+    values.insert(expected, R)
+    for f in (gr.PointSetFactor(key, r, r @ R.matrix().T, I3, I3),
+              gr.PointPairFactor(key, r[0], R.matrix() @ r[0], I3, I3)):
+        assert list(f.keys()) == [expected]
+        assert f.error(values) == pytest.approx(0.0, abs=1e-20)  # noise-free pairs at their rotation
+    T = gtsam.Pose3(R, np.ones(3))
+    pose = gr.PosePointSetFactor(key, r, r @ R.matrix().T + 1.0, I3, I3)
+    assert list(pose.keys()) == [expected]
+    vals = gtsam.Values()
+    vals.insert(expected, T)
+    assert pose.error(vals) == pytest.approx(0.0, abs=1e-20)
+    between = gr.PointSetBetweenFactor(key, gtsam.Symbol("x", 1), r, r, I3, I3)
+    assert list(between.keys()) == [expected, gtsam.symbol("x", 1)]
+
+
+def test_other_objects_are_still_refused_as_keys():
+    r = _pts()
+    with pytest.raises(TypeError, match=r"or a gtsam.Symbol .*got Rot3"):
+        gr.PointSetFactor(gtsam.Rot3(), r, r, I3, I3)
 
 
 def test_weights_validation():

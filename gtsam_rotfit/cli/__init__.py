@@ -5,7 +5,7 @@ Kept in three layers so that ``gtsam-rotfit --help`` starts fast:
 reporting) and :mod:`.runner` (imports the library, scipy and matplotlib only
 when a subcommand needs them). The work itself is in the library:
 :mod:`gtsam_rotfit.experiment`, :mod:`gtsam_rotfit.io` and
-:mod:`gtsam_rotfit.plotting`.
+:mod:`gtsam_rotfit.experiment.plotting`.
 """
 
 from .__main__ import main

@@ -1,16 +1,21 @@
-"""The argument parser of ``gtsam-rotfit`` (argparse only: imports nothing heavy)."""
+"""The argument parser of ``gtsam-rotfit`` (argparse and the experiment's
+settings only: imports neither gtsam, scipy, OpenCV nor matplotlib)."""
 
 from __future__ import annotations
 
 import argparse
 import os
 
-__all__ = ["build_parser"]
+from ..experiment.config import METHODS
 
-# Mirrors gtsam_rotfit.experiment.METHODS, kept literal here so that --help
-# does not import the library.
-METHODS = ("svd", "renormalization", "fns", "gtsam-lm")
-FIT_METHODS = ("fns", "renormalization", "svd", "gtsam-lm")
+__all__ = ["build_parser", "FIT_METHODS", "ITERATIVE_METHODS", "DEFAULT_TOL", "DEFAULT_MAX_ITER"]
+
+#: Estimators of ``fit``: the experiment's, the default (fns) first.
+FIT_METHODS = ("fns",) + tuple(m for m in METHODS if m != "fns")
+#: The methods that take --tol and --max-iter as their own ``tol`` and ``max_iter``.
+ITERATIVE_METHODS = ("fns", "renormalization")
+DEFAULT_TOL = 1e-10
+DEFAULT_MAX_ITER = 100
 
 _EPILOG_FIT = """\
 file formats (see gtsam_rotfit.io):
@@ -134,6 +139,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--pose", action="store_true",
                    help="estimate a rigid motion r' = R r + t (GTSAM LM, 3N - 6 degrees of freedom)")
     f.add_argument("--json", action="store_true", help="print machine-readable JSON")
-    f.add_argument("--tol", type=_positive_float, default=1e-10, help="convergence tolerance (default 1e-10)")
-    f.add_argument("--max-iter", type=_positive_int, default=100, help="iteration limit (default 100)")
+    f.add_argument("--tol", type=_positive_float, default=None,
+                   help=f"convergence tolerance of fns and renormalization (default {DEFAULT_TOL:g}); "
+                   "an error with svd and gtsam-lm")
+    f.add_argument("--max-iter", type=_positive_int, default=None,
+                   help=f"iteration limit of fns, renormalization and gtsam-lm's Levenberg-Marquardt "
+                   f"(default {DEFAULT_MAX_ITER}); an error with svd")
     return p

@@ -136,11 +136,40 @@ def _locate(message: str, pairs, path) -> str:
     return f"{path}: {message}"
 
 
+def _fit_options(method: str, args) -> dict:
+    """The keyword arguments of the estimator for --tol and --max-iter;
+    an option the method has no use for is a usage error, not ignored."""
+    from .parser import DEFAULT_MAX_ITER, DEFAULT_TOL, ITERATIVE_METHODS
+
+    given = [opt for opt, v in (("--tol", args.tol), ("--max-iter", args.max_iter)) if v is not None]
+    if method in ITERATIVE_METHODS:
+        return {"tol": DEFAULT_TOL if args.tol is None else args.tol,
+                "max_iter": DEFAULT_MAX_ITER if args.max_iter is None else args.max_iter}
+    if method == "svd" and given:
+        raise CommandError(f"{' and '.join(given)} do not apply to --method svd (a closed form)")
+    if method == "gtsam-lm":
+        if args.tol is not None:
+            raise CommandError(
+                "--tol does not apply to gtsam-lm (it stops at a stationary point, see "
+                "gtsam_rotfit.factors.fit.STATIONARITY_TOL); use --max-iter for its iteration limit"
+            )
+        if args.max_iter is not None:
+            from ..factors.fit import default_lm_params
+
+            lm = default_lm_params()
+            lm.setMaxIterations(args.max_iter)
+            return {"params": lm}
+    return {}
+
+
 def fit(args) -> int:
-    import gtsam_rotfit as gr
     from ..core.exceptions import RotfitError
     from ..io import FileFormatError, read_pairs
 
+    method = args.method or ("gtsam-lm" if args.pose else "fns")
+    if args.pose and method != "gtsam-lm":
+        raise CommandError(f"--pose is estimated by gtsam-lm only, got --method {method}")
+    options = _fit_options(method, args)
     try:
         pairs = read_pairs(args.file)
     except FileFormatError as exc:
@@ -149,18 +178,8 @@ def fit(args) -> int:
     rename = {"`r`": "x,y,z", "`r_prime`": "xp,yp,zp", "`cov`": "cov_*", "`cov_prime`": "covp_*"}
     if pairs.lines is None:
         rename = {"`r`": "'r'", "`r_prime`": "'r_prime'", "`cov`": "'cov'", "`cov_prime`": "'cov_prime'"}
-    method = args.method or ("gtsam-lm" if args.pose else "fns")
-    if args.pose and method != "gtsam-lm":
-        raise CommandError(f"--pose is estimated by gtsam-lm only, got --method {method}")
     try:
-        if method == "svd":
-            est = gr.svd_rotation(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime)
-        elif method == "gtsam-lm":
-            solver = gr.fit_pose if args.pose else gr.fit_rotation
-            est = solver(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime)
-        else:
-            solver = {"fns": gr.fns, "renormalization": gr.renormalization}[method]
-            est = solver(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime, tol=args.tol, max_iter=args.max_iter)
+        est = _estimator(method, args.pose)(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime, **options)
     except RotfitError as exc:
         raise CommandError(f"{args.file}: {exc}", status=1) from None
     except ValueError as exc:
@@ -174,6 +193,24 @@ def fit(args) -> int:
     else:
         print(_fit_text(report))
     return 0
+
+
+def _estimator(method: str, pose: bool):
+    if method == "svd":
+        from ..estimators.svd import svd_rotation
+
+        return svd_rotation
+    if method == "fns":
+        from ..estimators.fns import fns
+
+        return fns
+    if method == "renormalization":
+        from ..estimators.renormalization import renormalization
+
+        return renormalization
+    from ..factors.fit import fit_pose, fit_rotation
+
+    return fit_pose if pose else fit_rotation
 
 
 def _fit_report(est, n: int, args) -> dict:

@@ -1,1 +1,12 @@
-"""The numpy-only shared core: linear algebra, rotations, validation, result types, exceptions."""
+"""The numpy-only shared core; it imports nothing else of the package.
+
+==========================  ==================================================
+:mod:`.linalg`              stacks of 3x3 matrices in structure-of-arrays layout
+:mod:`.rotation`            quaternions, matrices, Exp/Log, skew, projection
+                            onto SO(3)
+:mod:`.validation`          input checks ("Expected ..., got ..."), PairData
+:mod:`.results`             RotationEstimate, PoseEstimate, KCRBound
+:mod:`.exceptions`          RotfitError, DegenerateGeometryError,
+                            ConvergenceWarning
+==========================  ==================================================
+"""

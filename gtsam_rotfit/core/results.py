@@ -53,7 +53,7 @@ class RotationEstimate:
         Iterations used (0 for closed forms).
     converged : bool
         Whether the tolerance was met. A non-converged result is also announced
-        with a :class:`~gtsam_rotfit.exceptions.ConvergenceWarning`.
+        with a :class:`~gtsam_rotfit.core.exceptions.ConvergenceWarning`.
     method : str
         ``"svd"``, ``"renormalization"``, ``"fns"``, ``"gtsam-lm"``, ...
     covariance : ndarray, shape (3, 3) or None
@@ -115,7 +115,7 @@ class PoseEstimate:
     converged : bool
         Whether the optimizer reached a stationary point (and, for GNC, the
         weights settled). A non-converged result is also announced with a
-        :class:`~gtsam_rotfit.exceptions.ConvergenceWarning`.
+        :class:`~gtsam_rotfit.core.exceptions.ConvergenceWarning`.
     method : str
         ``"gtsam-lm"``, ``"gtsam-lm+gnc-tls"``, ``"gtsam-lm+robust"``.
     covariance : ndarray, shape (6, 6) or None

@@ -1,1 +1,19 @@
-"""The numpy estimators (SVD, renormalization, FNS) and the KCR bound."""
+"""The numpy estimators of the rotation and the KCR bound (imports only :mod:`..core`).
+
+==========================  ==================================================
+:mod:`.svd`                 :func:`svd_rotation`: the isotropic closed form
+                            (appendix A.1)
+:mod:`.renormalization`     :func:`renormalization`: Ohta-Kanatani (A.2)
+:mod:`.fns`                 :func:`fns`: exact maximum likelihood (section 5)
+:mod:`.kcr`                 :func:`kcr_bound`: the KCR lower bound (eq. 50)
+:mod:`.iteration`           the guards, anchors and second start shared by FNS
+                            and renormalization
+:mod:`.newton`              the safeguarded Newton iteration on SO(3)
+:mod:`.cost`                J(R) in its rotation form, gradient, information
+:mod:`.quaternion_form`     eq. (13)-(19) in the frame of an anchor rotation
+==========================  ==================================================
+
+The modules are imported by name (``from gtsam_rotfit.estimators import fns``
+gives the module; the functions are ``gtsam_rotfit.fns`` and so on), so this
+``__init__`` re-exports nothing: a function named like its module would hide it.
+"""

@@ -1,1 +1,34 @@
-"""The GTSAM side: factors on Rot3/Pose3, the fits and the robust options."""
+"""The GTSAM side: CustomFactors on Rot3/Pose3, the fits and the robust options
+(imports gtsam; :mod:`..core` and :mod:`..estimators` below it).
+
+==========================  ==================================================
+:mod:`.rotation`            :class:`PointPairFactor`, :class:`PointSetFactor`
+                            on one Rot3
+:mod:`.pose`                :class:`PosePointPairFactor`,
+                            :class:`PosePointSetFactor` (one Pose3),
+                            :class:`PointPairBetweenFactor`,
+                            :class:`PointSetBetweenFactor` (two Pose3)
+:mod:`.fit`                 :func:`fit_rotation`, :func:`fit_pose`: LM with
+                            Marginals covariances
+:mod:`.robust`              GNC-TLS (:class:`GncTlsParams`)
+:mod:`.whitening`           whitened residuals and their exact Jacobians
+``_guard``                  the guarded bridge to ``gtsam.CustomFactor``
+==========================  ==================================================
+"""
+
+from .fit import fit_pose, fit_rotation
+from .pose import PointPairBetweenFactor, PointSetBetweenFactor, PosePointPairFactor, PosePointSetFactor
+from .robust import GncTlsParams
+from .rotation import PointPairFactor, PointSetFactor
+
+__all__ = [
+    "PointPairFactor",
+    "PointSetFactor",
+    "PosePointPairFactor",
+    "PosePointSetFactor",
+    "PointPairBetweenFactor",
+    "PointSetBetweenFactor",
+    "fit_rotation",
+    "fit_pose",
+    "GncTlsParams",
+]

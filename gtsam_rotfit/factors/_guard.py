@@ -6,7 +6,8 @@ to ``H[i]`` with the wrong shape, and (through it) a wrong-sized residual.
 Everything in this module exists so that such mistakes become Python
 exceptions before GTSAM sees the arrays:
 
-* keys are checked to be integers in [0, 2^64) at construction;
+* keys (integers or ``gtsam.Symbol`` objects) are checked to be in [0, 2^64)
+  at construction;
 * the value at each key is fetched with a clear ``KeyError`` (missing) or
   ``TypeError`` (wrong type, e.g. a Pose3 where a Rot3 is expected), and
   checked finite;
@@ -30,10 +31,20 @@ from ..core.validation import PairData, validate_pairs
 _KEY_MAX = 2**64
 
 
+# Symbol objects GTSAM users pass as keys; their integer key is ``.key()``.
+_SYMBOL_TYPES = tuple(getattr(gtsam, n) for n in ("Symbol", "LabeledSymbol") if hasattr(gtsam, n))
+
+
 def check_key(key, name: str = "key") -> int:
-    """An integer gtsam key (e.g. ``gtsam.symbol('x', 0)``); returns int."""
+    """A gtsam key: an integer (e.g. ``gtsam.symbol('x', 0)``) or a
+    ``gtsam.Symbol`` / ``gtsam.LabeledSymbol`` object; returns the int."""
+    if isinstance(key, _SYMBOL_TYPES):
+        key = key.key()
     if isinstance(key, bool) or not isinstance(key, numbers.Integral):
-        raise TypeError(f"Expected `{name}` to be an integer gtsam key (e.g. gtsam.symbol('x', 0)), got {type(key).__name__}")
+        raise TypeError(
+            f"Expected `{name}` to be an integer gtsam key or a gtsam.Symbol (e.g. gtsam.symbol('x', 0)), "
+            f"got {type(key).__name__}"
+        )
     k = int(key)
     if not 0 <= k < _KEY_MAX:
         raise ValueError(f"Expected `{name}` in [0, 2**64), got {k}")

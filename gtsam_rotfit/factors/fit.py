@@ -8,7 +8,7 @@ The pipeline of :func:`fit_rotation` and :func:`fit_pose`:
    centroids -- the paper's shortcut, which is not optimal under
    inhomogeneous noise but a good start);
 3. build the graph (one set factor; N per-pair factors with a robust kernel;
-   or GNC-TLS over the set factor, see :mod:`gtsam_rotfit.robust`);
+   or GNC-TLS over the set factor, see :mod:`gtsam_rotfit.factors.robust`);
 4. run GTSAM's Levenberg-Marquardt and, if it stopped by its own
    tolerance (not at ``maxIterations``), a few Gauss-Newton "polish" steps
    while they do not raise the error: LM's stopping rule is on the cost
@@ -18,7 +18,7 @@ The pipeline of :func:`fit_rotation` and :func:`fit_pose`:
 5. check stationarity: the remaining Gauss-Newton step, measured in
    standard deviations of the estimate, sqrt(delta^T H delta), must be below
    ``STATIONARITY_TOL``; otherwise ``converged=False`` and a
-   :class:`~gtsam_rotfit.exceptions.ConvergenceWarning`;
+   :class:`~gtsam_rotfit.core.exceptions.ConvergenceWarning`;
 6. covariance from ``gtsam.Marginals`` at the estimate.
 
 Note on the covariance: GTSAM linearizes the whitened residual
@@ -348,14 +348,28 @@ def centroid_pose(r, r_prime, cov, cov_prime):
     and the centroids' covariances are ignored), but a good start. Returns
     (R, t).
     """
-    from ..estimators.fns import fns
+    return _centroid_start(_pose_data(r, r_prime, cov, cov_prime))
 
-    r = np.asarray(r, dtype=float)
-    rp = np.asarray(r_prime, dtype=float)
+
+def _pose_data(r, r_prime, cov, cov_prime) -> PairData:
+    """Validated pairs for a pose: a pose is unobservable when the points of
+    a side are collinear (on any line, not only through the origin)."""
+    data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
+    c, cp = data.r.mean(axis=1, keepdims=True), data.rp.mean(axis=1, keepdims=True)
+    check_sides_not_collinear(data.r - c, data.rp - cp, centred=True)
+    return data
+
+
+def _centroid_start(data: PairData):
+    """:func:`centroid_pose` on validated pairs (no second validation)."""
+    from ..estimators.fns import fns_from_data
+
+    r, rp = data.r.T, data.rp.T
     c, cp = r.mean(axis=0), rp.mean(axis=0)
+    centred = PairData(np.ascontiguousarray((r - c).T), np.ascontiguousarray((rp - cp).T), data.V, data.Vp)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
-        R = np.array(fns(r - c, rp - cp, cov, cov_prime).R)
+        R = np.array(fns_from_data(centred).R)
     return R, cp - R @ c
 
 
@@ -384,14 +398,11 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     PoseEstimate
         ``covariance`` in GTSAM's Pose3 tangent (omega, v).
     """
-    data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
-    # a pose is unobservable when the points are collinear (any line)
-    c, cp = data.r.mean(axis=1, keepdims=True), data.rp.mean(axis=1, keepdims=True)
-    check_sides_not_collinear(data.r - c, data.rp - cp, centred=True)
+    data = _pose_data(r, r_prime, cov, cov_prime)
     lm = _lm_params(params)
     _robust_mode(robust)
     if initial is None:
-        R0, t0 = centroid_pose(data.r.T, data.rp.T, cov, cov_prime)
+        R0, t0 = _centroid_start(data)  # validated once, above
         T0 = gtsam.Pose3(gtsam.Rot3(R0), t0)
     elif isinstance(initial, gtsam.Pose3):
         T0 = initial

@@ -20,7 +20,7 @@ Jacobians (s = R r, w = R omega the world-frame rotation increment):
 * one key:  de/domega = [s]x R, de/dv = -R
 * two keys: de/domega_i = -[s_i]x R_i, de/dv_i = R_i,
             de/domega_j = [s_j]x R_j, de/dv_j = -R_j
-* dSigma/domega through U = R V0 R^T as in :mod:`gtsam_rotfit.factors`;
+* dSigma/domega through U = R V0 R^T as in :mod:`gtsam_rotfit.factors.rotation`;
   the translations do not move Sigma.
 
 The translation is estimated jointly with the rotation: the paper's

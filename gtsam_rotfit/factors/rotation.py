@@ -20,7 +20,7 @@ With w = R d the world-frame increment,
 * de_a/dd = [s_a]x R                       (de = s_a x (R d))
 * dSigma_a/dd_j = sum_k ([E_k]x U_a - U_a [E_k]x) R_kj
 
-and dz_a follows from :func:`gtsam_rotfit._whitening.whiten`, including the
+and dz_a follows from :func:`gtsam_rotfit.factors.whitening.whiten`, including the
 derivative of the weight L_a^-1 (dropping it moves the fixed point away from
 the ML estimate).
 """

@@ -1,8 +1,8 @@
 """Whitened point-pair residuals with an R-dependent covariance, and their
 exact Jacobians, in structure-of-arrays layout.
 
-Every factor of :mod:`gtsam_rotfit.factors` and
-:mod:`gtsam_rotfit.pose_factors` has an unwhitened residual e_a (3-vector)
+Every factor of :mod:`gtsam_rotfit.factors.rotation` and
+:mod:`gtsam_rotfit.factors.pose` has an unwhitened residual e_a (3-vector)
 whose covariance Sigma_a depends on the rotation(s). GTSAM wants a residual
 z_a whose squared norm is the Mahalanobis distance; we use the inverse
 Cholesky factor,
@@ -23,7 +23,7 @@ d(M) = -M dL M = -X M. Keeping the second term (the derivative of the weight)
 is what makes the Gauss-Newton fixed point the exact ML estimate.
 
 Lower-triangular 3x3 stacks are stored as (6, N) with components
-``(00, 11, 22, 10, 20, 21)``; symmetric ones as in :mod:`._linalg`
+``(00, 11, 22, 10, 20, 21)``; symmetric ones as in :mod:`gtsam_rotfit.core.linalg`
 ``(xx, yy, zz, xy, xz, yz)``.
 """
 

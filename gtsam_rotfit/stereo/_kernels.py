@@ -3,11 +3,11 @@
 Everything here works on length-N rows, one row per coordinate, in the
 f0-scaled coordinates of the paper (eq. 35): an image point is
 x = (x/f0, y/f0, 1). The public wrappers, validation and units live in
-:mod:`gtsam_rotfit.stereo`; the symbols are those of its module docstring.
+:mod:`gtsam_rotfit.stereo.triangulation`; the symbols are those of its module docstring.
 
 Per point this costs a few hundred element-wise operations on contiguous
 length-N arrays and no (N, 3, 3) ``matmul``/``inv``, which numpy runs an order
-of magnitude slower on small stacked matrices (see :mod:`._linalg`).
+of magnitude slower on small stacked matrices (see :mod:`gtsam_rotfit.core.linalg`).
 """
 
 from __future__ import annotations

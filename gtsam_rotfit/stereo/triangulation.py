@@ -67,7 +67,7 @@ class TriangulationError(DegenerateGeometryError, ValueError):
     Raised for points that triangulate behind a camera, on parallel rays
     (at infinity) or at an epipole. It is a :class:`ValueError` (the input is
     inconsistent with the rig) and a
-    :class:`~gtsam_rotfit.exceptions.DegenerateGeometryError`.
+    :class:`~gtsam_rotfit.core.exceptions.DegenerateGeometryError`.
 
     Attributes
     ----------
@@ -239,7 +239,7 @@ def correct_matches(
         ``tol`` pixels (that update is applied).
     max_iter : int, default 20
         Iteration limit; points that hit it are flagged in ``converged`` and a
-        :class:`~gtsam_rotfit.exceptions.ConvergenceWarning` is issued.
+        :class:`~gtsam_rotfit.core.exceptions.ConvergenceWarning` is issued.
 
     Returns
     -------
