@@ -129,6 +129,28 @@ def _J_of_q(a, q):
     return 0.5 * float(np.einsum("ij,ij->", p, Xq))
 
 
+@pytest.mark.parametrize("q0", [1.0, 0.5, 1e-3])
+def test_quaternion_form_cost_is_the_two_sided_mahalanobis_cost(q0):
+    """docs/derivations.md, section 1: X_a q = A (r'_a - R r_a) with
+    A = q0 I - [q_l]x, V_a(q) = A Sigma_a A^T, so J of eq. (18) equals the
+    rotation form 1/2 sum e^T (V0' + R V0 R^T)^-1 e for every q0 != 0 (here
+    down to q0 = 1e-3, 179.9 degrees). Round-off: V_a has condition ~1/q0^2,
+    so the agreement is ~eps / q0^2 relative."""
+    from gtsam_rotfit.core.rotation import quat_to_matrix, skew
+    from gtsam_rotfit.estimators.cost import cost
+
+    rng = np.random.default_rng(31)
+    p = make_problem(rng)
+    data = validate_pairs(p["r"], p["rp"], p["V"], p["Vp"])
+    a = anchor(data, np.eye(3))
+    l = rng.normal(size=3)
+    q = np.r_[q0, np.sqrt(1.0 - q0 * q0) * l / np.linalg.norm(l)]
+    R = quat_to_matrix(q)
+    A = q[0] * np.eye(3) - skew(q[1:])
+    np.testing.assert_allclose(residual(a, q), A @ (data.rp - R @ data.r), atol=1e-12)
+    assert _J_of_q(a, q) == pytest.approx(cost(data, R), rel=1e3 * np.finfo(float).eps / q0**2)
+
+
 def test_analytic_gradient_eq32_matches_numerical_gradient():
     """grad J = M q - L q (eq. 32) with J(q) = (1/2) sum (X q)^T V(q)^-1 (X q)
     as a function on R^4 (V is quadratic in q); central differences with step
@@ -272,8 +294,8 @@ def test_renormalization_N_matrix_is_the_noise_expectation():
     """N of eq. (55) must equal E[dX^T W dX] for fixed W (dX the noise part of
     X_a, eq. 16). With zero true points X_a = dX, so the Monte Carlo mean of
     M (eq. 19) estimates N; each entry is compared within 5 standard errors
-    of that mean. This fixes the sign of the n-vector (the digest of the
-    paper prints the opposite one)."""
+    of that mean. This fixes the sign of the n-vector (the
+    paper prints the opposite one; docs/derivations.md, section 5)."""
     from gtsam_rotfit.estimators.renormalization import _N_matrix
     from helpers import sample
 

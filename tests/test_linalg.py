@@ -46,7 +46,7 @@ def test_constant_linear_maps():
 
 
 def test_exterior_product_definition():
-    """[A x B]_ij = eps_ikl eps_jmn A_km B_ln (NOTES.md section 4)."""
+    """[A x B]_ij = eps_ikl eps_jmn A_km B_ln (eq. 54 of the paper; docs/derivations.md, section 5)."""
     eps = np.zeros((3, 3, 3))
     for i, j, k in [(0, 1, 2), (1, 2, 0), (2, 0, 1)]:
         eps[i, j, k], eps[i, k, j] = 1, -1

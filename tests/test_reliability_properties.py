@@ -24,7 +24,7 @@ What each check proves
   or a stalled iterate (either would be off by a sizeable fraction of the
   KCR RMS angle, usually far more).
   Tolerance: 100 tol + 1e-12 rad, what FNS itself guarantees when it reports
-  convergence (``_fns._solve`` accepts its answer only if the Newton step
+  convergence (``estimators.iteration.run`` accepts its answer only if the Newton step
   |F^-1 grad J| there, the distance to the stationary point, is below that;
   a first version of this test used 2 tol, the last update's size, and found
   FNS answers up to ~10 x 2 tol away where the iteration contracts slowly)

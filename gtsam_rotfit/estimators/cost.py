@@ -1,6 +1,6 @@
 """The ML cost J(R) in its rotation form, with its gradient and information.
 
-Symbols (NOTES.md section 2):
+Symbols (``docs/derivations.md``, section 1: this is the paper's cost, eq. 13-18):
 
 ==========  ===============================================================
 s_a         R r_a
@@ -14,7 +14,8 @@ J           (1/2) sum_a e_a^T W_a e_a  (eq. 7 with the nuisance points
 ==========  ===============================================================
 
 This form is valid at every rotation angle, including 180 degrees where the
-quaternion form of eq. (13) degenerates (q0 = 0). All perturbations here are
+quaternion form of eq. (13) degenerates (q0 = 0); see ``docs/derivations.md``,
+sections 1 and 3. All perturbations here are
 left (world-frame): R -> Exp(w) R. GTSAM's right tangent is delta = R^T w.
 """
 

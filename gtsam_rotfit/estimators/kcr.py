@@ -40,7 +40,7 @@ def kcr_bound(r, r_prime, cov, cov_prime, R) -> KCRBound:
     delta q_l = w / 2 for the left rotation increment w. So the information of
     w is :math:`F = \sum_a [m_a]_\times^T W_a [m_a]_\times`, m_a = (r'_a + R r_a)/2,
     and tr(M^-) = tr(F^-1) / 4. The covariance is returned in the right
-    tangent, :math:`R^T F^{-1} R`.
+    tangent, :math:`R^T F^{-1} R` (``docs/derivations.md``, section 6).
     """
     data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
     R = as_rotation_matrix(R)

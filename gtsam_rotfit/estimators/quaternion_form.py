@@ -5,7 +5,7 @@ estimators solve for the residual rotation relative to an anchor R0: with
 s_a = R0 r_a and V0[s_a] = R0 V0[r_a] R0^T the model is r'_a = R_d s_a and
 R = R_d R0, with R_d near the identity (q0 near 1).
 
-Symbols, as in the paper (NOTES.md sections 2-3):
+Symbols, as in the paper (``docs/derivations.md``, sections 1 and 3):
 
 ===========  ================================================================
 d_a          r'_a - s_a                 (first column of X_a, eq. 16)

@@ -3,14 +3,14 @@
 Symbols (besides those of :mod:`.quaternion_form`):
 
 ==========  ===============================================================
-n           sum_a (W_a ; Vplus_a), the matrix inner product          (eq. 55)
+n           sum_a (W_a ; Vplus_a), the matrix inner product          (eq. 54)
 n_vec       -2 sum_a vec[A[W_a Vminus_a]], A[B] = (B - B^T)/2,
-            vec[A] = (A32, A13, A21)                                 (eq. 55)
-            NOTE the minus sign: NOTES.md prints +2; the sign here is
-            derived from N = E[dX^T W dX] (dX the noise part of X_a, eq. 16)
-            and checked by Monte Carlo in tests/test_estimators.py
+            vec[A] = (A32, A13, A21)                                 (eq. 54)
+            NOTE the minus sign: the paper prints +2; -2 follows from
+            N = E[dX^T W dX] (dX the noise part of X_a, eq. 16) and is
+            confirmed by Monte Carlo (docs/derivations.md, section 5)
 N'          sum_a W_a x Vplus_a, the exterior product
-            [A x B]_ij = eps_ikl eps_jmn A_km B_ln                   (eq. 55)
+            [A x B]_ij = eps_ikl eps_jmn A_km B_ln                   (eq. 54)
 N           [[n, n_vec^T], [n_vec, N']]                              (eq. 55)
 c           the renormalization constant; smallest eigenvalue lambda of
             M - c N (eq. 56); c <- c + lambda / (q, N q)             (eq. 57)

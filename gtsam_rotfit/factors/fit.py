@@ -27,7 +27,7 @@ derivative of the weight times the residual, a term of relative size
 O(|e_a| / |r_a|) with random sign that the Fisher information of the KCR bound
 (:func:`gtsam_rotfit.kcr_bound`) does not have. The two covariances agree to
 first order in the noise; both match the Monte Carlo spread of the estimates
-(see the tests).
+(see the tests, and ``docs/derivations.md``, section 8).
 """
 
 from __future__ import annotations

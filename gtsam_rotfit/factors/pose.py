@@ -2,7 +2,7 @@
 anisotropic noise: a rigid motion r' = T r on one key, and a landmark seen
 from two poses (for SLAM back-ends).
 
-Symbols (NOTES.md section 2, with translation; GTSAM conventions):
+Symbols (``docs/derivations.md``, section 1, with translation; GTSAM conventions):
 
 ==========  ===============================================================
 T = (R, t)  a Pose3, T r = R r + t; tangent xi = (omega, v) with

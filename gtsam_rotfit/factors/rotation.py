@@ -1,7 +1,7 @@
 """GTSAM factors on a ``Rot3`` key for point pairs r' = R r with
 inhomogeneous anisotropic noise.
 
-Symbols (NOTES.md section 2; the rotation form of eq. 13-14):
+Symbols (``docs/derivations.md``, section 1; the rotation form of eq. 13-14):
 
 ==========  ===============================================================
 s_a         R r_a

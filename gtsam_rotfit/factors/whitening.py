@@ -9,7 +9,7 @@ Cholesky factor,
 
 ==========  ===============================================================
 Sigma_a     L_a L_a^T, covariance of e_a (eq. 14 in its rotation form,
-            V0[r'_a] + R V0[r_a] R^T, NOTES.md section 2)
+            V0[r'_a] + R V0[r_a] R^T, docs/derivations.md section 1)
 M_a         L_a^-1 (lower triangular)
 z_a         M_a e_a, so |z_a|^2 = e_a^T Sigma_a^-1 e_a (the pair's 2 J_a,
             eq. 18)
