@@ -379,7 +379,8 @@ def test_missing_key_and_wrong_key_types(mixed):
     g.add(gr.PointSetFactor(gtsam.symbol("R", 0), r, r, I3, I3))
     with pytest.raises(KeyError, match="Rot3 at key R0 for PointSetFactor"):
         gtsam.LevenbergMarquardtOptimizer(g, gtsam.Values()).optimize()
-    for bad in ["R0", 1.0, gtsam.Symbol("R", 0), None, True]:
+    # (gtsam.Symbol objects are keys since issue 10: tests/test_factors_validation.py)
+    for bad in ["R0", 1.0, None, True]:
         with pytest.raises(TypeError, match="Expected `key` to be an integer gtsam key"):
             gr.PointSetFactor(bad, r, r, I3, I3)
     with pytest.raises(TypeError, match="Expected `key_j` to be an integer gtsam key"):
