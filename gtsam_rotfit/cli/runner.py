@@ -196,21 +196,13 @@ def fit(args) -> int:
 
 
 def _estimator(method: str, pose: bool):
-    if method == "svd":
-        from ..estimators.svd import svd_rotation
+    from ..experiment.config import estimator
 
-        return svd_rotation
-    if method == "fns":
-        from ..estimators.fns import fns
+    if pose:
+        from ..factors.fit import fit_pose
 
-        return fns
-    if method == "renormalization":
-        from ..estimators.renormalization import renormalization
-
-        return renormalization
-    from ..factors.fit import fit_pose, fit_rotation
-
-    return fit_pose if pose else fit_rotation
+        return fit_pose
+    return estimator(method)
 
 
 def _fit_report(est, n: int, args) -> dict:

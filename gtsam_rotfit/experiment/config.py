@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-__all__ = ["ExperimentConfig", "METHODS", "METHOD_LABELS", "default_sigmas", "true_rotation"]
+__all__ = ["ExperimentConfig", "METHODS", "METHOD_LABELS", "default_sigmas", "estimator", "true_rotation"]
 
 #: Estimators run by the experiment, by name (the keys of the results).
 METHODS = ("svd", "renormalization", "fns", "gtsam-lm")
@@ -19,6 +19,29 @@ METHOD_LABELS = {
     "fns": "FNS (ML)",
     "gtsam-lm": "GTSAM factor (LM)",
 }
+
+
+def estimator(name: str):
+    """The function of the estimator called ``name`` (one of :data:`METHODS`),
+    for r, r_prime, cov, cov_prime."""
+    # imported here: the GTSAM side (gtsam, scipy) loads only when it runs
+    if name == "svd":
+        from ..estimators.svd import svd_rotation
+
+        return svd_rotation
+    if name == "renormalization":
+        from ..estimators.renormalization import renormalization
+
+        return renormalization
+    if name == "fns":
+        from ..estimators.fns import fns
+
+        return fns
+    if name == "gtsam-lm":
+        from ..factors.fit import fit_rotation
+
+        return fit_rotation
+    raise ValueError(f"Expected a method from {', '.join(METHODS)}, got {name!r}")
 
 
 def true_rotation(axis, angle_deg) -> np.ndarray:

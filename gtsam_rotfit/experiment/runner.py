@@ -13,32 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import METHODS, ExperimentConfig
+from .config import ExperimentConfig, estimator
 from .results import ExperimentResults
 from .source import StereoSource
 
 __all__ = ["run_experiment", "versions"]
-
-
-def _estimator(name: str):
-    # imported here: the GTSAM side (gtsam, scipy) loads only when it runs
-    if name == "svd":
-        from ..estimators.svd import svd_rotation
-
-        return svd_rotation
-    if name == "renormalization":
-        from ..estimators.renormalization import renormalization
-
-        return renormalization
-    if name == "fns":
-        from ..estimators.fns import fns
-
-        return fns
-    if name == "gtsam-lm":
-        from ..factors.fit import fit_rotation
-
-        return fit_rotation
-    raise ValueError(f"Expected a method from {', '.join(METHODS)}, got {name!r}")
 
 
 def _quat_error_sq(q_hat: np.ndarray, q_bar: np.ndarray) -> float:
@@ -68,7 +47,7 @@ def _run_block(source, methods, sigma_index, sigma, start, n, seed) -> _Block:
     d = source.draw(sigma, n, rng)
     times = {"data": time.perf_counter() - t0}
     q_bar = matrix_to_quat(truth.R)
-    fns_ = [_estimator(m) for m in methods]
+    fns_ = [estimator(m) for m in methods]
     M = len(methods)
     sq = np.empty((n, M))
     chi2 = np.empty((n, M))
@@ -90,7 +69,7 @@ def _run_block(source, methods, sigma_index, sigma, start, n, seed) -> _Block:
                     # default): LM then minimizes J on its own, so that its
                     # agreement with FNS is a test, not a copy.
                     if svd_R is None:
-                        svd_R = np.asarray(_estimator("svd")(args[0], args[1]).R)
+                        svd_R = np.asarray(estimator("svd")(args[0], args[1]).R)
                     est = f(*args, initial=svd_R)
                 else:
                     est = f(*args)
