@@ -348,20 +348,20 @@ def centroid_pose(r, r_prime, cov, cov_prime):
     and the centroids' covariances are ignored), but a good start. Returns
     (R, t).
     """
-    return _centroid_start(_pose_data(r, r_prime, cov, cov_prime))
+    from ..estimators.fns import fns
 
-
-def _pose_data(r, r_prime, cov, cov_prime) -> PairData:
-    """Validated pairs for a pose: a pose is unobservable when the points of
-    a side are collinear (on any line, not only through the origin)."""
-    data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
-    c, cp = data.r.mean(axis=1, keepdims=True), data.rp.mean(axis=1, keepdims=True)
-    check_sides_not_collinear(data.r - c, data.rp - cp, centred=True)
-    return data
+    r = np.asarray(r, dtype=float)
+    rp = np.asarray(r_prime, dtype=float)
+    c, cp = r.mean(axis=0), rp.mean(axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        R = np.array(fns(r - c, rp - cp, cov, cov_prime).R)
+    return R, cp - R @ c
 
 
 def _centroid_start(data: PairData):
-    """:func:`centroid_pose` on validated pairs (no second validation)."""
+    """:func:`centroid_pose` on validated pairs (no second validation; the
+    same arithmetic as ``centroid_pose(data.r.T, data.rp.T, ...)``)."""
     from ..estimators.fns import fns_from_data
 
     r, rp = data.r.T, data.rp.T
@@ -398,7 +398,10 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     PoseEstimate
         ``covariance`` in GTSAM's Pose3 tangent (omega, v).
     """
-    data = _pose_data(r, r_prime, cov, cov_prime)
+    data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
+    # a pose is unobservable when the points are collinear (any line)
+    c, cp = data.r.mean(axis=1, keepdims=True), data.rp.mean(axis=1, keepdims=True)
+    check_sides_not_collinear(data.r - c, data.rp - cp, centred=True)
     lm = _lm_params(params)
     _robust_mode(robust)
     if initial is None:
