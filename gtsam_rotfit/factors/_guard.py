@@ -17,6 +17,9 @@ exceptions before GTSAM sees the arrays:
 The error function is a closure over the residual model only (not over the
 factor object), so a factor held by a graph keeps no reference cycle through
 C++ that Python's collector cannot see.
+
+The input helpers every factor shares (:func:`pair_inputs`,
+:func:`set_inputs`, :func:`check_weights`, :func:`flatten`) live here too.
 """
 
 from __future__ import annotations
