@@ -197,10 +197,10 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
     unknowns (X_a = r_a, or X_a = R^T r'_a), which leaves a Gauss-Newton on w
     alone, still with the analytic Jacobian.
 
-    Stops after three consecutive steps below 1e-3 of the Gauss-Newton
-    covariance's RMS angle (see :func:`_small_step`; the fixed point is the
-    stationary point of J to round-off, :func:`roundoff_floor`), or after
-    ``max_iter``. Returns (R, J, C, last) with C the Gauss-Newton covariance
+    Stops once steps below 1e-3 standard deviations (in the Gauss-Newton
+    covariance) have stopped shrinking for three steps in a row (see
+    :class:`_StepControl`; the fixed point is the stationary point of J to
+    round-off, :func:`roundoff_floor`), or after ``max_iter``. Returns (R, J, C, last) with C the Gauss-Newton covariance
     of w (3x3, left tangent) at the solution, an independent KCR estimate,
     and ``last`` the size of the last step (rad): at the round-off floor the
     steps stop shrinking, so it measures this solve's own precision.
@@ -224,8 +224,11 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
             e = resid(R)
             return 0.5 * float(np.einsum("ni,nij,nj->", e, Wi, e))
 
+        def J_slack(R):
+            return _cost_slack([(resid(R), Wi, np.linalg.norm(r, axis=1) + np.linalg.norm(rp, axis=1))])
+
         J = J_of(R)
-        prev = np.inf
+        ctl = _StepControl()
         for _ in range(max_iter):
             e = resid(R)
             # de/dw: -[R r]x ... d(R r) = w x (R r) = -[R r]x w, so de = [R r]x w;
@@ -235,18 +238,18 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
             g = np.einsum("nji,njk,nk->i", D, Wi, e)
             dw = -np.linalg.solve(H, g)
             C = np.linalg.inv(H)
-            small, done, prev = _small_step(dw, C, prev)
-            alpha = 1.0
+            small, done = ctl.update(dw, H, dw)
+            alpha, slack = 1.0, J_slack(R)
             while True:
                 R_new = _expmap(alpha * dw) @ R
                 J_new = J_of(R_new)
-                if J_new <= J or small or alpha < 1e-6:
+                if J_new <= J + slack or small or alpha < 1e-6:
                     break
                 alpha *= 0.5
             R, J = R_new, J_new
             if done:
                 break
-        return R, J, C, prev
+        return R, J, C, ctl.last
 
     Vi, Vpi = np.linalg.inv(V), np.linalg.inv(Vp)
 
@@ -259,9 +262,14 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
         a, b = r - X, rp - X @ R.T
         return 0.5 * float(np.einsum("ni,nij,nj->", a, Vi, a) + np.einsum("ni,nij,nj->", b, Vpi, b))
 
+    def J_slack(R, X):
+        nrm = np.linalg.norm
+        nX = nrm(X, axis=1)
+        return _cost_slack([(r - X, Vi, nrm(r, axis=1) + nX), (rp - X @ R.T, Vpi, nrm(rp, axis=1) + nX)])
+
     X = best_points(R)
     J = J_of(R, X)
-    prev = np.inf
+    ctl = _StepControl()
     for _ in range(max_iter):
         a, b = r - X, rp - X @ R.T
         K = _skew(X @ R.T)  # d(R X)/dw = -[R X]x, so d b/dw = +[R X]x
@@ -278,33 +286,76 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
         dw = -np.linalg.solve(S, rhs)
         dX = -(Hxx_inv_gx + np.einsum("nij,j->ni", Hxx_inv_Hxw, dw))
         C = np.linalg.inv(S)
-        small, done, prev = _small_step(dw, C, prev)
-        alpha = 1.0
+        small, done = ctl.update(dw, S, dw)
+        alpha, slack = 1.0, J_slack(R, X)
         while True:
             R_new, X_new = _expmap(alpha * dw) @ R, X + alpha * dX
             J_new = J_of(R_new, X_new)
-            if J_new <= J or small or alpha < 1e-6:
+            if J_new <= J + slack or small or alpha < 1e-6:
                 break
             alpha *= 0.5
         R, X, J = R_new, X_new, J_new
         if done:
             break
-    return R, J, C, prev
+    return R, J, C, ctl.last
 
 
-def _small_step(dw, C, prev):
-    """Step control of :func:`ml_points`. Within 1e-3 of the RMS angle of the
-    Gauss-Newton covariance C the quadratic model is exact to ~1e-3
-    relative, so full steps are taken without asking J to decrease (J cannot
-    resolve them: its round-off ~eps J exceeds the decrease
-    1/2 dw^T C^-1 dw once |dw| < sqrt(eps J) times the RMS angle). Done when
-    such a step no longer halves the previous one (Gauss-Newton has reached
-    the round-off floor) or is below 1e-13 of the RMS angle.
-    Returns (small, done, |dw|)."""
-    size, scale = float(np.linalg.norm(dw)), float(np.sqrt(np.trace(C)))
-    small = size < 1e-3 * scale
-    done = small and (size > 0.5 * prev or size < 1e-13 * scale)
-    return small, done, size
+class _StepControl:
+    """Step control of :func:`ml_points` and :func:`ml_points_pose`.
+
+    A step's size is measured in standard deviations of the Gauss-Newton
+    covariance, sqrt(step^T H step) (H the reduced Hessian; rotation and,
+    for a pose, translation together). Below 1e-3 standard deviations the
+    quadratic model is exact to ~1e-3 relative, so such ("small") steps are
+    taken in full without asking J to decrease: J cannot resolve them once
+    its decrease 1/2 step^T H step falls below the round-off of J itself,
+    which is not ~eps J but ~eps |W e| |r| summed over the pairs
+    (:func:`_cost_slack`; coordinates far larger than the noise make it
+    large). Larger steps are halved until J does not rise beyond that
+    round-off.
+
+    Done when the small steps have stopped shrinking -- no new smallest step
+    (by a factor 2) in three consecutive small steps: Gauss-Newton has
+    reached the round-off floor -- or are below 1e-13 standard deviations.
+    Three, not one: Gauss-Newton with all points kept converges only
+    linearly where the residuals are large against the curvature (found
+    under another BLAS kernel: pair covariances spanning 1e12 gave small
+    steps 2e-6, 6e-6, 9e-8, 1e-9, 1.4e-9, 2e-11, ... rad, and stopping at the
+    first non-halving step left the reference 1.5e-7 rad from the optimum).
+    ``last`` is the rotation part (radians) of the last step taken: at the
+    floor the steps stop shrinking, so it measures the solve's own precision.
+    """
+
+    def __init__(self):
+        self.best = np.inf
+        self.stalled = 0
+        self.last = np.inf
+
+    def update(self, step, H, rotation_step):
+        size = float(np.sqrt(max(step @ H @ step, 0.0)))
+        self.last = float(np.linalg.norm(rotation_step))
+        small = size < 1e-3
+        if not small:
+            return False, False
+        if size < 0.5 * self.best:
+            self.best, self.stalled = size, 0
+        else:
+            self.stalled += 1
+        return True, self.stalled >= 3 or size < 1e-13
+
+
+def _cost_slack(terms) -> float:
+    """First-order round-off bound of J = 1/2 sum_a e_a^T W_a e_a from the
+    terms (e, W, magnitude): e_a carries an absolute error ~eps x the size
+    of the numbers it is a difference of (``magnitude``, per pair), moving
+    J by |W_a e_a| eps magnitude_a; the inverse W_a is accurate to eps
+    cond(W_a) relative, moving J_a by as much. x10 for unit constants."""
+    total = 0.0
+    for e, W, mag in terms:
+        We = np.einsum("nij,nj->ni", W, e)
+        Ja = 0.5 * np.einsum("ni,ni->n", e, We)
+        total += float(np.sum(np.linalg.norm(We, axis=1) * mag + np.linalg.cond(W) * np.abs(Ja)))
+    return 10.0 * EPS * total
 
 
 def angle_between(Ra, Rb) -> float:
@@ -468,7 +519,8 @@ def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
     """Independent ML solve of the pose problem r'_a = R X_a + t (eq. 7 with a
     translation): Gauss-Newton over (w, t) (R <- Exp(w) R, t <- t + dt) and
     every true point X_a, the points eliminated by the Schur complement, with
-    the analytic Jacobian; step control as :func:`ml_points`. A side whose
+    the analytic Jacobian; step control as :func:`ml_points` (the step size
+    in standard deviations includes the translation). A side whose
     covariances are all zero is exact (X_a = r_a, or X_a = R^T (r'_a - t)).
     Returns (R, t, J, C, last), C the 6x6 Gauss-Newton covariance of (w, t)."""
     r, rp = np.asarray(r, float), np.asarray(rp, float)
@@ -478,7 +530,8 @@ def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
     exact_r, exact_rp = not np.any(V), not np.any(Vp)
     R, t = np.asarray(R0, float), np.asarray(t0, float)
     I3 = np.broadcast_to(np.eye(3), (n, 3, 3))
-    prev = np.inf
+    ctl = _StepControl()
+    nrm = np.linalg.norm
     if exact_r or exact_rp:
         Wi = np.linalg.inv(Vp if exact_r else V)
 
@@ -488,6 +541,9 @@ def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
         def J_of(R, t):
             e = resid(R, t)
             return 0.5 * float(np.einsum("ni,nij,nj->", e, Wi, e))
+
+        def J_slack(R, t):
+            return _cost_slack([(resid(R, t), Wi, nrm(r, axis=1) + nrm(rp, axis=1) + nrm(t))])
 
         J = J_of(R, t)
         for _ in range(max_iter):
@@ -501,18 +557,18 @@ def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
             g = np.einsum("nji,njk,nk->i", D, Wi, e)
             step = -np.linalg.solve(H, g)
             C = np.linalg.inv(H)
-            small, done, prev = _small_step(step[:3], C[:3, :3], prev)
-            alpha = 1.0
+            small, done = ctl.update(step, H, step[:3])
+            alpha, slack = 1.0, J_slack(R, t)
             while True:
                 R_new, t_new = _expmap(alpha * step[:3]) @ R, t + alpha * step[3:]
                 J_new = J_of(R_new, t_new)
-                if J_new <= J or small or alpha < 1e-6:
+                if J_new <= J + slack or small or alpha < 1e-6:
                     break
                 alpha *= 0.5
             R, t, J = R_new, t_new, J_new
             if done:
                 break
-        return R, t, J, C, prev
+        return R, t, J, C, ctl.last
 
     Vi, Vpi = np.linalg.inv(V), np.linalg.inv(Vp)
 
@@ -524,6 +580,10 @@ def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
     def J_of(R, t, X):
         a, b = r - X, rp - X @ R.T - t
         return 0.5 * float(np.einsum("ni,nij,nj->", a, Vi, a) + np.einsum("ni,nij,nj->", b, Vpi, b))
+
+    def J_slack(R, t, X):
+        nX = nrm(X, axis=1)
+        return _cost_slack([(r - X, Vi, nrm(r, axis=1) + nX), (rp - X @ R.T - t, Vpi, nrm(rp, axis=1) + nX + nrm(t))])
 
     X = best_points(R, t)
     J = J_of(R, t, X)
@@ -543,15 +603,15 @@ def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
         step = -np.linalg.solve(S, rhs)
         dX = -(Hxx_inv_gx + np.einsum("nij,j->ni", Hxx_inv_Hxt, step))
         C = np.linalg.inv(S)
-        small, done, prev = _small_step(step[:3], C[:3, :3], prev)
-        alpha = 1.0
+        small, done = ctl.update(step, S, step[:3])
+        alpha, slack = 1.0, J_slack(R, t, X)
         while True:
             R_new, t_new, X_new = _expmap(alpha * step[:3]) @ R, t + alpha * step[3:], X + alpha * dX
             J_new = J_of(R_new, t_new, X_new)
-            if J_new <= J or small or alpha < 1e-6:
+            if J_new <= J + slack or small or alpha < 1e-6:
                 break
             alpha *= 0.5
         R, t, X, J = R_new, t_new, X_new, J_new
         if done:
             break
-    return R, t, J, C, prev
+    return R, t, J, C, ctl.last
