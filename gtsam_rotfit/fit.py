@@ -11,13 +11,16 @@ The pipeline of :func:`fit_rotation` and :func:`fit_pose`:
    or GNC-TLS over the set factor, see :mod:`gtsam_rotfit.robust`);
 4. run GTSAM's Levenberg-Marquardt and, if it stopped by its own
    tolerance (not at ``maxIterations``), a few Gauss-Newton "polish" steps
-   while they do not raise the error: LM's stopping rule is on the cost
-   decrease, which has no digits left below ~1e-7 standard deviations of
-   the estimate (cost ~ N, change ~ step^2 / 2); the Gauss-Newton step, from
-   the gradient, does;
+   while they do not raise the error beyond its round-off: LM's stopping
+   rule is on the cost decrease, which has no digits left below ~1e-7
+   standard deviations of the estimate (cost ~ N, change ~ step^2 / 2); the
+   Gauss-Newton step, from the gradient, does -- down to the round-off
+   floor of the data (:func:`roundoff_floor`), where the polish stops and
+   says so;
 5. check stationarity: the remaining Gauss-Newton step, measured in
    standard deviations of the estimate, sqrt(delta^T H delta), must be below
-   ``STATIONARITY_TOL``; otherwise ``converged=False`` and a
+   ``STATIONARITY_TOL`` or, where float64 cannot do better, the round-off
+   floor; otherwise ``converged=False`` and a
    :class:`~gtsam_rotfit.exceptions.ConvergenceWarning`;
 6. covariance from ``gtsam.Marginals`` at the estimate.
 
@@ -43,20 +46,27 @@ from .exceptions import ConvergenceWarning, DegenerateGeometryError
 from .factors import PointPairFactor, PointSetFactor
 from .pose_estimate import PoseEstimate
 from .pose_factors import PosePointPairFactor, PosePointSetFactor
+from . import _linalg as la
 from ._rotation import matrix_to_quat
 from .result import RotationEstimate
 from .robust import GncTlsParams, gnc_tls
 
-__all__ = ["fit_rotation", "fit_pose", "default_lm_params", "STATIONARITY_TOL"]
+__all__ = ["fit_rotation", "fit_pose", "default_lm_params", "roundoff_floor", "STATIONARITY_TOL"]
 
 # The estimate counts as converged when the remaining Gauss-Newton step is
-# below this many standard deviations of the estimate (sqrt(delta^T H delta)):
-# far below any statistical meaning, far above the round-off floor of the
-# gradient (~1e-16 sqrt(N) standard deviations).
+# below this many standard deviations of the estimate (sqrt(delta^T H delta)),
+# far below any statistical meaning -- or below the round-off floor of the
+# step where that is larger (:func:`roundoff_floor`: ~eps |r| / sigma, i.e.
+# 1e-7 standard deviations already for coordinates 1e8 times the noise sd).
 STATIONARITY_TOL = 1e-6
-# Polish until the step is below this (it then changes nothing measurable).
+# Polish until the step is below this (it then changes nothing measurable),
+# or below the round-off floor, whichever is larger.
 _POLISH_TOL = 1e-10
 _MAX_POLISH = 20  # plain LS needs 1-2; IRLS (robust kernels) converges only linearly
+# The floor is an RMS value; the step's round-off is a sum of many terms, so
+# nearly Gaussian: 10 RMS is never exceeded in practice (and covers the unit
+# constants of the first-order model).
+_FLOOR_FACTOR = 10.0
 # Pairs whose squared Mahalanobis distance exceeds this quantile of
 # chi-square(3) are reported as outliers by the robust-kernel option.
 _KERNEL_INLIER_PROBABILITY = 0.99
@@ -126,31 +136,109 @@ def stationarity(graph, values) -> tuple[float, gtsam.VectorValues]:
     return float(np.sqrt(max(-g0.dot(delta), 0.0))), delta
 
 
-def _polish(graph, values):
-    """Gauss-Newton steps from the LM result while they do not raise the error."""
+def roundoff_floor(data: PairData, R: np.ndarray, t=None, weights=None) -> tuple[float, float]:
+    """Round-off floors of the stationarity measure and of the cost.
+
+    The Gauss-Newton step is computed from the whitened residuals
+    z_a = L_a^-1 e_a, e_a = r'_a - R r_a - t (eq. 13), Sigma_a = L_a L_a^T =
+    V0[r'_a] + R V0[r_a] R^T (eq. 14). In float64, by the standard model:
+
+    - e_a carries an absolute error ~eps (|r_a| + |r'_a| + |t|) per component
+      (a difference of numbers of that size; the data are only defined to
+      that precision);
+    - a backward-stable whitening or solve is exact for Sigma_a + dSigma_a
+      with |dSigma_a| ~ eps lambda_max(Sigma_a), the same as an error
+      eps lambda_max(Sigma_a) |p_a| in e_a, p_a = Sigma_a^-1 e_a.
+
+    So e_a has an effective error of size c_a = eps (|r_a| + |r'_a| + |t| +
+    lambda_max(Sigma_a) |p_a|). Taken independent between pairs, isotropic
+    with covariance c_a^2 I / 3, it moves the gradient by
+    dg = sum_a w_a D_a^T Sigma_a^-1 de_a (D_a = de_a/dx, w_a the pair's
+    weight), and the stationarity measure sqrt(delta^T H delta) =
+    sqrt(dg^T H^-1 dg) by
+
+        floor^2 = E[dg^T H^-1 dg] = tr(H^-1 sum_a w_a^2 c_a^2 / 3 D_a^T Sigma_a^-2 D_a),
+
+    H = sum_a w_a D_a^T Sigma_a^-1 D_a; invariant to the choice of tangent
+    coordinates, so D_a = [[R r_a]x] (rotation) or [[R r_a]x, -I] (pose)
+    serves for GTSAM's right tangent too. With coordinates much larger than
+    the noise this is ~sqrt(dim / 3) eps |r| / sigma standard deviations,
+    independent of N; with covariances spanning orders of magnitude it grows
+    with their condition numbers through lambda_max |p_a|.
+
+    The cost J = 1/2 sum_a w_a e_a^T Sigma_a^-1 e_a moves by at most
+    sum_a w_a |p_a| c_a (first order; a bound, summed linearly).
+
+    Parameters
+    ----------
+    data : PairData
+    R : ndarray, shape (3, 3)
+    t : ndarray, shape (3,), optional
+        Translation (pose problems); None for a rotation.
+    weights : ndarray, shape (N,), optional
+        Per-pair weights (GNC inliers, robust-kernel weights); default 1.
+
+    Returns
+    -------
+    (float, float)
+        The RMS round-off of the stationarity measure (standard deviations)
+        and the round-off bound of J (chi-square units).
+    """
+    eps = np.finfo(float).eps
+    R = np.asarray(R, dtype=float)
+    r, rp = data.r.T, data.rp.T
+    S = la.from_sym6(data.Vp) + np.einsum("ij,njk,lk->nil", R, la.from_sym6(data.V), R)
+    s = r @ R.T
+    e = rp - s if t is None else rp - s - np.asarray(t, dtype=float)
+    Si = np.linalg.inv(S)
+    p = np.einsum("nij,nj->ni", Si, e)
+    lam_max = np.linalg.eigvalsh(S)[:, -1]
+    nrm = np.linalg.norm
+    t_size = 0.0 if t is None else float(nrm(t))
+    c = eps * (nrm(r, axis=1) + nrm(rp, axis=1) + t_size + lam_max * nrm(p, axis=1))
+    w = np.ones(data.n) if weights is None else np.asarray(weights, dtype=float)
+    K = np.zeros((data.n, 3, 3))  # [R r_a]x = -d(R r_a)/dw for a left increment w (the sign does not matter)
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -s[:, 2], s[:, 1], -s[:, 0]
+    K -= np.swapaxes(K, 1, 2)
+    D = K if t is None else np.concatenate([K, np.broadcast_to(-np.eye(3), K.shape)], axis=2)
+    SiD = np.einsum("nij,njk->nik", Si, D)
+    H = np.einsum("n,nji,njk->ik", w, D, SiD)
+    G = np.einsum("n,nji,njk->ik", w**2 * c**2 / 3.0, SiD, SiD)
+    try:
+        floor = float(np.sqrt(max(np.trace(np.linalg.solve(H, G)), 0.0)))
+    except np.linalg.LinAlgError:
+        floor = float("inf")
+    return floor, float(np.sum(w * nrm(p, axis=1) * c))
+
+
+def _polish(graph, values, floor_of):
+    """Gauss-Newton steps from the LM result while they do not raise the
+    error beyond its round-off, until the step is below _POLISH_TOL or the
+    round-off floor. Returns (values, s, steps, floor)."""
     s, delta = stationarity(graph, values)
+    floor, J_slack = floor_of(values)
     steps = 0
-    while np.isfinite(s) and s > _POLISH_TOL and steps < _MAX_POLISH:
+    while np.isfinite(s) and s > max(_POLISH_TOL, _FLOOR_FACTOR * floor) and steps < _MAX_POLISH:
         cand = values.retract(delta)
         J0, J1 = graph.error(values), graph.error(cand)
-        # accept a decrease, or a change at round-off level (J is a sum of
-        # positive terms, each correct to a few ulps)
-        if not (J1 <= J0 + 1e-13 * abs(J0)):
+        # accept a decrease, or a change within the round-off of J
+        if not (J1 <= J0 + _FLOOR_FACTOR * J_slack):
             break
         values, steps = cand, steps + 1
         s, delta = stationarity(graph, values)
-    return values, s, steps
+        floor, J_slack = floor_of(values)
+    return values, s, steps, floor
 
 
-def _optimize(graph, initial_value, lm):
+def _optimize(graph, initial_value, lm, floor_of):
     opt = gtsam.LevenbergMarquardtOptimizer(graph, _values(initial_value), lm)
     values = opt.optimize()
     iters = int(opt.iterations())
     if iters >= lm.getMaxIterations():  # respect the iteration budget: no polish
         s, _ = stationarity(graph, values)
-        return values, iters, s, 0
-    values, s, steps = _polish(graph, values)
-    return values, iters, s, steps
+        return values, iters, s, 0, floor_of(values)[0]
+    values, s, steps, floor = _polish(graph, values, floor_of)
+    return values, iters, s, steps, floor
 
 
 def _marginal(graph, values):
@@ -176,6 +264,19 @@ class _Problem:
     def distances(self, x) -> np.ndarray:
         return 2.0 * self.base.pair_errors(x)
 
+    def floor_of(self, weights=None):
+        """values -> :func:`roundoff_floor` at that estimate (weights: an
+        array, or a callable of the estimate for robust kernels)."""
+
+        def f(values):
+            x = self.get(values)
+            w = weights(x) if callable(weights) else weights
+            if self.pose:
+                return roundoff_floor(self.data, x.rotation().matrix(), np.asarray(x.translation()), w)
+            return roundoff_floor(self.data, x.matrix(), None, w)
+
+        return f
+
     def pair_factors(self, loss):
         d = self.data
         return [
@@ -186,6 +287,17 @@ class _Problem:
         ]
 
 
+def _kernel_weights(kernel, problem: _Problem):
+    """estimate -> the M-estimator's IRLS weight of each pair at its
+    Mahalanobis distance (one Python call per pair, as the per-pair factors)."""
+
+    def w(x):
+        d = np.sqrt(problem.distances(x))
+        return np.array([kernel.weight(float(v)) for v in d]) if hasattr(kernel, "weight") else None
+
+    return w
+
+
 def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
     """Returns (x, cost, iterations, converged, covariance, message, inliers, method)."""
     mode = _robust_mode(robust)
@@ -193,7 +305,7 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
     inliers = None
     if mode is None:
         graph = _graph([problem.base])
-        values, iters, s, steps = _optimize(graph, x0, lm)
+        values, iters, s, steps, floor = _optimize(graph, x0, lm, problem.floor_of())
         converged = True
         method = "gtsam-lm"
     elif isinstance(mode, GncTlsParams):
@@ -201,14 +313,15 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
 
         def solve(w, x):
             g = _graph([problem.base.with_weights(w)])
-            vals, it, _, _ = _optimize(g, x, lm)
+            vals, it, _, _, _ = _optimize(g, x, lm, problem.floor_of(w))
             total[0] += it
             return problem.get(vals)
 
         x_ls = solve(np.ones(problem.data.n), x0)
         res = gnc_tls(solve, problem.distances, x_ls, problem.data.n, mode, min_pairs)
-        graph = _graph([problem.base.with_weights(res.inliers.astype(float))])
-        values, iters, s, steps = _optimize(graph, res.state, lm)
+        w_in = res.inliers.astype(float)
+        graph = _graph([problem.base.with_weights(w_in)])
+        values, iters, s, steps, floor = _optimize(graph, res.state, lm, problem.floor_of(w_in))
         iters += total[0]
         converged = res.converged
         inliers = res.inliers
@@ -216,7 +329,7 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
         method = "gtsam-lm+gnc-tls"
     else:
         graph = _graph(problem.pair_factors(mode))
-        values, iters, s, steps = _optimize(graph, x0, lm)
+        values, iters, s, steps, floor = _optimize(graph, x0, lm, problem.floor_of(_kernel_weights(mode, problem)))
         converged = True
         method = "gtsam-lm+robust"
         x = problem.get(values)
@@ -227,12 +340,17 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
         )
     # (for GNC, iters sums the inner solves and says nothing about the budget)
     hit_max = iters >= lm.getMaxIterations() and not isinstance(mode, GncTlsParams)
+    floor_tol = _FLOOR_FACTOR * floor
+    at_floor = np.isfinite(s) and _POLISH_TOL < s <= floor_tol
     notes.insert(0, f"LM: {iters} iterations{' (the maximum)' if hit_max else ''}, "
-                    f"{steps} Gauss-Newton polish steps, remaining step {s:.2g} standard deviations")
-    if not (s <= STATIONARITY_TOL and np.isfinite(graph.error(values))):
+                    f"{steps} Gauss-Newton polish steps, remaining step {s:.2g} standard deviations"
+                    + (f" (at the round-off floor {floor_tol:.2g} of these data: stopped there)" if at_floor else ""))
+    tol = max(STATIONARITY_TOL, floor_tol)
+    if not (s <= tol and np.isfinite(graph.error(values))):
         converged = False
         why = "the linearized system is indeterminate" if not np.isfinite(s) else (
-            f"the Gauss-Newton step is {s:.3g} > {STATIONARITY_TOL:g} standard deviations")
+            f"the Gauss-Newton step is {s:.3g} > {tol:.3g} standard deviations"
+            + (" (the round-off floor of these data)" if floor_tol > STATIONARITY_TOL else ""))
         notes.append(f"not stationary: {why}")
     cov, note = _marginal(graph, values)
     message = "; ".join(notes) + note
