@@ -66,11 +66,30 @@ def ray_covariances(points, center, lateral, depth_ratio):
 
 
 def sample(rng, cov):
-    """Gaussian samples with the given (N, 3, 3) PSD covariances (eigh, so
-    that singular and very ill-conditioned covariances work)."""
-    w, U = np.linalg.eigh(cov)
-    z = rng.standard_normal(cov.shape[:2]) * np.sqrt(np.clip(w, 0.0, None))
-    return np.einsum("nij,nj->ni", U, z)
+    """Gaussian samples with the given (N, 3, 3) PSD covariances.
+
+    By the Cholesky factor, which is unique and continuous in the matrix, so
+    that the same seed gives the same data (to round-off) under every BLAS
+    kernel; an eigen-decomposition (the first version) is not: the signs of
+    the eigenvectors, and the basis of a repeated eigenvalue (isotropic
+    covariances, stereo rays' lateral plane), are arbitrary and differed
+    between OpenBLAS kernels, so each kernel tested different data. Only
+    matrices without a Cholesky factor (singular, or numerically so) fall
+    back to eigh, clipping negative round-off eigenvalues."""
+    cov = np.asarray(cov, dtype=float)
+    z = rng.standard_normal(cov.shape[:2])
+    try:
+        return np.einsum("nij,nj->ni", np.linalg.cholesky(cov), z)
+    except np.linalg.LinAlgError:
+        pass
+    out = np.empty(cov.shape[:2])
+    for a, (C, za) in enumerate(zip(cov, z)):
+        try:
+            out[a] = np.linalg.cholesky(C) @ za
+        except np.linalg.LinAlgError:
+            w, U = np.linalg.eigh(C)
+            out[a] = U @ (za * np.sqrt(np.clip(w, 0.0, None)))
+    return out
 
 
 # ----------------------------------------------------------------- problems
@@ -406,6 +425,64 @@ def roundoff_floor(r, rp, V, Vp, R):
     G = np.einsum("n,nij,nkj->ik", c**2 / 3.0, KSi, KSi)
     Fi = np.linalg.inv(F)
     return float(np.sqrt(max(np.trace(Fi @ G @ Fi), 0.0)))
+
+
+def roundoff_floor_pose(r, rp, V, Vp, R, t):
+    """:func:`roundoff_floor` for a pose r' = R r + t: the RMS motion of the
+    stationary point (w, t) under the first-order round-off of the gradient,
+    with e_a = r'_a - R r_a - t (error c_a = eps (|r_a| + |r'_a| + |t| +
+    lambda_max(Sigma_a) |p_a|), the translation adding |t| to the sizes the
+    difference is made of) and de_a/d(w, t) = ([s_a]x, -I):
+
+        Cov = F^-1 (sum_a c_a^2 / 3 D_a^T Sigma_a^-2 D_a) F^-1,  F = sum_a D_a^T Sigma_a^-1 D_a.
+
+    The translation is a weighted mean of r'_a - R r_a, so its floor grows
+    with the size of the coordinates over the noise and with the spread of
+    the weights (covariance condition numbers), not with N. Returns
+    (sqrt(tr Cov_ww) in radians, sqrt(tr Cov_tt) in the units of t)."""
+    n = len(r)
+    V, Vp = np.broadcast_to(V, (n, 3, 3)), np.broadcast_to(Vp, (n, 3, 3))
+    S = summed_covariance(V, Vp, R)
+    Si = np.linalg.inv(S)
+    w = np.linalg.eigvalsh(S)
+    s = r @ R.T
+    e = rp - s - t
+    p = np.einsum("nij,nj->ni", Si, e)
+    nrm = np.linalg.norm
+    c = EPS * (nrm(r, axis=1) + nrm(rp, axis=1) + nrm(t) + w[:, -1] * nrm(p, axis=1))
+    D = np.concatenate([_skew(s), np.broadcast_to(-np.eye(3), (n, 3, 3))], axis=2)
+    SiD = np.einsum("nij,njk->nik", Si, D)
+    F = np.einsum("nji,njk->ik", D, SiD)
+    G = np.einsum("n,nji,njk->ik", c**2 / 3.0, SiD, SiD)
+    Fi = np.linalg.inv(F)
+    Cov = Fi @ G @ Fi
+    return float(np.sqrt(max(np.trace(Cov[:3, :3]), 0.0))), float(np.sqrt(max(np.trace(Cov[3:, 3:]), 0.0)))
+
+
+def stationarity_floor(r, rp, V, Vp, R, t=None):
+    """RMS round-off of the fits' stationarity measure sqrt(delta^T H delta)
+    (the remaining Gauss-Newton step in standard deviations) at (R, t):
+    the same first-order model as :func:`roundoff_floor` (``t`` None: a
+    rotation; else a pose, de_a/d(w, t) = ([s_a]x, -I)), measured in the
+    metric of F instead of radians, sqrt(tr(F^-1 G)). Where F is very
+    ill-conditioned the two differ a lot: the stiff directions have tiny
+    standard deviations, so their round-off is small in radians but large
+    in standard deviations."""
+    n = len(r)
+    V, Vp = np.broadcast_to(V, (n, 3, 3)), np.broadcast_to(Vp, (n, 3, 3))
+    S = summed_covariance(V, Vp, R)
+    Si = np.linalg.inv(S)
+    w = np.linalg.eigvalsh(S)
+    s = r @ R.T
+    e = rp - s if t is None else rp - s - t
+    p = np.einsum("nij,nj->ni", Si, e)
+    nrm = np.linalg.norm
+    c = EPS * (nrm(r, axis=1) + nrm(rp, axis=1) + (0.0 if t is None else nrm(t)) + w[:, -1] * nrm(p, axis=1))
+    D = _skew(s) if t is None else np.concatenate([_skew(s), np.broadcast_to(-np.eye(3), (n, 3, 3))], axis=2)
+    SiD = np.einsum("nij,njk->nik", Si, D)
+    F = np.einsum("nji,njk->ik", D, SiD)
+    G = np.einsum("n,nji,njk->ik", c**2 / 3.0, SiD, SiD)
+    return float(np.sqrt(max(np.trace(np.linalg.solve(F, G)), 0.0)))
 
 
 def ml_eliminated(r, rp, V, Vp, R0):

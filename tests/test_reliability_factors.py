@@ -7,8 +7,13 @@
   remaining Gauss-Newton step is below ``fit.STATIONARITY_TOL`` = 1e-6
   standard deviations, i.e. |step| <= 1e-6 sqrt(lambda_max(H^-1)) <= 1e-6 x
   the RMS uncertainty; x2 because GTSAM's information differs from the
-  reference's by O(noise) (fit.py's note), + 10 x the round-off floor + the
-  reference's last step + 4 eps.
+  reference's by O(noise) (fit.py's note). Where float64 cannot resolve
+  1e-6 standard deviations the fits stop at 10 x the RMS round-off of that
+  measure (``stationarity_floor``, derived from the covariances' condition
+  numbers and the coordinates' size over the noise), which replaces 1e-6.
+  + 10 x the RMS motion of the reference's stationary point under round-off
+  (``roundoff_floor``, ``roundoff_floor_pose``) + the reference's last step
+  + 4 eps (comparing rotation matrices, or ulps of |t|).
 - Mixed graphs: the project's factors beside GTSAM's own priors and between
   factors optimize to the optimum of an independent least-squares solve of
   the same residuals (GTSAM factors through their own ``whitenedError``, the
@@ -44,7 +49,9 @@ from reliability_helpers import (
     ml_points,
     ml_points_pose,
     roundoff_floor,
+    roundoff_floor_pose,
     sample,
+    stationarity_floor,
     summed_covariance,
 )
 from test_reliability_properties import _describe, _settings, hard_problems
@@ -79,7 +86,8 @@ def check_fit_rotation(params):
     floor = roundoff_floor(p["r"], p["rp"], V, Vp, R_ref)
     sd = float(np.sqrt(np.trace(C)))
     d = angle_between(est.R, R_ref)
-    assert d <= 2 * STATIONARITY_TOL * sd + 10 * (floor + last) + 4 * EPS, (d, sd, floor, est.message)
+    tol = max(STATIONARITY_TOL, 10 * stationarity_floor(p["r"], p["rp"], V, Vp, R_ref))
+    assert d <= 2 * tol * sd + 10 * (floor + last) + 4 * EPS, (d, sd, tol, floor, est.message)
 
 
 def check_fit_pose(params):
@@ -96,13 +104,16 @@ def check_fit_pose(params):
         return
     V, Vp = full_covs(p)
     R_ref, t_ref, J_ref, C, last = ml_points_pose(p["r"], rp, V, Vp, p["R"], t)
-    floor = roundoff_floor(p["r"], p["rp"], V, Vp, R_ref)
+    floor_R, floor_t = roundoff_floor_pose(p["r"], rp, V, Vp, R_ref, t_ref)
     sd_R, sd_t = float(np.sqrt(np.trace(C[:3, :3]))), float(np.sqrt(np.trace(C[3:, 3:])))
-    assert angle_between(est.R, R_ref) <= 2 * STATIONARITY_TOL * sd_R + 10 * (floor + last) + 4 * EPS
-    # translation: the same in its own standard deviation, plus a few ulps of
-    # the coordinates (t is a difference of sums of points of that size)
-    scale_t = max(np.abs(rp).max(), np.abs(t).max())
-    assert np.linalg.norm(est.t - t_ref) <= 2 * STATIONARITY_TOL * sd_t + 10 * floor * scale_t + 1e3 * EPS * scale_t
+    d_R, d_t = angle_between(est.R, R_ref), float(np.linalg.norm(est.t - t_ref))
+    tol = max(STATIONARITY_TOL, 10 * stationarity_floor(p["r"], rp, V, Vp, R_ref, t_ref))
+    assert d_R <= 2 * tol * sd_R + 10 * (floor_R + last) + 4 * EPS, (d_R, sd_R, tol, floor_R, est.message)
+    # translation: the same in its own standard deviation and floor; the
+    # reference's last rotation step moves t by up to |last| x |r| (t = c' - R c)
+    scale_t = float(np.abs(p["r"]).max())
+    bound_t = 2 * tol * sd_t + 10 * (floor_t + last * scale_t) + 4 * EPS * float(np.linalg.norm(t_ref))
+    assert d_t <= bound_t, (d_t, bound_t, sd_t, floor_t, est.message)
 
 
 # fits are slower (GTSAM LM with Python factors): N up to 300 here

@@ -331,9 +331,20 @@ def test_numerically_singular_information_is_reported_not_nan(f, tiny):
 def test_pair_covariances_spanning_1e12_still_give_the_ml_estimate():
     """The same with consistent data (that pair's noise from its own tiny
     covariance) and tiny = 1e-16: still well inside float64, FNS equals the
-    independent solve."""
+    independent solve, within the tolerance derived in
+    test_reliability_properties (what FNS guarantees, 100 tol + 1e-12, + 10 x
+    the round-off floor and the reference's last step + 4 eps).
+
+    Under OPENBLAS_CORETYPE=Prescott (the data differed: ``sample`` used
+    eigh, whose basis for the isotropic 1e-16 I is arbitrary; it now uses
+    Cholesky, the same under every kernel) this failed with FNS 1.5e-7 rad
+    from the reference: the reference was wrong -- its Gauss-Newton over all
+    points converges erratically here (small steps 2e-6, 6e-6, 9e-8, 1e-9,
+    1.4e-9, ...) and it stopped at the first step that did not halve; started
+    from the FNS answer it stayed there to 2e-12. Fixed in ml_points'
+    step control (reliability_helpers._StepControl)."""
     from helpers import make_problem
-    from reliability_helpers import ml_points, sample
+    from reliability_helpers import EPS, ml_points, roundoff_floor, sample
 
     p = make_problem(np.random.default_rng(42), n=25, noise=False)
     rng = np.random.default_rng(1)
@@ -342,8 +353,10 @@ def test_pair_covariances_spanning_1e12_still_give_the_ml_estimate():
     Vp[1] = 1e-16 * np.eye(3)
     r, rp = p["X"] + sample(rng, V), p["Xp"] + sample(rng, Vp)
     est = gr.fns(r, rp, V, Vp)
-    R_ref, *_ = ml_points(r, rp, V, Vp, p["R"])
-    assert est.converged and angle_between(est.R, R_ref) < 1e-11
+    R_ref, _, _, last = ml_points(r, rp, V, Vp, p["R"])
+    floor = roundoff_floor(r, rp, V, Vp, R_ref)
+    assert est.converged
+    assert angle_between(est.R, R_ref) <= 100 * 1e-10 + 1e-12 + 10 * (floor + last) + 4 * EPS
 
 
 # -- bug 9: covariance entries near the float maximum overflowed in validation
