@@ -39,7 +39,7 @@ import warnings
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
+from scipy.stats import chi2, gamma
 
 from ._validation import PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
 from .exceptions import ConvergenceWarning, DegenerateGeometryError
@@ -51,7 +51,8 @@ from ._rotation import matrix_to_quat
 from .result import RotationEstimate
 from .robust import GncTlsParams, gnc_tls
 
-__all__ = ["fit_rotation", "fit_pose", "default_lm_params", "roundoff_floor", "STATIONARITY_TOL"]
+__all__ = ["fit_rotation", "fit_pose", "default_lm_params", "kept_chi_square_range", "roundoff_floor",
+           "STATIONARITY_TOL"]
 
 # The estimate counts as converged when the remaining Gauss-Newton step is
 # below this many standard deviations of the estimate (sqrt(delta^T H delta)),
@@ -70,6 +71,9 @@ _FLOOR_FACTOR = 10.0
 # Pairs whose squared Mahalanobis distance exceeds this quantile of
 # chi-square(3) are reported as outliers by the robust-kernel option.
 _KERNEL_INLIER_PROBABILITY = 0.99
+# Two-sided probability of the kept pairs' chi-square test of the
+# robust-kernel option (a clean fit is flagged with this probability).
+_KEPT_CHI2_ALPHA = 1e-3
 
 _KEY = gtsam.symbol("x", 0)
 def default_lm_params() -> gtsam.LevenbergMarquardtParams:
@@ -287,6 +291,38 @@ class _Problem:
         ]
 
 
+def kept_chi_square_range(m: int, dim: int, c2: float, alpha: float = _KEPT_CHI2_ALPHA):
+    """The range of 2J over the m pairs a robust fit kept, under the model.
+
+    A kept pair is one with squared Mahalanobis distance d_a^2 <= c2. If the
+    estimate is right and the covariances are the true ones, d_a^2 of an
+    inlier is chi-square(3), so a kept pair's is chi-square(3) truncated at
+    c2, with (x f_k(x) = k f_{k+2}(x), F_k the chi-square(k) CDF)
+
+        mean = 3 F_5(c2) / F_3(c2),   E[d^4] = 15 F_7(c2) / F_3(c2);
+
+    the sum over m kept pairs, fitted with ``dim`` parameters, has m x these
+    moments times (3m - dim) / 3m (the dof the fit removes). It is
+    approximated by the gamma distribution with that mean and variance
+    (exact for the untruncated chi-square), whose alpha/2 and 1 - alpha/2
+    quantiles are returned. Past an M-estimator's breakdown point the kept
+    pairs are the ones a wrong estimate happens to fit -- d^2 spread over
+    [0, c2], mean ~c2 / 2 instead of ~2.9 -- so 2J of the kept pairs leaves
+    this range. Returns (lo, hi, dof); (nan, nan, dof) when dof <= 0.
+    """
+    dof = 3 * m - dim
+    if dof <= 0:
+        return float("nan"), float("nan"), dof
+    F3, F5, F7 = chi2.cdf(c2, 3), chi2.cdf(c2, 5), chi2.cdf(c2, 7)
+    mean1 = 3.0 * F5 / F3
+    var1 = 15.0 * F7 / F3 - mean1**2
+    shrink = dof / (3.0 * m)
+    mean, var = m * mean1 * shrink, m * var1 * shrink
+    shape, scale = mean**2 / var, var / mean
+    lo, hi = gamma.ppf([0.5 * alpha, 1.0 - 0.5 * alpha], shape, scale=scale)
+    return float(lo), float(hi), dof
+
+
 def _kernel_weights(kernel, problem: _Problem):
     """estimate -> the M-estimator's IRLS weight of each pair at its
     Mahalanobis distance (one Python call per pair, as the per-pair factors)."""
@@ -333,11 +369,36 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
         converged = True
         method = "gtsam-lm+robust"
         x = problem.get(values)
-        inliers = problem.distances(x) <= chi2.ppf(_KERNEL_INLIER_PROBABILITY, 3)
+        c2 = chi2.ppf(_KERNEL_INLIER_PROBABILITY, 3)
+        d2 = problem.distances(x)
+        inliers = d2 <= c2
         notes.append(
             f"robust kernel: {int(np.count_nonzero(~inliers))} of {problem.data.n} pairs beyond the "
             f"{_KERNEL_INLIER_PROBABILITY} chi-square(3) quantile reported as outliers"
         )
+        # the kept pairs must fit as the covariances say (past the kernel's
+        # breakdown point they do not: kept_chi_square_range)
+        m = int(np.count_nonzero(inliers))
+        dim = 6 if problem.pose else 3
+        lo, hi, dof = kept_chi_square_range(m, dim, c2)
+        chi = float(np.sum(d2[inliers]))
+        if dof <= dim:
+            # the fit's dim parameters absorb as many of the 3m residual
+            # components as are left to test them: a wrong estimate fits that
+            # few pairs (chosen among the outliers) as well as a right one
+            converged = False
+            notes.append(
+                f"only {m} pairs kept ({dof} dof for {dim} parameters), too few for their chi-square to confirm "
+                "the estimate: past the kernel's breakdown point?"
+            )
+        elif not lo <= chi <= hi:
+            converged = False
+            notes.append(
+                f"the kept pairs do not fit as their covariances say: 2J over the {m} kept pairs is {chi:.4g}, "
+                f"outside [{lo:.4g}, {hi:.4g}] (the {1 - _KEPT_CHI2_ALPHA:g} range for {dof} dof of "
+                f"chi-square(3) truncated at {c2:.3g} per pair): past the kernel's breakdown point, "
+                "or misstated covariances"
+            )
     # (for GNC, iters sums the inner solves and says nothing about the budget)
     hit_max = iters >= lm.getMaxIterations() and not isinstance(mode, GncTlsParams)
     floor_tol = _FLOOR_FACTOR * floor

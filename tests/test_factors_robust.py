@@ -121,3 +121,71 @@ def test_tls_weights_follow_eq_14():
     lo, hi = mu / (mu + 1) * c2, (mu + 1) / mu * c2
     assert tls_weights(np.array([lo + eps]), mu, c2)[0] == pytest.approx(1.0, abs=1e-8)
     assert tls_weights(np.array([hi - eps]), mu, c2)[0] == pytest.approx(0.0, abs=1e-8)
+
+
+# ---- the Cauchy kernel past its breakdown point (issue 9): flagged, not a clean success
+def _cauchy_fit(f, *args):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        est = f(*args, robust=gtsam.noiseModel.mEstimator.Cauchy.Create(3.0))
+    return est, [w for w in caught if issubclass(w.category, gr.ConvergenceWarning)]
+
+
+def test_cauchy_kernel_past_its_breakdown_point_is_flagged():
+    """90% gross outliers, the trial of benchmarks/bench_breakdown.py (N = 100,
+    f = 0.9, trial 5) where the kernel converged to a rotation 52x the
+    inlier-only error away and said converged=True: it keeps 2 pairs, whose
+    3 dof for 3 parameters cannot confirm anything (a wrong rotation fits two
+    pairs chosen among 98 outliers as well as a right one)."""
+    n, f, t = 100, 0.9, 5
+    rng = np.random.default_rng(100_000 * n + 1000 * t + int(round(100 * f)))
+    scene = Scene(rng, n, angle_deg=40.0)
+    r, rp, V, Vp = scene.data(rng)
+    rp_bad, inl = with_outliers(rng, rp, f)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", gr.ConvergenceWarning)
+        e_in = angle(gr.fns(r[inl], rp_bad[inl], V[inl], Vp[inl], tol=1e-14).R, scene.R)
+    est, cw = _cauchy_fit(gr.fit_rotation, r, rp_bad, V, Vp)
+    assert angle(est.R, scene.R) > 10 * e_in  # a gross failure, so the test means something
+    assert not est.converged and len(cw) == 1
+    assert "pairs kept" in est.message and "breakdown" in est.message, est.message
+
+
+@pytest.mark.parametrize("f", [gr.fit_rotation, gr.fit_pose])
+def test_cauchy_kernel_with_kept_pairs_inconsistent_with_the_covariances_is_flagged(f):
+    """20% gross outliers, but the covariances handed over are 1/4 of the
+    true ones (sd 2x understated): the kernel keeps ~45 pairs whose 2J (~250)
+    is far above the 0.999 range of 2J over kept pairs (~[85, 180], from
+    ``fit.kept_chi_square_range``): flagged."""
+    rng = np.random.default_rng(700)
+    r, rp, V, Vp = Scene(rng, N, angle_deg=40.0).data(rng)
+    rp_bad, _ = with_outliers(rng, rp, 0.2)
+    est, cw = _cauchy_fit(f, r, rp_bad, V / 4, Vp / 4)
+    assert not est.converged and len(cw) == 1
+    assert "the kept pairs do not fit as their covariances say" in est.message, est.message
+
+
+@pytest.mark.parametrize("f", [gr.fit_rotation, gr.fit_pose])
+def test_cauchy_kernel_clean_fit_is_not_flagged(f):
+    """The same data with the true covariances: the kept pairs' 2J is inside
+    its range (checked here independently of the library's flag), and the
+    fit is a clean success."""
+    from scipy.stats import chi2
+
+    from gtsam_rotfit.fit import kept_chi_square_range
+
+    rng = np.random.default_rng(700)
+    r, rp, V, Vp = Scene(rng, N, angle_deg=40.0).data(rng)
+    rp_bad, inl = with_outliers(rng, rp, 0.2)
+    est, cw = _cauchy_fit(f, r, rp_bad, V, Vp)
+    assert est.converged and not cw, est.message
+    assert np.all(~est.inliers[~inl])
+    # 2J of the kept pairs, recomputed with np.linalg.solve
+    t = getattr(est, "t", np.zeros(3))
+    e = rp_bad - r @ est.R.T - t
+    S = Vp + np.einsum("ij,njk,lk->nil", est.R, V, est.R)
+    d2 = np.einsum("ni,ni->n", e, np.linalg.solve(S, e[..., None])[..., 0])
+    kept = d2 <= chi2.ppf(0.99, 3)
+    np.testing.assert_array_equal(kept, est.inliers)
+    lo, hi, _ = kept_chi_square_range(int(kept.sum()), 6 if hasattr(est, "t") else 3, chi2.ppf(0.99, 3))
+    assert lo <= d2[kept].sum() <= hi
