@@ -90,8 +90,9 @@ def check_fit_rotation(params):
     assert d <= 2 * tol * sd + 10 * (floor + last) + 4 * EPS, (d, sd, tol, floor, est.message)
 
 
-def check_fit_pose(params):
-    _describe(params)
+def check_fit_pose(params, describe=True):
+    if describe:
+        _describe(params)
     params = dict(params)
     rng = np.random.default_rng(params.pop("seed"))
     p = make_hard_problem(rng, **params)
@@ -395,3 +396,62 @@ def test_missing_key_and_wrong_key_types(mixed):
             gr.PointSetFactor(bad, r, r, I3, I3)
     with pytest.raises(TypeError, match="Expected `key_j` to be an integer gtsam key"):
         gr.PointSetBetweenFactor(1, "x1", r, r, I3, I3)
+
+
+# ------------------------------------------- round-off floor of the polish (issue 9)
+_ISSUE9_POSE = {'n': 196, 'rotation': 'half_turn', 'scale': 1.0, 'rel_noise': 1.8434229924091105e-05, 'cond': 10.0,
+                'cov_factor': 1e-06, 'layout': 'box', 'noise_free_side': 'r_prime', 'shared': True, 'spread': 0.0}
+
+
+def _issue9_pose_problem():
+    rng = np.random.default_rng(1)
+    p = make_hard_problem(rng, **_ISSUE9_POSE)
+    t = rng.uniform(-2, 2, 3)
+    return p, p["rp"] + t, t
+
+
+def test_polish_stops_at_the_round_off_floor_and_says_so():
+    """The issue's example (found on an AVX-512 machine): coordinates ~5e7
+    noise standard deviations, so the stationarity measure cannot go below
+    ~eps |r| / sigma ~ 1e-7 standard deviations; the polish used to run to its
+    cap of 20 steps there. Now it stops at the derived floor, says so, and
+    the answer equals the independent solve (as check_fit_pose)."""
+    p, rp, t = _issue9_pose_problem()
+    est, cw = _run(gr.fit_pose, p["r"], rp, p["V"], p["Vp"])
+    assert est.converged and not cw
+    steps = int(est.message.split(" Gauss-Newton polish steps")[0].rsplit(" ", 1)[-1])
+    assert steps < gr.fit._MAX_POLISH, est.message
+    check_fit_pose(dict(_ISSUE9_POSE, seed=1), describe=False)
+
+
+def test_stationarity_floor_matches_the_measured_round_off():
+    """The floor of fit.roundoff_floor against the round-off it models: at a
+    fixed estimate, perturb every coordinate by its own round-off (relative
+    eps x uniform(-1, 1), what forming e_a = r'_a - R r_a - t does) and
+    measure the stationarity measure sqrt(delta^T H delta) each time. Its RMS
+    over 16 draws must agree with the floor's first-order model: at most
+    3 x floor (the estimate's own offset from the exact stationary point, of
+    the floor's size, adds in quadrature: sqrt(2); 16 draws of a chi-like
+    variable with 6 dof estimate the RMS to ~10%; the rest for the model's
+    unit constants -- the polish stops at 10 x floor, so an underestimate
+    beyond that would stall it), and at least floor / 10 (an overestimate
+    would stop the polish early)."""
+    from gtsam_rotfit._validation import validate_pairs
+    from gtsam_rotfit.fit import roundoff_floor, stationarity
+
+    p, rp, t = _issue9_pose_problem()
+    est, _ = _run(gr.fit_pose, p["r"], rp, p["V"], p["Vp"])
+    T = gtsam.Pose3(gtsam.Rot3(est.R), est.t)
+    floor, _ = roundoff_floor(validate_pairs(p["r"], rp, p["V"], p["Vp"]), est.R, est.t)
+    rng = np.random.default_rng(5)
+    vals = gtsam.Values()
+    vals.insert(gtsam.symbol("x", 0), T)
+    s = []
+    for _ in range(16):
+        r1 = p["r"] * (1 + EPS * rng.uniform(-1, 1, p["r"].shape))
+        rp1 = rp * (1 + EPS * rng.uniform(-1, 1, rp.shape))
+        g = gtsam.NonlinearFactorGraph()
+        g.add(gr.PosePointSetFactor(gtsam.symbol("x", 0), r1, rp1, p["V"], p["Vp"]))
+        s.append(stationarity(g, vals)[0])
+    rms = float(np.sqrt(np.mean(np.square(s))))
+    assert floor / 10 <= rms <= 3 * floor, (rms, floor)
