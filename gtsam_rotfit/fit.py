@@ -444,7 +444,10 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         A gtsam mEstimator kernel (e.g. ``mEstimator.Cauchy.Create(3.0)``,
         acting on the Mahalanobis distance): N per-pair factors with that
         kernel (about 25x slower; needs a start in the basin, which FNS on
-        contaminated data may not be).
+        contaminated data may not be). Past the kernel's breakdown point
+        its answer is flagged (``converged=False``): the pairs it keeps must
+        fit as their covariances say (:func:`kept_chi_square_range`) and
+        leave more dof than parameters.
     params : gtsam.LevenbergMarquardtParams, optional
         Default :func:`default_lm_params`.
     initial : (3, 3) array, gtsam.Rot3 or quaternion (w, x, y, z), optional
@@ -467,7 +470,10 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
     Warns
     -----
     ConvergenceWarning
-        If LM did not reach a stationary point, or GNC did not settle.
+        If LM did not reach a stationary point (within ``STATIONARITY_TOL``
+        or the round-off floor of the data, :func:`roundoff_floor`), GNC did
+        not settle, or a robust kernel's kept pairs are inconsistent with
+        the covariances.
     """
     data = validate_pairs(r, r_prime, cov, cov_prime)  # includes the collinearity check
     lm = _lm_params(params)
