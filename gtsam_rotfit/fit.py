@@ -186,8 +186,22 @@ def roundoff_floor(data: PairData, R: np.ndarray, t=None, weights=None) -> tuple
     -------
     (float, float)
         The RMS round-off of the stationarity measure (standard deviations)
-        and the round-off bound of J (chi-square units).
+        and the round-off bound of J (chi-square units); (0, 0) -- no floor
+        claimed -- where they cannot be evaluated (a numerically singular
+        Sigma_a or information), so that such an estimate is never accepted
+        on the strength of an infinite floor.
     """
+    try:
+        with np.errstate(all="ignore"):
+            floor, J_slack = _roundoff_floor(data, R, t, weights)
+    except np.linalg.LinAlgError:
+        return 0.0, 0.0
+    if not (np.isfinite(floor) and np.isfinite(J_slack)):
+        return 0.0, 0.0
+    return floor, J_slack
+
+
+def _roundoff_floor(data, R, t, weights):
     eps = np.finfo(float).eps
     R = np.asarray(R, dtype=float)
     r, rp = data.r.T, data.rp.T
@@ -208,10 +222,7 @@ def roundoff_floor(data: PairData, R: np.ndarray, t=None, weights=None) -> tuple
     SiD = np.einsum("nij,njk->nik", Si, D)
     H = np.einsum("n,nji,njk->ik", w, D, SiD)
     G = np.einsum("n,nji,njk->ik", w**2 * c**2 / 3.0, SiD, SiD)
-    try:
-        floor = float(np.sqrt(max(np.trace(np.linalg.solve(H, G)), 0.0)))
-    except np.linalg.LinAlgError:
-        floor = float("inf")
+    floor = float(np.sqrt(max(np.trace(np.linalg.solve(H, G)), 0.0)))
     return floor, float(np.sum(w * nrm(p, axis=1) * c))
 
 
@@ -225,8 +236,9 @@ def _polish(graph, values, floor_of):
     while np.isfinite(s) and s > max(_POLISH_TOL, _FLOOR_FACTOR * floor) and steps < _MAX_POLISH:
         cand = values.retract(delta)
         J0, J1 = graph.error(values), graph.error(cand)
-        # accept a decrease, or a change within the round-off of J
-        if not (J1 <= J0 + _FLOOR_FACTOR * J_slack):
+        # accept a decrease, or a change within the round-off of J (at least
+        # a few ulps of each of its positive terms)
+        if not (J1 <= J0 + max(_FLOOR_FACTOR * J_slack, 1e-13 * abs(J0))):
             break
         values, steps = cand, steps + 1
         s, delta = stationarity(graph, values)
