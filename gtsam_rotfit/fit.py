@@ -43,11 +43,12 @@ from .exceptions import ConvergenceWarning, DegenerateGeometryError
 from .factors import PointPairFactor, PointSetFactor
 from .pose_estimate import PoseEstimate
 from .pose_factors import PosePointPairFactor, PosePointSetFactor
-from ._rotation import matrix_to_quat
+from ._rotation import matrix_to_quat, skew
 from .result import RotationEstimate
 from .robust import GncTlsParams, gnc_tls
 
-__all__ = ["fit_rotation", "fit_pose", "default_lm_params", "STATIONARITY_TOL"]
+__all__ = ["fit_rotation", "fit_pose", "default_lm_params", "STATIONARITY_TOL", "centre_pose_data",
+           "pose_from_centred"]
 
 # The estimate counts as converged when the remaining Gauss-Newton step is
 # below this many standard deviations of the estimate (sqrt(delta^T H delta)):
@@ -153,11 +154,21 @@ def _optimize(graph, initial_value, lm):
     return values, iters, s, steps
 
 
+def _gtsam_failure(exc: Exception) -> str:
+    """GTSAM's exception in the package's words: its text is multi-line and
+    names the variable by its raw key, which means nothing to the caller."""
+    text = str(exc)
+    if "Indeterminate" in text or "ndeterminate" in text:
+        return "the information matrix is numerically singular (GTSAM: indeterminate linear system)"
+    first = next((line.strip() for line in text.splitlines() if line.strip()), type(exc).__name__)
+    return f"GTSAM: {first[:200]}"
+
+
 def _marginal(graph, values):
     try:
         return gtsam.Marginals(graph, values).marginalCovariance(_KEY), ""
     except RuntimeError as exc:
-        return None, f"; Marginals failed ({exc})"
+        return None, f"; no covariance: {_gtsam_failure(exc)}"
 
 
 class _Problem:
@@ -326,6 +337,57 @@ def centroid_pose(r, r_prime, cov, cov_prime):
     return R, cp - R @ c
 
 
+def centre_pose_data(data: PairData) -> tuple[PairData, np.ndarray, np.ndarray]:
+    """The pairs in a well-conditioned frame for the pose problem.
+
+    Returns (centred data, c, c') with u_a = r_a - c, u'_a = r'_a - c' and c,
+    c' the plain centroids. The pose cost depends on the origin only through
+    the parameterization: r' = R r + t is u' = R u + t_c with
+    t_c = R c + t - c' (:func:`pose_from_centred`), and the covariances do not
+    move. Far from the origin (georeferenced data, |c| ~ 1e5..1e7 m for a
+    cloud of metres) the information in GTSAM's tangent (omega, v) has a
+    condition number ~ (|c| / spread)^2, beyond what GTSAM's Cholesky
+    accepts; around the centroid it is ~ spread^2 in the units of the
+    points. Subtracting c costs at most eps/2 |u_a| per coordinate, below the
+    eps/2 |r_a| with which r_a itself is stored.
+    """
+    c = data.r.mean(axis=1, keepdims=True)
+    cp = data.rp.mean(axis=1, keepdims=True)
+    return PairData(data.r - c, data.rp - cp, data.V, data.Vp), c[:, 0], cp[:, 0]
+
+
+def pose_to_centred(R: np.ndarray, t: np.ndarray, c: np.ndarray, cp: np.ndarray) -> np.ndarray:
+    """t_c = R c + t - c' of the pose (R, t) in the centred frame."""
+    return R @ c + t - cp
+
+
+def pose_from_centred(R: np.ndarray, t_c: np.ndarray, cov_c, c: np.ndarray, cp: np.ndarray):
+    r"""(R, t, covariance) in the caller's frame from the centred solution.
+
+    T = A_{c'} T_c A_c^{-1} with A_c the translation by c, so t = t_c + c' - R c,
+    and for every tangent vector xi_c (exactly, not only to first order)
+
+    .. math:: A_{c'} T_c \mathrm{Exp}(\xi_c) A_c^{-1} = T \mathrm{Exp}(\mathrm{Ad}_{A_c} \xi_c),
+              \qquad \mathrm{Ad}_{A_c} = \begin{pmatrix} I & 0 \\ [c]_\times & I \end{pmatrix}
+
+    (GTSAM's Pose3 adjoint [[R, 0], [[t]x R, R]] at R = I, t = c): omega is
+    unchanged and v = v_c + c x omega_c. The cost is the same function of the
+    motion in both frames, so the Gauss-Newton information maps as
+    Ad^-T H_c Ad^-1 and the covariance (omega, v) as Ad C_c Ad^T, exactly
+    (tests/test_georeferenced.py checks Ad against a numerical derivative
+    and C against GTSAM's Marginals in the caller's frame where those are
+    well-conditioned, and against Monte Carlo). The centre c' of r' does not
+    enter.
+    """
+    t = t_c + cp - R @ c
+    if cov_c is None:
+        return R, t, None
+    Ad = np.eye(6)
+    Ad[3:, :3] = skew(c)
+    C = Ad @ np.asarray(cov_c) @ Ad.T
+    return R, t, 0.5 * (C + C.T)
+
+
 def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None) -> PoseEstimate:
     r"""Maximum-likelihood rigid motion r' = R r + t by GTSAM
     Levenberg-Marquardt, with its 6x6 marginal covariance.
@@ -352,22 +414,26 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
         ``covariance`` in GTSAM's Pose3 tangent (omega, v).
     """
     data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
+    # solved around the centroids (centre_pose_data), reported in the caller's frame
+    centred, c, cp = centre_pose_data(data)
     # a pose is unobservable when the points are collinear (any line)
-    c, cp = data.r.mean(axis=1, keepdims=True), data.rp.mean(axis=1, keepdims=True)
-    check_sides_not_collinear(data.r - c, data.rp - cp, centred=True)
+    check_sides_not_collinear(centred.r, centred.rp, centred=True)
     lm = _lm_params(params)
     _robust_mode(robust)
     if initial is None:
-        R0, t0 = centroid_pose(data.r.T, data.rp.T, cov, cov_prime)
-        T0 = gtsam.Pose3(gtsam.Rot3(R0), t0)
+        R0, t0 = centroid_pose(centred.r.T, centred.rp.T, cov, cov_prime)
     elif isinstance(initial, gtsam.Pose3):
-        T0 = initial
+        R0, t0 = initial.rotation().matrix(), pose_to_centred(initial.rotation().matrix(),
+                                                               np.asarray(initial.translation(), float), c, cp)
     else:
         a = np.asarray(initial, dtype=float)
         if a.shape != (4, 4):
             raise ValueError(f"Expected `initial` to be a gtsam.Pose3 or a 4x4 matrix, got shape {a.shape}")
-        T0 = gtsam.Pose3(gtsam.Rot3(as_rotation_matrix(a[:3, :3], "initial")), a[:3, 3])
-    problem = _Problem(data, pose=True)
-    T, J, iters, conv, C, msg, inl, method = _solve(problem, T0, robust, lm, min_pairs=3)
-    return PoseEstimate(R=T.rotation().matrix(), t=np.asarray(T.translation()), cost=J, iterations=iters,
-                        converged=conv, method=method, covariance=C, message=msg, inliers=inl)
+        R0 = as_rotation_matrix(a[:3, :3], "initial")
+        t0 = pose_to_centred(R0, a[:3, 3], c, cp)
+    problem = _Problem(centred, pose=True)
+    T, J, iters, conv, C, msg, inl, method = _solve(problem, gtsam.Pose3(gtsam.Rot3(R0), t0), robust, lm,
+                                                    min_pairs=3)
+    R, t, C = pose_from_centred(T.rotation().matrix(), np.asarray(T.translation()), C, c, cp)
+    return PoseEstimate(R=R, t=t, cost=J, iterations=iters, converged=conv, method=method, covariance=C,
+                        message=msg, inliers=inl)

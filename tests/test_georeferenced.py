@@ -1,0 +1,238 @@
+"""Georeferenced coordinates (issue 14): data far from the origin.
+
+Pose (``fit_pose``): the problem does not depend on the origin, so the data
+offset by o (r + o, r' + o') must give the estimate on the centred data
+mapped to the caller's frame, R the same, t = t_0 + o' - R o, and the
+covariance in GTSAM's Pose3 tangent (omega, v) mapped by the adjoint of the
+translation A_o: C = Ad C_0 Ad^T with Ad = Pose3(I, o).AdjointMap() (GTSAM's
+own, independent of the package's formula).
+
+Tolerances (derived, not fitted):
+
+- the offset data are stored with a quantisation of eps/2 |o|_inf per
+  coordinate (the ulp of the coordinates), and t is returned with one of
+  ~eps |t|; so the offset problem is the centred one with every point moved
+  by |delta| <= sqrt(3) eps max(|o|, |o'|, |t|) and each residual
+  e_a = r'_a - R r_a - t by <= 3 |delta|. A least-squares estimate moves,
+  in the metric of its information H, by at most the whitened size of the
+  perturbation: sqrt(dxi^T H dxi) <= sqrt(sum_a |de_a|^2 lambda_max(W_a)).
+  Each fit stops within ``STATIONARITY_TOL`` standard deviations of its
+  stationary point, so the two estimates differ by at most
+  2 STATIONARITY_TOL + 3 |delta| sqrt(sum_a lambda_max(W_a)) in H-norm;
+  x10 for the first-order approximations.
+- covariances: H = sum A_a^T W_a A_a with A_a = [-R [u_a]x, -R]; moving the
+  points by delta changes H relatively by ~2 |delta| / s_min (s_min the
+  smallest RMS extent of the centred points) and moving the linearization
+  point by the difference above changes it by ~its size in standard
+  deviations times the relative noise; in whitened terms
+  |C - C_0|_ij <= tol sqrt(C_ii C_jj) with tol = 10 (2 |delta| / s_min +
+  2 STATIONARITY_TOL), propagated through |Ad|; plus the round-off of the
+  product itself, 20 eps (|Ad| |C_0| |Ad|^T).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.utils.numerical_derivative import numericalDerivative11
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import gtsam_rotfit as gr
+from gtsam_rotfit.fit import STATIONARITY_TOL, pose_from_centred
+
+EPS = np.finfo(float).eps
+
+
+def _settings(n):
+    return settings(max_examples=n, deadline=None, derandomize=True, database=None,
+                    suppress_health_check=[HealthCheck.too_slow])
+
+
+def _fit(f, *args, **kw):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        est = f(*args, **kw)
+    cw = [w for w in caught if issubclass(w.category, gr.ConvergenceWarning)]
+    assert est.converged == (not cw)
+    return est
+
+
+def _rotation(rng):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    return gtsam.Rot3.Quaternion(*q).matrix()
+
+
+def pose_problem(rng, n, spread, rel_noise, aniso=10.0):
+    """A centred cloud of extent ``spread`` (anisotropic in shape), a random
+    motion, per-pair anisotropic covariances of size rel_noise * spread."""
+    shape = np.diag(rng.uniform(0.3, 1.0, 3)) * spread
+    d = rng.uniform(-1, 1, (n, 3)) @ shape
+    d -= d.mean(axis=0)
+    R = _rotation(rng)
+    t = rng.normal(size=3) * spread
+    sd = rel_noise * spread * rng.uniform(0.5, 2.0, (n, 1)) * rng.uniform(1.0, aniso, (n, 3)) / aniso
+    V = np.einsum("ni,ij->nij", sd**2, np.eye(3))
+    Vp = V[::-1].copy()
+    noise = rng.normal(size=(n, 3)) * sd + rng.normal(size=(n, 3)) * sd[::-1]
+    dp = d @ R.T + t + noise
+    return d, dp, V, Vp
+
+
+def _pose_distance_sd(R1, t1, R2, t2, C):
+    """sqrt(xi^T C^-1 xi) for xi = Log(T1^-1 T2) (body frame (omega, v))."""
+    T1 = gtsam.Pose3(gtsam.Rot3(R1), t1)
+    T2 = gtsam.Pose3(gtsam.Rot3(R2), t2)
+    xi = gtsam.Pose3.Logmap(T1.between(T2))
+    return float(np.sqrt(xi @ np.linalg.solve(C, xi)))
+
+
+def _offsets():
+    direction = st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.norm(v) > 0.1)
+    size = st.one_of(st.just(0.0), st.floats(0.0, 7.0).map(lambda k: 10.0**k))
+    return st.tuples(direction, size).map(lambda ds: np.array(ds[0]) / np.linalg.norm(ds[0]) * ds[1])
+
+
+def check_pose_offset(seed, n, spread, rel_noise, o, o_p):
+    rng = np.random.default_rng(seed)
+    d, dp, V, Vp = pose_problem(rng, n, spread, rel_noise)
+    ref = _fit(gr.fit_pose, d, dp, V, Vp)
+    r, rp = d + o, dp + o_p
+    est = _fit(gr.fit_pose, r, rp, V, Vp)
+    if ref.converged:
+        assert est.converged, est.message
+    if not est.converged:
+        return
+    assert est.covariance is not None and ref.covariance is not None
+    R0, t0 = ref.R, ref.t + o_p - ref.R @ o
+    # perturbation bound (module docstring)
+    delta = np.sqrt(3) * EPS * max(np.abs(o).max(), np.abs(o_p).max(), np.abs(t0).max())
+    lam_max = np.array([1.0 / np.linalg.eigvalsh(Vp[a] + ref.R @ V[a] @ ref.R.T)[0] for a in range(n)])
+    bound = 10 * (2 * STATIONARITY_TOL + 3 * delta * np.sqrt(lam_max.sum()))
+    Ad = gtsam.Pose3(gtsam.Rot3(), o).AdjointMap()
+    C0 = Ad @ ref.covariance @ Ad.T
+    dist = _pose_distance_sd(R0, t0, est.R, est.t, C0)
+    assert dist <= bound, (dist, bound)
+    np.testing.assert_allclose(est.cost, ref.cost, rtol=1e-9 + 10 * bound, atol=0)
+    # covariance: the centred one mapped by GTSAM's adjoint
+    s_min = float(np.sqrt(np.linalg.eigvalsh(d.T @ d / n)[0]))
+    tol = 10 * (2 * delta / s_min + 2 * STATIONARITY_TOL)
+    s = np.sqrt(np.diag(ref.covariance))
+    scale = tol * np.outer(np.abs(Ad) @ s, np.abs(Ad) @ s) + 20 * EPS * (np.abs(Ad) @ np.abs(ref.covariance) @ np.abs(Ad).T)
+    err = np.abs(est.covariance - C0)
+    assert (err <= scale).all(), (err / scale).max()
+
+
+@_settings(25)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(5, 30), spread=st.floats(0.0, 4.0).map(lambda k: 10.0**k),
+       rel_noise=st.floats(-4.0, -2.0).map(lambda k: 10.0**k), o=_offsets(), o_p=_offsets())
+def test_fit_pose_offset_equals_centred_mapped(seed, n, spread, rel_noise, o, o_p):
+    check_pose_offset(seed, n, spread, rel_noise, o, o_p)
+
+
+@pytest.mark.slow
+@_settings(400)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(3, 200), spread=st.floats(0.0, 4.0).map(lambda k: 10.0**k),
+       rel_noise=st.floats(-5.0, -1.5).map(lambda k: 10.0**k), o=_offsets(), o_p=_offsets())
+def test_fit_pose_offset_equals_centred_mapped_slow(seed, n, spread, rel_noise, o, o_p):
+    check_pose_offset(seed, n, spread, rel_noise, o, o_p)
+
+
+@pytest.mark.parametrize("offset", [1e5, 1e6, 1e7])
+def test_issue_example_pose_far_from_origin(offset):
+    """The issue's case: 50 points within +-10 m, 1-5 cm noise, offset 1e5..1e7 m."""
+    rng = np.random.default_rng(14)
+    n = 50
+    d = rng.uniform(-10, 10, (n, 3))
+    R = _rotation(rng)
+    sd = rng.uniform(0.01, 0.05, n)
+    V = np.einsum("n,ij->nij", sd**2, np.eye(3))
+    dp = d @ R.T + np.array([1.0, 2.0, 3.0]) + rng.normal(size=(n, 3)) * sd[:, None] * np.sqrt(2)
+    o = offset * np.array([1.0, 0.6, 0.3])
+    ref = _fit(gr.fit_pose, d, dp, V, V)
+    est = _fit(gr.fit_pose, d + o, dp + o, V, V)
+    assert ref.converged and est.converged, est.message
+    assert "Indeterminate" not in est.message and "Symbol" not in est.message
+    Ad = gtsam.Pose3(gtsam.Rot3(), o).AdjointMap()
+    C0 = Ad @ ref.covariance @ Ad.T
+    assert _pose_distance_sd(ref.R, ref.t + o - ref.R @ o, est.R, est.t, C0) < 1e-4
+    # the 1-sigma of the rotation does not depend on the origin
+    np.testing.assert_allclose(est.covariance[:3, :3], ref.covariance[:3, :3], rtol=1e-6)
+
+
+def test_adjoint_of_the_change_of_origin_against_numerical_derivative():
+    """xi = Ad xi_c: d/dxi_c Log(T^-1 A_c' T_c Exp(xi_c) A_c^-1) at 0 equals the
+    map used by ``pose_from_centred`` (its covariance of a unit C_c is Ad Ad^T)."""
+    rng = np.random.default_rng(3)
+    c, cp = rng.normal(size=3) * 1e3, rng.normal(size=3) * 1e3
+    Rc = _rotation(rng)
+    Tc = gtsam.Pose3(gtsam.Rot3(Rc), rng.normal(size=3))
+    Ac, Acp = gtsam.Pose3(gtsam.Rot3(), c), gtsam.Pose3(gtsam.Rot3(), cp)
+    R, t, _ = pose_from_centred(Rc, np.asarray(Tc.translation()), None, c, cp)
+    T = gtsam.Pose3(gtsam.Rot3(R), t)
+    np.testing.assert_allclose(T.matrix(), (Acp * Tc * Ac.inverse()).matrix(), rtol=0, atol=1e-12 * 1e3)
+
+    def f(xi_c):
+        return gtsam.Pose3.Logmap(T.between(Acp * Tc.retract(xi_c) * Ac.inverse()))
+
+    D = numericalDerivative11(f, np.zeros(6), delta=1e-6)
+    _, _, AdAdT = pose_from_centred(Rc, np.asarray(Tc.translation()), np.eye(6), c, cp)
+    # Ad has entries ~|c| = 1e3; central differences with h = 1e-6 are exact
+    # for this linear-in-xi_c map up to round-off ~eps |c| / h
+    np.testing.assert_allclose(D @ D.T, AdAdT, rtol=1e-6, atol=1e-6 * np.abs(AdAdT).max())
+    # and the identity is exact (not only first order) for a finite step
+    xi_c = rng.normal(size=6) * 0.3
+    np.testing.assert_allclose(f(xi_c), D @ xi_c, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("offset", [1e3, 1e4])
+def test_fit_pose_covariance_equals_gtsam_marginals_in_the_callers_frame(offset):
+    """Where the caller's frame is still well-conditioned, GTSAM's Marginals
+    computed directly there (no centring) equal the mapped covariance."""
+    rng = np.random.default_rng(5)
+    d, dp, V, Vp = pose_problem(rng, 40, 10.0, 1e-3)
+    o = offset * np.array([0.3, -1.0, 0.5])
+    r, rp = d + o, dp - 2 * o
+    est = _fit(gr.fit_pose, r, rp, V, Vp)
+    key = gtsam.symbol("x", 0)
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gr.PosePointSetFactor(key, r, rp, V, Vp))
+    vals = gtsam.Values()
+    vals.insert(key, est.pose3)
+    C = gtsam.Marginals(g, vals).marginalCovariance(key)
+    # the direct Cholesky has relative round-off ~eps cond(H) ~ eps (|o| / spread)^2 * 1e2
+    rel = 1e3 * EPS * (offset / 10.0) ** 2 + 1e-8
+    L = np.linalg.cholesky(C)
+    E = np.linalg.solve(L, np.linalg.solve(L, (est.covariance - C).T).T)
+    assert np.abs(E).max() < rel
+
+
+def test_fit_pose_covariance_far_from_origin_matches_monte_carlo():
+    """Offset 1e6 m: the reported (mapped) covariance predicts the spread of
+    the estimates: mean of xi^T C^-1 xi over K trials is 6 (chi-square(6)) to
+    first order in the noise; its standard error is sqrt(12 / K), 4.5 of them
+    allowed, + 3% for the second-order noise terms at 1e-3 relative noise."""
+    rng = np.random.default_rng(11)
+    n, K = 12, 150
+    d = rng.uniform(-5, 5, (n, 3))
+    R = _rotation(rng)
+    t = np.array([3.0, -1.0, 2.0])
+    sd = 5e-3 * rng.uniform(0.5, 2.0, (n, 3))
+    V = np.einsum("ni,ij->nij", sd**2, np.eye(3))
+    o = np.array([4e6, 5e6, 1e5])
+    r_true = d + o
+    T_true = gtsam.Pose3(gtsam.Rot3(R), t + o - R @ o)
+    m = []
+    for _ in range(K):
+        r = r_true + rng.normal(size=(n, 3)) * sd
+        # r'_true = R r_true + t_true = R d + t + o
+        rp = (d @ R.T + t + o) + rng.normal(size=(n, 3)) * sd
+        est = _fit(gr.fit_pose, r, rp, V, V)
+        assert est.converged
+        xi = gtsam.Pose3.Logmap(T_true.between(est.pose3))
+        m.append(xi @ np.linalg.solve(est.covariance, xi))
+    assert abs(np.mean(m) - 6.0) < 4.5 * np.sqrt(12.0 / K) + 0.03 * 6.0, np.mean(m)
