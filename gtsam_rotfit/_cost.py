@@ -84,14 +84,84 @@ def information_left(t: CostTerms, m: np.ndarray) -> np.ndarray:
 # covariance can be computed.
 INFO_RTOL = 1e-14
 
+# Below this eigenvalue ratio the dense 3x3 information is not trusted: its
+# entries carry round-off ~eps lambda_max, i.e. a relative error
+# eps / ratio > 2e-4 in lambda_min, and its eigenvalues are recomputed from
+# the SVD of a square root B (F = B^T B), whose singular values carry
+# relative errors ~eps sqrt(lambda_max / lambda_min): the square root of the
+# condition number. This happens with points far from the origin relative
+# to their spread (F ~ N [c]x^T W [c]x + O(spread^2)): the rotation about
+# the direction of the centroid c is then determined (|c| / spread) times
+# worse than about the others, and the dense F loses it beyond
+# |c| / spread ~ 1e6..1e7.
+DENSE_INFO_RTOL = 1e-12
+# With eigenvalues from the square root, the information is numerically
+# singular when lambda_min / lambda_max <= this: the singular values of B
+# then keep fewer than ~2 digits (relative error eps / sqrt(ratio) > 1e-2).
+FACTOR_INFO_RTOL = 1e-26
 
-def right_covariance(F: np.ndarray, R: np.ndarray):
+
+def information_factor(t: CostTerms, m: np.ndarray) -> np.ndarray:
+    """B, shape (3N, 3), with B^T B = sum_a [m_a]x^T W_a [m_a]x
+    (:func:`information_left`): B_a = Lambda_a^(1/2) Q_a^T [m_a]x from
+    W_a = Q_a Lambda_a Q_a^T."""
+    lam, Q = np.linalg.eigh(la.from_sym6(t.W))
+    G = Q * np.sqrt(np.maximum(lam, 0.0))[:, None, :]  # W_a = G_a G_a^T
+    n = m.shape[1]
+    K = np.zeros((n, 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -m[2], m[1], -m[0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = m[2], -m[1], m[0]
+    return np.einsum("nji,njk->nik", G, K).reshape(-1, 3)
+
+
+def geometric_ratio(data: PairData) -> float:
+    """(spread / distance)^2 of the points r_a: their mean squared distance
+    from their centroid over the centroid's squared distance from the
+    origin (inf at the origin). The rotation information has a condition
+    number of at least ~1 / this."""
+    c = data.r.mean(axis=1, keepdims=True)
+    dist2 = float(np.sum(c**2))
+    spread2 = float(np.mean(np.sum((data.r - c) ** 2, axis=0)))
+    return spread2 / dist2 if dist2 > 0 else np.inf
+
+
+def far_from_origin(data: PairData) -> bool:
+    """Points whose spread is below 1e-3 of their distance from the origin:
+    there the information's ill-conditioning is geometric (the rotation about
+    the centroid's direction), the per-pair weights are not its cause, and
+    its square root keeps the digits (see DENSE_INFO_RTOL)."""
+    return geometric_ratio(data) < 1e-6
+
+
+def information_eigh(data: PairData, t: CostTerms, m: np.ndarray):
+    """The information F = sum_a [m_a]x^T W_a [m_a]x and, for points far from
+    the origin where F is ill-conditioned (eigenvalue ratio below
+    DENSE_INFO_RTOL), its eigen-decomposition (w ascending, U, singularity
+    threshold FACTOR_INFO_RTOL) from the SVD of its square root; else None
+    (use F itself, as always, with INFO_RTOL)."""
+    F = information_left(t, m)
+    if not np.isfinite(F).all() or not far_from_origin(data):
+        return F, None
+    w, U = np.linalg.eigh(F)
+    if w[0] > DENSE_INFO_RTOL * w[-1]:
+        return F, None
+    _, sv, Vt = np.linalg.svd(information_factor(t, m), full_matrices=False)
+    order = np.argsort(sv)
+    return F, (sv[order] ** 2, Vt[order].T, FACTOR_INFO_RTOL)
+
+
+def right_covariance(F: np.ndarray, R: np.ndarray, eig=None):
     """Covariance R^T F^-1 R in the Rot3 right tangent from the left-tangent
     information F. Returns (C or None, w, U) with (w, U) = eigh(F); C is None
     when F is numerically singular (eigenvalue ratio <= INFO_RTOL), and the
-    unobservable body-frame axis is then R^T U[:, 0]."""
-    w, U = np.linalg.eigh(F)
-    if not (w[0] > INFO_RTOL * w[-1]):
+    unobservable body-frame axis is then R^T U[:, 0]. ``eig`` = (w, U, rtol)
+    from :func:`information_eigh` replaces eigh(F) and its threshold."""
+    if eig is None:
+        w, U = np.linalg.eigh(F)
+        rtol = INFO_RTOL
+    else:
+        w, U, rtol = eig
+    if not (w[0] > rtol * w[-1]):
         return None, w, U
     C = R.T @ ((U / w) @ U.T) @ R
     return 0.5 * (C + C.T), w, U

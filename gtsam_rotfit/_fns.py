@@ -32,7 +32,7 @@ import numpy as np
 
 from . import _linalg as la
 from . import _newton
-from ._cost import SingularCovarianceError, cost_terms, fisher_left, gradient_left, right_covariance
+from ._cost import INFO_RTOL, SingularCovarianceError, cost_terms, gradient_left, information_eigh, right_covariance
 from ._quaternion_form import anchor, moment, moment_unweighted, residual, weights
 from ._rotation import matrix_to_quat, quat_to_matrix
 from ._validation import as_rotation_matrix, validate_pairs, PairData
@@ -64,9 +64,31 @@ def _unweighted_start(data: PairData) -> np.ndarray:
     return quat_to_matrix(U[:, 0])
 
 
+# Below this ratio of the points' RMS spread to their distance from the
+# origin, the SVD start of sum_a r'_a r_a^T is blind to the rotation about
+# the centroid's direction (the matrix is N c' c^T + O(|c| spread), and its
+# small singular values are lost at ~eps N |c|^2: measured 28-42 degrees off
+# for 50 points within +-1 at 1e8 (1, 1, 1)); the SVD of the centred points
+# determines that axis, and the start with the lower J is used.
+_FAR_FROM_ORIGIN = 1e-3
+
+
+def _svd_start(data: PairData) -> np.ndarray:
+    R = _svd_R(data.r, data.rp)
+    c, cp = data.r.mean(axis=1, keepdims=True), data.rp.mean(axis=1, keepdims=True)
+    spread = np.sqrt(np.mean(np.sum((data.r - c) ** 2, axis=0)))
+    if not spread < _FAR_FROM_ORIGIN * np.linalg.norm(c):
+        return R
+    R_c = _svd_R(data.r - c, data.rp - cp)
+    try:
+        return R_c if cost_terms(data, R_c).J < cost_terms(data, R).J else R
+    except (SingularCovarianceError, FloatingPointError):
+        return R
+
+
 def _initial_rotation(data: PairData, initial) -> tuple[np.ndarray, str]:
     if initial is None or (isinstance(initial, str) and initial == "svd"):
-        return _svd_R(data.r, data.rp), "svd"
+        return _svd_start(data), "svd"
     if isinstance(initial, str):
         if initial == "unweighted":
             return _unweighted_start(data), "unweighted (eq. 34)"
@@ -141,12 +163,16 @@ def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, method: st
         R, iters, status = R0, 0, "singular weights"
     notes = [f"{method}: {status} after {iters} iterations"]
     t = cost_terms(data, R)
-    F = fisher_left(data, t)
     g = gradient_left(t)
-    try:
-        step = float(np.linalg.norm(np.linalg.solve(F, g)))
-    except np.linalg.LinAlgError:
-        step = np.inf
+    F, eig = information_eigh(data, t, _fisher_point(data, t))
+    if eig is None:
+        try:
+            step = float(np.linalg.norm(np.linalg.solve(F, g)))
+        except np.linalg.LinAlgError:
+            step = np.inf
+    else:  # far from the origin: the eigen-decomposition from the square root
+        w_F, U_F, _ = eig
+        step = float(np.linalg.norm(U_F @ ((U_F.T @ g) / w_F))) if w_F[0] > 0 else np.inf
     # The Newton step |F^-1 grad J| measures the distance (rad) to the stationary
     # point; FNS's |dq| < tol corresponds to ~2 tol rad. Allow 100x that.
     converged = status == "converged"
@@ -159,16 +185,13 @@ def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, method: st
         )
         if not converged:
             R, t, converged = _second_start(data, R0, R, t, tol, max_iter, notes)
-        F = fisher_left(data, t)
+        F, eig = information_eigh(data, t, _fisher_point(data, t))
     cov = None
     if np.isfinite(F).all():
-        cov, w_F, U_F = right_covariance(F, R)  # right (body-frame) tangent, as gtsam.Rot3
-        if cov is None:
-            notes.append(
-                f"the information matrix is numerically singular (eigenvalue ratio {max(w_F[0], 0.0) / w_F[-1]:.2g}): "
-                f"the rotation about the axis {np.array2string(R.T @ U_F[:, 0], precision=6)} (body frame) is not "
-                "determined in floating point (pair covariances spanning more than ~1e14?); no covariance"
-            )
+        cov, w_F, U_F = right_covariance(F, R, eig)  # right (body-frame) tangent, as gtsam.Rot3
+        note = poorly_determined_note(data, R, w_F, U_F, singular=cov is None)
+        if note:
+            notes.append(note)
     else:
         notes.append("the information matrix is not finite; no covariance")
     if cov is None:
@@ -180,6 +203,57 @@ def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, method: st
         R=R, q=matrix_to_quat(R), cost=t.J, iterations=iters, converged=converged,
         method=method, covariance=cov, message=message,
     )
+
+
+def _fisher_point(data, t):
+    """m_a of :func:`~gtsam_rotfit._cost.fisher_left`."""
+    return 0.5 * (data.rp + t.s)
+
+
+# An axis is reported as poorly determined when its standard deviation is
+# this many times that of the best determined axis (and always when the
+# information is numerically singular).
+_POOR_AXIS_RATIO = 1e5
+
+
+def poorly_determined_note(data: PairData, R: np.ndarray, w: np.ndarray, U: np.ndarray, singular: bool) -> str:
+    """The cause of an ill-conditioned (or singular) rotation information,
+    in words: points far from the origin relative to their spread (the usual
+    cause: the rotation about the direction of their centroid is then
+    determined |c| / spread times worse), else very unequal covariances."""
+    ratio = max(w[0], 0.0) / w[-1]
+    if not singular and ratio * _POOR_AXIS_RATIO**2 >= 1.0:
+        return ""
+    axis = np.array2string(R.T @ U[:, 0], precision=6)
+    worse = f"{np.sqrt(w[-1] / w[0]):.2g} times" if w[0] > 0 else "infinitely"
+    c = data.r.mean(axis=1)
+    dist = float(np.linalg.norm(c))
+    spread = float(np.sqrt(np.mean(np.sum((data.r - c[:, None]) ** 2, axis=0))))
+    if dist > 0 and spread < 1e-3 * dist:
+        cause = (
+            f"the points lie within {spread:.3g} (RMS) of their centroid at {dist:.3g} from the origin (spread / "
+            f"distance {spread / dist:.2g}), so the rotation about the direction of the centroid is poorly "
+            "determined; for data far from the origin consider the rigid motion r' = R r + t "
+            "(fit_pose, gtsam-rotfit fit --pose), which does not depend on the origin"
+        )
+    else:
+        cause = "the pair covariances differ by many orders of magnitude in size or shape"
+    what = ("the information matrix is numerically singular" if singular else "the information matrix is ill-conditioned")
+    return (
+        f"{what} (eigenvalue ratio {ratio:.2g}): the rotation about the axis {axis} (body frame) is determined "
+        f"{worse} worse than about the best determined axis: {cause}" + ("; no covariance" if singular else "")
+    )
+
+
+def rotation_note(data: PairData, R: np.ndarray) -> str:
+    """:func:`poorly_determined_note` at R from the Fisher information (for
+    estimators that compute their covariance otherwise, e.g. GTSAM)."""
+    t = cost_terms(data, R)
+    F, eig = information_eigh(data, t, _fisher_point(data, t))
+    if not np.isfinite(F).all():
+        return ""
+    w, U, rtol = eig if eig is not None else (*np.linalg.eigh(F), INFO_RTOL)
+    return poorly_determined_note(data, R, w, U, singular=not (w[0] > rtol * w[-1]))
 
 
 def fns(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-10, max_iter: int = 100) -> RotationEstimate:

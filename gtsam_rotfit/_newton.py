@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._cost import cost_terms, gradient_left, information_left
+from ._cost import (DENSE_INFO_RTOL, FACTOR_INFO_RTOL, cost_terms, far_from_origin, gradient_left,
+                    information_factor, information_left)
 from ._rotation import expmap
 from ._validation import PairData
 
@@ -51,6 +52,9 @@ def newton_step(data: PairData, R: np.ndarray, t):
     deviation sd = sqrt(tr F^-1). Raises LinAlgError if F is singular."""
     g = gradient_left(t)
     F = information_left(t, t.s)
+    w_F, U_F = np.linalg.eigh(F)
+    if not (np.isfinite(w_F).all() and w_F[0] > DENSE_INFO_RTOL * w_F[-1]) and far_from_origin(data):
+        return _preconditioned_step(data, R, t, g)
     with np.errstate(invalid="ignore"):
         sd = float(np.sqrt(np.trace(np.linalg.inv(F))))
     if not np.isfinite(sd) or not np.isfinite(g).all():  # numerically singular F (NaN, not an exception)
@@ -67,6 +71,42 @@ def newton_step(data: PairData, R: np.ndarray, t):
     except np.linalg.LinAlgError:
         H = F
     w = -np.linalg.solve(H, g)
+    if not np.isfinite(w).all():
+        raise np.linalg.LinAlgError("Newton step not finite")
+    return w, sd
+
+
+def _preconditioned_step(data: PairData, R: np.ndarray, t, g: np.ndarray):
+    """:func:`newton_step` where the dense information F is ill-conditioned
+    (eigenvalue ratio below DENSE_INFO_RTOL, e.g. points far from the origin:
+    the rotation about the direction of their centroid is determined
+    |c| / spread times worse than about the others). Solving with F, or
+    with a Hessian of that condition, loses the poorly determined axis
+    entirely (found: FNS and this safeguard stopping 35 degrees from R = I
+    with J = 3.6e4 where J(I) = 0). Instead, in the coordinates y with
+    w = P y, P = V Sigma^-1 from the SVD B = U Sigma V^T of a square root of F
+    (accurate to eps cond(F)^(1/2)), the information is the identity; the
+    Hessian there is differenced along the columns of P (one standard
+    deviation each), and the step solved in that well-conditioned basis."""
+    _, sv, Vt = np.linalg.svd(information_factor(t, t.s), full_matrices=False)
+    if not (sv[-1] > 0 and sv[-1] ** 2 > FACTOR_INFO_RTOL * sv[0] ** 2) or not np.isfinite(g).all():
+        raise np.linalg.LinAlgError("information matrix numerically singular")
+    P = Vt.T / sv
+    sd = float(np.sqrt(np.sum(1.0 / sv**2)))
+    gy = P.T @ g
+    try:
+        HP = np.empty((3, 3))
+        for j in range(3):
+            d = _FD_STEP * P[:, j]
+            gp = gradient_left(cost_terms(data, expmap(d) @ R))
+            gm = gradient_left(cost_terms(data, expmap(-d) @ R))
+            HP[:, j] = (gp - gm) / (2.0 * _FD_STEP)
+        H = P.T @ HP
+        H = 0.5 * (H + H.T)
+        np.linalg.cholesky(H)
+    except np.linalg.LinAlgError:
+        H = np.eye(3)  # the information, in these coordinates
+    w = -P @ np.linalg.solve(H, gy)
     if not np.isfinite(w).all():
         raise np.linalg.LinAlgError("Newton step not finite")
     return w, sd

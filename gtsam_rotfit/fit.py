@@ -38,6 +38,8 @@ import gtsam
 import numpy as np
 from scipy.stats import chi2
 
+from . import _linalg as la
+from ._cost import far_from_origin
 from ._validation import PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
 from .exceptions import ConvergenceWarning, DegenerateGeometryError
 from .factors import PointPairFactor, PointSetFactor
@@ -115,20 +117,91 @@ def _values(value) -> gtsam.Values:
     return v
 
 
+def roundoff_floor(problem, x) -> float:
+    """The size, in standard deviations, below which the Gauss-Newton step is
+    round-off: each residual e_a = r'_a - R r_a (- t) is computed with an
+    error <= 3 eps (|r_a| + |r'_a| + |t|) (3-term dot products), i.e. in
+    whitened units <= that / sqrt(lambda_min(Sigma_a)); the step, the
+    projection of the whitened residual onto the 3 (6) columns of the
+    Jacobian, moves by at most the norm of that error. Negligible near the
+    origin (far below ``STATIONARITY_TOL``), it exceeds it for points far
+    from the origin with small noise (e.g. 1.7e8 from the origin with 1 cm
+    noise: ~2e-5 sd; the pose is solved around the centroids, so there
+    |r_a| is the spread)."""
+    d = problem.data
+    if problem.pose or not far_from_origin(d):
+        # applied where it is needed: the pose is solved around the centroids,
+        # and near the origin the stopping rule is STATIONARITY_TOL's alone
+        return 0.0
+    if problem.pose:
+        R, t = x.rotation().matrix(), float(np.abs(np.asarray(x.translation())).max())
+    else:
+        R, t = x.matrix(), 0.0
+    Sigma = d.Vp + la.congruence_matrix(R) @ d.V
+    lam = np.linalg.eigvalsh(la.from_sym6(Sigma))[:, 0]
+    mag = np.linalg.norm(d.r, axis=0) + np.linalg.norm(d.rp, axis=0) + t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        floor = 3.0 * np.finfo(float).eps * np.sqrt(np.sum(mag**2 / lam))
+    return float(floor) if np.isfinite(floor) else 0.0
+
+
+def _gaussian_optimize(gfg: gtsam.GaussianFactorGraph) -> gtsam.VectorValues:
+    """The Gauss-Newton step by GTSAM's Cholesky, or, where that reports an
+    indeterminate system, by QR on the Jacobian itself: the normal equations
+    square its condition number, which for points far from the origin (the
+    rotation about the direction of their centroid determined |c| / spread
+    times worse than about the others) exceeds what Cholesky accepts long
+    before the Jacobian loses its digits (relative error eps |c| / spread)."""
+    try:
+        return gfg.optimize()
+    except RuntimeError:
+        return gfg.optimize(gtsam.EliminateQR)
+
+
+class _LinearSolver:
+    """Use GTSAM's multifrontal QR in ``lm`` while active (restored after),
+    when ``qr`` and the caller had left the default Cholesky."""
+
+    def __init__(self, lm: gtsam.LevenbergMarquardtParams, qr: bool):
+        self.lm = lm
+        self.prev = lm.getLinearSolverType()
+        self.active = qr and self.prev == "MULTIFRONTAL_CHOLESKY"
+
+    def __enter__(self):
+        if self.active:
+            self.lm.setLinearSolverType("MULTIFRONTAL_QR")
+        return self
+
+    def __exit__(self, *exc):
+        if self.active:
+            self.lm.setLinearSolverType(self.prev)
+        return False
+
+
+def _cholesky_fails(graph, value) -> bool:
+    """Whether GTSAM's Cholesky rejects the linearized system at ``value``."""
+    try:
+        graph.linearize(_values(value)).optimize()
+    except RuntimeError:
+        return True
+    return False
+
+
 def stationarity(graph, values) -> tuple[float, gtsam.VectorValues]:
     """The Gauss-Newton step delta at ``values`` and its size in standard
     deviations, sqrt(delta^T H delta) = sqrt(-g^T delta) (no cancellation)."""
     gfg = graph.linearize(values)
     try:
-        delta = gfg.optimize()
+        delta = _gaussian_optimize(gfg)
     except RuntimeError:  # indeterminate system: no step, not stationary
         return float("inf"), None
     g0 = gfg.gradientAtZero()
     return float(np.sqrt(max(-g0.dot(delta), 0.0))), delta
 
 
-def _polish(graph, values):
-    """Gauss-Newton steps from the LM result while they do not raise the error."""
+def _polish(graph, values, trust: float = 0.0):
+    """Gauss-Newton steps from the LM result while they do not raise the error
+    (steps below ``trust`` standard deviations are taken regardless)."""
     s, delta = stationarity(graph, values)
     steps = 0
     while np.isfinite(s) and s > _POLISH_TOL and steps < _MAX_POLISH:
@@ -136,21 +209,32 @@ def _polish(graph, values):
         J0, J1 = graph.error(values), graph.error(cand)
         # accept a decrease, or a change at round-off level (J is a sum of
         # positive terms, each correct to a few ulps)
-        if not (J1 <= J0 + 1e-13 * abs(J0)):
+        if not (J1 <= J0 + 1e-13 * abs(J0) or s <= trust):
             break
         values, steps = cand, steps + 1
         s, delta = stationarity(graph, values)
     return values, s, steps
 
 
-def _optimize(graph, initial_value, lm):
+# For points far from the origin the error J cannot resolve a Gauss-Newton
+# step of s standard deviations (its decrease s^2 / 2) below
+# ~sqrt(2 |z| |dz|), with |dz| the whitened round-off of the residuals
+# (roundoff_floor; e.g. 3e7 m from the origin with 0.6 m noise: ~1e-3 sd),
+# so the polish would stop at the LM result. Below this many standard
+# deviations the step is taken without that test: the quadratic model is
+# exact there to ~1e-3 of the relative noise, and nothing measurable can get
+# worse.
+_FAR_POLISH_TRUST = 1e-3
+
+
+def _optimize(graph, initial_value, lm, trust: float = 0.0):
     opt = gtsam.LevenbergMarquardtOptimizer(graph, _values(initial_value), lm)
     values = opt.optimize()
     iters = int(opt.iterations())
     if iters >= lm.getMaxIterations():  # respect the iteration budget: no polish
         s, _ = stationarity(graph, values)
         return values, iters, s, 0
-    values, s, steps = _polish(graph, values)
+    values, s, steps = _polish(graph, values, trust)
     return values, iters, s, steps
 
 
@@ -164,11 +248,24 @@ def _gtsam_failure(exc: Exception) -> str:
     return f"GTSAM: {first[:200]}"
 
 
+# With the covariance from the SVD of the Jacobian A (one key), the system
+# is singular when sigma_min / sigma_max <= this: sigma_min then keeps fewer
+# than ~2 digits (its absolute error is ~eps sigma_max).
+_JACOBIAN_RTOL = 1e-13
+
+
 def _marginal(graph, values):
     try:
         return gtsam.Marginals(graph, values).marginalCovariance(_KEY), ""
     except RuntimeError as exc:
-        return None, f"; no covariance: {_gtsam_failure(exc)}"
+        # GTSAM's Marginals factor the information (condition squared); the
+        # Jacobian of the one key keeps the digits (see _gaussian_optimize)
+        A, _ = graph.linearize(values).jacobian()
+        _, sv, Vt = np.linalg.svd(A, full_matrices=False)
+        if not (sv.size and sv[-1] > _JACOBIAN_RTOL * sv[0]):
+            return None, f"; no covariance: {_gtsam_failure(exc)}"
+        C = (Vt.T / sv**2) @ Vt
+        return 0.5 * (C + C.T), ""
 
 
 class _Problem:
@@ -199,12 +296,18 @@ class _Problem:
 
 def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
     """Returns (x, cost, iterations, converged, covariance, message, inliers, method)."""
+    with _LinearSolver(lm, _cholesky_fails(_graph([problem.base]), x0)):
+        return _solve_with(problem, x0, robust, lm, min_pairs)
+
+
+def _solve_with(problem: _Problem, x0, robust, lm, min_pairs: int):
+    trust = _FAR_POLISH_TRUST if not problem.pose and far_from_origin(problem.data) else 0.0
     mode = _robust_mode(robust)
     notes = []
     inliers = None
     if mode is None:
         graph = _graph([problem.base])
-        values, iters, s, steps = _optimize(graph, x0, lm)
+        values, iters, s, steps = _optimize(graph, x0, lm, trust)
         converged = True
         method = "gtsam-lm"
     elif isinstance(mode, GncTlsParams):
@@ -212,14 +315,14 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
 
         def solve(w, x):
             g = _graph([problem.base.with_weights(w)])
-            vals, it, _, _ = _optimize(g, x, lm)
+            vals, it, _, _ = _optimize(g, x, lm, trust)
             total[0] += it
             return problem.get(vals)
 
         x_ls = solve(np.ones(problem.data.n), x0)
         res = gnc_tls(solve, problem.distances, x_ls, problem.data.n, mode, min_pairs)
         graph = _graph([problem.base.with_weights(res.inliers.astype(float))])
-        values, iters, s, steps = _optimize(graph, res.state, lm)
+        values, iters, s, steps = _optimize(graph, res.state, lm, trust)
         iters += total[0]
         converged = res.converged
         inliers = res.inliers
@@ -227,7 +330,7 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
         method = "gtsam-lm+gnc-tls"
     else:
         graph = _graph(problem.pair_factors(mode))
-        values, iters, s, steps = _optimize(graph, x0, lm)
+        values, iters, s, steps = _optimize(graph, x0, lm, trust)
         converged = True
         method = "gtsam-lm+robust"
         x = problem.get(values)
@@ -240,10 +343,11 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
     hit_max = iters >= lm.getMaxIterations() and not isinstance(mode, GncTlsParams)
     notes.insert(0, f"LM: {iters} iterations{' (the maximum)' if hit_max else ''}, "
                     f"{steps} Gauss-Newton polish steps, remaining step {s:.2g} standard deviations")
-    if not (s <= STATIONARITY_TOL and np.isfinite(graph.error(values))):
+    tol = max(STATIONARITY_TOL, roundoff_floor(problem, problem.get(values)))
+    if not (s <= tol and np.isfinite(graph.error(values))):
         converged = False
         why = "the linearized system is indeterminate" if not np.isfinite(s) else (
-            f"the Gauss-Newton step is {s:.3g} > {STATIONARITY_TOL:g} standard deviations")
+            f"the Gauss-Newton step is {s:.3g} > {tol:.3g} standard deviations")
         notes.append(f"not stationary: {why}")
     cov, note = _marginal(graph, values)
     message = "; ".join(notes) + note
@@ -315,6 +419,11 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
     problem = _Problem(data, pose=False)
     rot, J, iters, conv, C, msg, inl, method = _solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3)
     R = rot.matrix()
+    from ._fns import rotation_note
+
+    note = rotation_note(data, R)  # names a poorly determined axis and its cause
+    if note:
+        msg = f"{msg}; {note}"
     return RotationEstimate(R=R, q=matrix_to_quat(R), cost=J, iterations=iters, converged=conv, method=method,
                             covariance=C, message=msg, inliers=inl)
 

@@ -236,3 +236,169 @@ def test_fit_pose_covariance_far_from_origin_matches_monte_carlo():
         xi = gtsam.Pose3.Logmap(T_true.between(est.pose3))
         m.append(xi @ np.linalg.solve(est.covariance, xi))
     assert abs(np.mean(m) - 6.0) < 4.5 * np.sqrt(12.0 / K) + 0.03 * 6.0, np.mean(m)
+
+
+# ---------------------------------------------------------------- rotation only
+#
+# r' = R r about the origin: an offset changes the problem (the rotation about
+# the direction of the centroid c is determined |c| / spread times worse than
+# about the others), so the reference is an independent solve of the same
+# offset problem in a better-conditioned form. With V_a = V'_a = sigma_a^2 I,
+# Sigma_a = 2 sigma_a^2 I does not depend on R, and with weights
+# w_a = 1 / (4 sigma_a^2) and weighted centroids c, c' (exact identity):
+#
+#     J(R) = sum_a w_a |(r'_a - c') - R (r_a - c)|^2 + W |c' - R c|^2,
+#
+# a shape term of curvature ~spread^2 and a centroid term of curvature ~|c|^2,
+# minimized by Gauss-Newton with the step from the SVD of the Jacobian
+# (never the normal equations, whose condition is (|c| / spread)^2).
+#
+# Round-off (derived): every residual r'_a - R r_a is computed with an error
+# <= 3 eps (|r_a| + |r'_a|) (3-term dot products; the data themselves are
+# quantised at eps/2 |r|), i.e. |dz| <= 3 eps sqrt(sum_a (|r_a| + |r'_a|)^2 /
+# (2 sigma_a^2)) in whitened units; the stationary point moves by at most
+# |dz| in the metric |A dw| and by |dz| / sigma_min(A) in radians.
+
+
+def rotation_reference(r, rp, sig2, R0, iters=50):
+    """(R, A, z) at the optimum: A the Jacobian of the whitened residual in
+    the left increment, z the residual."""
+    w = 1.0 / (4.0 * sig2)
+    W = w.sum()
+    c = (w[:, None] * r).sum(axis=0) / W
+    cp = (w[:, None] * rp).sum(axis=0) / W
+    d, dp = r - c, rp - cp
+    sw, sW = np.sqrt(2 * w), np.sqrt(2 * W)
+    R = R0
+
+    def system(R):
+        Rd, Rc = d @ R.T, R @ c
+        z = np.concatenate([(sw[:, None] * (dp - Rd)).ravel(), sW * (cp - Rc)])
+        # d(-Exp(x) R y)/dx at 0 = [R y]x
+        K = np.zeros((len(d) + 1, 3, 3))
+        Y = np.vstack([Rd, Rc])
+        K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -Y[:, 2], Y[:, 1], -Y[:, 0]
+        K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = Y[:, 2], -Y[:, 1], Y[:, 0]
+        K *= np.concatenate([sw, [sW]])[:, None, None]
+        return K.reshape(-1, 3), z
+
+    for _ in range(iters):
+        A, z = system(R)
+        step = np.linalg.lstsq(A, -z, rcond=None)[0]
+        R = gtsam.Rot3.Expmap(step).matrix() @ R
+        if np.linalg.norm(A @ step) < 1e-12:
+            break
+    A, z = system(R)
+    return R, A, z
+
+
+def rotation_problem(rng, n, spread, rel_noise, offset):
+    d = rng.uniform(-1, 1, (n, 3)) @ np.diag(rng.uniform(0.3, 1.0, 3)) * spread
+    R = _rotation(rng)
+    sig = rel_noise * spread * rng.uniform(0.3, 3.0, n)
+    r = offset + d
+    rp = r @ R.T + rng.normal(size=(n, 3)) * sig[:, None] * np.sqrt(2.0)
+    V = np.einsum("n,ij->nij", sig**2, np.eye(3))
+    return r, rp, V, sig**2, R
+
+
+def _left_log(Ra, Rb):
+    return gtsam.Rot3.Logmap(gtsam.Rot3(Rb @ Ra.T))
+
+
+def check_rotation_offset(seed, n, spread, rel_noise, offset):
+    rng = np.random.default_rng(seed)
+    r, rp, V, sig2, R_true = rotation_problem(rng, n, spread, rel_noise, offset)
+    R_ref, A, z = rotation_reference(r, rp, sig2, R_true)
+    sv = np.linalg.svd(A, compute_uv=False)
+    dz = 3 * EPS * np.sqrt(np.sum((np.linalg.norm(r, axis=1) + np.linalg.norm(rp, axis=1)) ** 2 / (2 * sig2)))
+    J_ref = 0.5 * float(z @ z)
+    for f in (gr.fns, gr.fit_rotation):
+        est = _fit(f, r, rp, V, V)
+        assert est.converged, (f.__name__, est.message)
+        assert est.covariance is not None
+        dw = _left_log(R_ref, est.R)
+        if f is gr.fns:
+            # FNS's own guarantee: Newton step < 100 tol + 1e-12 rad (tol = 1e-10)
+            assert np.linalg.norm(dw) <= 100 * 1e-10 + 1e-12 + 10 * dz / sv[-1] + 4 * EPS, f.__name__
+        else:
+            tol = max(STATIONARITY_TOL, gr.fit.roundoff_floor(_problem(r, rp, V), gtsam.Rot3(est.R)))
+            assert np.linalg.norm(A @ dw) <= 2 * tol + 10 * dz + 4 * EPS * sv[0], f.__name__
+        # no worse than the reference: J within the round-off of both and the
+        # quadratic change at the measured distance
+        assert est.cost <= J_ref + 0.5 * float(np.linalg.norm(A @ dw)) ** 2 + 10 * dz * np.sqrt(2 * J_ref + 1) + 1e-12
+        if est.method == "gtsam-lm" and EPS * (sv[0] / sv[-1]) ** 2 < 1e-4:
+            # covariance where a dense 3x3 can hold it (condition (sv0 / sv2)^2
+            # below 1e-4 / eps): GTSAM's information equals A^T A (Sigma_a does
+            # not depend on R), evaluated at points |dw| apart; the dense
+            # comparison carries eps cond round-off
+            Ub = est.R.T @ np.linalg.svd(A, full_matrices=False)[2].T  # body-frame axes
+            C_ref = (Ub / np.linalg.svd(A, compute_uv=False) ** 2) @ Ub.T
+            L = np.linalg.cholesky(C_ref)
+            E = np.linalg.solve(L, np.linalg.solve(L, (est.covariance - C_ref).T).T)
+            assert np.abs(E).max() <= 1e-6 + 100 * EPS * (sv[0] / sv[-1]) ** 2, np.abs(E).max()
+
+
+def _problem(r, rp, V):
+    from gtsam_rotfit._validation import validate_pairs
+    from gtsam_rotfit.fit import _Problem
+
+    return _Problem(validate_pairs(r, rp, V, V), pose=False)
+
+
+def _rotation_offsets(max_exp):
+    direction = st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.norm(v) > 0.1)
+    size = st.one_of(st.just(0.0), st.floats(0.0, max_exp).map(lambda k: 10.0**k))
+    return st.tuples(direction, size).map(lambda ds: np.array(ds[0]) / np.linalg.norm(ds[0]) * ds[1])
+
+
+@_settings(20)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(5, 40), spread=st.floats(0.0, 4.0).map(lambda k: 10.0**k),
+       rel_noise=st.floats(-4.0, -2.0).map(lambda k: 10.0**k), offset=_rotation_offsets(8.0))
+def test_rotation_far_from_origin_equals_independent_solve(seed, n, spread, rel_noise, offset):
+    check_rotation_offset(seed, n, spread, rel_noise, offset)
+
+
+@pytest.mark.slow
+@_settings(300)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(3, 200), spread=st.floats(0.0, 4.0).map(lambda k: 10.0**k),
+       rel_noise=st.floats(-5.0, -1.5).map(lambda k: 10.0**k), offset=_rotation_offsets(8.0))
+def test_rotation_far_from_origin_equals_independent_solve_slow(seed, n, spread, rel_noise, offset):
+    check_rotation_offset(seed, n, spread, rel_noise, offset)
+
+
+def _issue_rotation_case():
+    rng = np.random.default_rng(0)
+    r = 1e8 * np.ones((50, 3)) + rng.uniform(-1, 1, (50, 3))
+    return r, r.copy(), np.eye(3) * 1e-4
+
+
+@pytest.mark.parametrize("solver", ["fns", "fit_rotation"])
+def test_issue_example_rotation_at_1e8(solver):
+    """The issue's case: 50 points at 1e8 (1, 1, 1) +- 1 with r' = r exactly.
+    Before: 35 degrees, J = 3.6e4 (J(I) = 0), 'pair covariances spanning more
+    than ~1e14?'. J at the answer is round-off: residuals carry
+    3 eps |r| ~ 1.2e-7 (sd 1e-2), 2J <= N (1.2e-7 / 1e-2)^2 ~ 1e-8."""
+    r, rp, V = _issue_rotation_case()
+    est = _fit(getattr(gr, solver), r, rp, V, V)
+    assert est.converged, est.message
+    assert est.cost < 1e-8
+    # the weak axis: the data's quantisation, eps/2 1.7e8 / 1 (spread) ~ 2e-8 rad
+    assert est.angle < 1e-7
+    assert "spanning" not in est.message
+    assert "the points lie within" in est.message and "from the origin" in est.message
+    assert "[0.57735 0.57735 0.57735]" in est.message.replace("-", "")
+
+
+def test_newton_safeguard_recovers_from_the_blind_svd_start():
+    """From the plain SVD start (42 degrees off about the centroid's axis: the
+    SVD of sum r' r^T cannot see it), the safeguard reaches R = I."""
+    from gtsam_rotfit._svd import _svd_R
+
+    r, rp, V = _issue_rotation_case()
+    R0 = _svd_R(r.T, rp.T)
+    assert np.degrees(np.linalg.norm(gtsam.Rot3.Logmap(gtsam.Rot3(R0)))) > 10
+    est = _fit(gr.fns, r, rp, V, V, initial=R0)
+    assert est.converged, est.message
+    assert est.cost < 1e-8 and est.angle < 1e-7
+    assert "safeguard" in est.message
