@@ -3,10 +3,14 @@
 Two formats are accepted, chosen by the file name's extension.
 
 CSV (``.csv``, ``.txt``)
-    Comma-separated text with one header row naming the columns, then one
-    row per point pair. Lines that are empty or start with ``#`` are ignored
-    (before and after the header). The columns may come in any order; these
-    are required:
+    Delimited text with one header row naming the columns, then one row per
+    point pair. The delimiter is ``,``, ``;`` or a tab, recognised from the
+    header row (the one of those that splits it into known column names).
+    Column names are case-insensitive (``X,Y,Z`` is ``x,y,z``); a trailing
+    delimiter (an empty last column, as spreadsheets write) is ignored.
+    Everything from ``#`` to the end of a line is a comment; lines that are
+    empty or only a comment are ignored (before and after the header). The
+    columns may come in any order; these are required:
 
     ============================================  ==============================
     ``x, y, z``                                   point r_a before the motion
@@ -17,8 +21,11 @@ CSV (``.csv``, ``.txt``)
     covp_yz, covp_zz``
     ============================================  ==============================
 
-    Every cell must be a finite decimal number (``1.5``, ``-2e-3``); extra
-    columns are an error (so that a misspelt name is not silently ignored).
+    Every cell must be a finite decimal number with a decimal point
+    (``1.5``, ``-2e-3``; not the decimal comma ``1,5``); extra columns are an
+    error (so that a misspelt name is not silently ignored). The text must
+    be UTF-8 (with or without a byte-order mark); UTF-16 is rejected with a
+    message saying so.
     Example (two pairs, more are needed for a fit)::
 
         # r' = R r; covariances in m^2
@@ -140,14 +147,17 @@ def read_pairs(path) -> PointPairs:
     return read_csv(p)
 
 
-def _parse_cell(text: str, path, line: int, col: int, name: str) -> float:
+def _parse_cell(text: str, path, line: int, col: int, name: str, delimiter: str = ",") -> float:
     s = text.strip()
     if not s:
         raise FileFormatError(path, f"expected a number in column '{name}', got an empty cell", line, col)
     try:
         v = float(s)
     except ValueError:
-        raise FileFormatError(path, f"expected a number in column '{name}', got {s[:40]!r}", line, col) from None
+        hint = ""
+        if delimiter != "," and "," in s and _is_number(s.replace(",", ".", 1)):
+            hint = " (a decimal comma: expected a decimal point, e.g. 1.5)"
+        raise FileFormatError(path, f"expected a number in column '{name}', got {s[:40]!r}{hint}", line, col) from None
     if not math.isfinite(v):
         raise FileFormatError(path, f"expected a finite number in column '{name}', got {s!r}", line, col)
     return v
@@ -163,37 +173,94 @@ def _sym_from_columns(values: np.ndarray, prefix: str, index: dict) -> np.ndarra
     return C
 
 
+_DELIMITERS = (",", ";", "\t")
+_DELIMITER_NAMES = {",": "','", ";": "';'", "\t": "tab", "|": "'|'", " ": "space"}
+
+
+def _read_text(path: Path) -> str:
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise FileFormatError(path, f"cannot read: {exc.strerror or exc}") from None
+    if raw[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        order = "little" if raw[:2] == b"\xff\xfe" else "big"
+        raise FileFormatError(
+            path, f"expected UTF-8 text, got UTF-16 ({order}-endian byte-order mark): save the file as UTF-8 "
+            "(e.g. 'CSV UTF-8' in a spreadsheet, or iconv -f UTF-16 -t UTF-8)")
+    try:
+        # utf-8-sig: a byte-order mark (Excel's "CSV UTF-8") is not part of the first column name
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise FileFormatError(path, f"expected UTF-8 text, got undecodable bytes at offset {exc.start}") from None
+    nul = text.find("\x00")
+    if nul >= 0 and text.count("\x00") * 4 >= len(text):
+        raise FileFormatError(path, "expected UTF-8 text, got NUL bytes between the characters (UTF-16 "
+                                    "without a byte-order mark?): save the file as UTF-8")
+    return text
+
+
+def _strip_comment(line: str) -> str:
+    """The line up to an inline ``# ...`` comment."""
+    k = line.find("#")
+    return line if k < 0 else line[:k]
+
+
+def _sniff_delimiter(line: str) -> str:
+    """The one of ',', ';', tab that splits the header into the most known
+    column names (ties, and no known name at all: ',')."""
+    def known(d):
+        return sum(c.strip().lower() in CSV_COLUMNS for c in line.split(d))
+    best = max(_DELIMITERS, key=lambda d: (known(d), d == ","))
+    return best if known(best) > 0 else ","
+
+
+def _separators_seen(line: str, expected: str) -> str:
+    """'; found ';' separators' when the line holds other likely delimiters."""
+    seen = [name for d, name in _DELIMITER_NAMES.items() if d != expected and d in line.strip()]
+    if not seen:
+        return ""
+    return f"; found {' and '.join(seen)} separators"
+
+
 def read_csv(path) -> PointPairs:
     """Read the CSV format (see the module docstring)."""
     path = Path(path)
-    try:
-        # utf-8-sig: a byte-order mark (Excel's "CSV UTF-8") is not part of the first column name
-        text = path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise FileFormatError(path, f"expected UTF-8 text, got undecodable bytes at offset {exc.start}") from None
-    except OSError as exc:
-        raise FileFormatError(path, f"cannot read: {exc.strerror or exc}") from None
+    text = _read_text(path)
     header = None
     header_line = 0
+    delimiter = ","
+    trailing = False  # the header ended with an empty column (a trailing delimiter)
     rows: list[list[float]] = []
     lines: list[int] = []
-    reader = csv.reader(text.splitlines())
-    for lineno, cells in enumerate(reader, start=1):
-        if not cells or all(not c.strip() for c in cells) or cells[0].lstrip().startswith("#"):
+    raw_lines = text.splitlines()
+    for lineno, raw in enumerate(raw_lines, start=1):
+        line = _strip_comment(raw)
+        if not line.strip():
             continue
         if header is None:
-            header = [c.strip() for c in cells]
+            delimiter = _sniff_delimiter(line)
+            cells = next(csv.reader([line], delimiter=delimiter))
+            if len(cells) > 1 and not cells[-1].strip():
+                cells, trailing = cells[:-1], True
+            header = [c.strip().lower() for c in cells]
             header_line = lineno
-            _check_header(path, header, lineno)
+            _check_header(path, header, lineno, line, delimiter)
+            continue
+        cells = next(csv.reader([line], delimiter=delimiter))
+        if len(cells) == len(header) + 1 and not cells[-1].strip():
+            cells = cells[:-1]  # a trailing delimiter on this row
+        if all(not c.strip() for c in cells):
             continue
         if len(cells) != len(header):
+            sep = {",": "comma", ";": "semicolon", "\t": "tab"}[delimiter]
             raise FileFormatError(
                 path,
-                f"expected {len(header)} comma-separated values as in the header (line {header_line}), "
-                f"got {len(cells)}" + (" (truncated row?)" if len(cells) < len(header) else ""),
+                f"expected {len(header)} {sep}-separated values as in the header (line {header_line}), "
+                f"got {len(cells)}" + (" (truncated row?)" if len(cells) < len(header) else "")
+                + _separators_seen(line, delimiter),
                 lineno,
             )
-        rows.append([_parse_cell(c, path, lineno, k + 1, header[k]) for k, c in enumerate(cells)])
+        rows.append([_parse_cell(c, path, lineno, k + 1, header[k], delimiter) for k, c in enumerate(cells)])
         lines.append(lineno)
     if header is None:
         raise FileFormatError(path, "expected a header row and point pairs, got an empty file")
@@ -220,12 +287,16 @@ def _is_number(text: str) -> bool:
     return True
 
 
-def _check_header(path, header: list[str], lineno: int) -> None:
+def _check_header(path, header: list[str], lineno: int, line: str = "", delimiter: str = ",") -> None:
     if any(_is_number(name) for name in header):
         k = next(k for k, name in enumerate(header, start=1) if _is_number(name))
         raise FileFormatError(
             path, f"expected a header row naming the columns ({', '.join(CSV_COLUMNS[:3])}, ...), got a number", lineno, k
         )
+    if len(header) == 1 and header[0] not in CSV_COLUMNS:
+        raise FileFormatError(
+            path, f"expected a header row of column names separated by ',', ';' or tab, got {line.strip()[:60]!r}"
+            + _separators_seen(line, delimiter), lineno)
     seen = {}
     for k, name in enumerate(header, start=1):
         if name in seen:

@@ -8,12 +8,15 @@ separators, letters), cells replaced by nasty tokens (nan, inf, 1e400,
 hex, empty, quoted), lines dropped or duplicated, binary garbage -- and
 checks the contract of the command on every result:
 
-- the exit status is 0 (the file still holds a valid problem), 1 (well
-  formed but the estimation cannot be done, e.g. degenerate geometry) or 2
-  (bad input), never a traceback or another status;
-- on failure stdout is empty and stderr is exactly one line,
-  "gtsam-rotfit fit: error: FILE...: message";
-- on success the report is printed and names the number of pairs.
+- the exit status is 0 (the file still holds a valid problem and the
+  estimate converged), 1 (well formed but the estimation cannot be done,
+  e.g. degenerate geometry, or did not converge) or 2 (bad input), never a
+  traceback or another status;
+- on failure stderr is exactly one line, "gtsam-rotfit fit: error:
+  FILE...: message", and stdout is empty, except for a non-converged
+  estimate (status 1), whose report is printed with "converged: NO";
+- on success the report is printed and names the number of pairs;
+- no Python warning line reaches stderr (issue 14).
 """
 
 from __future__ import annotations
@@ -122,13 +125,16 @@ def run_fit(path, *extra):
 
 def check_contract(path, status, out, err):
     assert status in (0, 1, 2), (status, err)
+    # no Python warning reaches the user: non-convergence is said once, in
+    # the report and the exit status (issue 14)
+    assert "Warning" not in err, err
     if status == 0:
         assert "point pairs" in out, out
-        # only the estimator's own ConvergenceWarning may accompany a result
-        stray = [ln for ln in err.splitlines() if "Warning" in ln and "ConvergenceWarning" not in ln]
-        assert not stray, err
+        assert "converged: yes" in out or '"converged": true' in out, out
+        assert err == "", err
     else:
-        assert out == "", out
+        # a non-converged estimate (status 1) is still printed
+        assert out == "" or (status == 1 and ("converged: NO" in out or '"converged": false' in out)), out
         assert err.count("\n") == 1 and err.endswith("\n"), err
         assert err.startswith(f"gtsam-rotfit fit: error: {path}"), err
 

@@ -2,8 +2,9 @@
 
 Parses the arguments, runs the subcommand from :mod:`.runner` (imported only
 then) and turns expected failures into one-line messages with an exit status:
-0 success, 1 the estimation failed (degenerate data, optional dependency
-missing), 2 bad input or usage (as argparse). Unexpected errors keep their
+0 success (for ``fit``: a converged estimate), 1 the estimation failed or
+did not converge (degenerate data, optional dependency missing), 2 bad input
+or usage (as argparse). Unexpected errors keep their
 traceback: they are bugs.
 """
 

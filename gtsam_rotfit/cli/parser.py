@@ -21,7 +21,8 @@ file formats (see gtsam_rotfit.io):
   NPZ  numpy.savez(path, r=(N,3), r_prime=(N,3), cov=(N,3,3) or (3,3),
        cov_prime=(N,3,3) or (3,3))
 with --pose the model is r' = R r + t (same formats).
-exit status: 0 ok, 1 the estimation failed, 2 bad input or usage.
+exit status: 0 a converged estimate, 1 the estimation failed or did not converge
+  (the report is still printed), 2 bad input or usage.
 """
 
 

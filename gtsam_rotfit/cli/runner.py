@@ -136,9 +136,30 @@ def _locate(message: str, pairs, path) -> str:
     return f"{path}: {message}"
 
 
+def _collinear_names(message: str, file: str, csv: bool) -> str:
+    """'All points of `r` ...' -> 'All points x,y,z of FILE ...' (the
+    estimator names its arguments; the command's user knows the file)."""
+    sides = {"`r`": "x,y,z" if csv else "'r'", "`r_prime`": "xp,yp,zp" if csv else "'r_prime'"}
+    for name, cols in sides.items():
+        message = message.replace(f"All points of {name}", f"All points {cols} of {file}")
+    return message
+
+
+def _estimate(gr, method: str, pairs, args):
+    if method == "svd":
+        return gr.svd_rotation(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime)
+    if method == "gtsam-lm":
+        solver = gr.fit_pose if args.pose else gr.fit_rotation
+        return solver(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime)
+    solver = {"fns": gr.fns, "renormalization": gr.renormalization}[method]
+    return solver(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime, tol=args.tol, max_iter=args.max_iter)
+
+
 def fit(args) -> int:
+    import warnings
+
     import gtsam_rotfit as gr
-    from ..exceptions import RotfitError
+    from ..exceptions import ConvergenceWarning, RotfitError
     from ..io import FileFormatError, read_pairs
 
     try:
@@ -152,17 +173,16 @@ def fit(args) -> int:
     method = args.method or ("gtsam-lm" if args.pose else "fns")
     if args.pose and method != "gtsam-lm":
         raise CommandError(f"--pose is estimated by gtsam-lm only, got --method {method}")
+    # non-convergence is reported once, by the report's "converged: NO" and
+    # note (the estimator's message) and the exit status, not also by
+    # Python's warning line with a file path and source line
     try:
-        if method == "svd":
-            est = gr.svd_rotation(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime)
-        elif method == "gtsam-lm":
-            solver = gr.fit_pose if args.pose else gr.fit_rotation
-            est = solver(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime)
-        else:
-            solver = {"fns": gr.fns, "renormalization": gr.renormalization}[method]
-            est = solver(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime, tol=args.tol, max_iter=args.max_iter)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            est = _estimate(gr, method, pairs, args)
     except RotfitError as exc:
-        raise CommandError(f"{args.file}: {exc}", status=1) from None
+        raise CommandError(f"{args.file}: {_collinear_names(str(exc), args.file, pairs.lines is not None)}",
+                           status=1) from None
     except ValueError as exc:
         msg = str(exc)
         for a, b in sorted(rename.items(), key=lambda kv: -len(kv[0])):
@@ -173,6 +193,13 @@ def fit(args) -> int:
         print(json.dumps(report, indent=2))
     else:
         print(_fit_text(report))
+    if not est.converged:
+        # exit status 1 (the help's "the estimation failed"): a script checking
+        # $? must not take a non-converged estimate for a result
+        sys.stdout.flush()
+        print(f"gtsam-rotfit fit: error: {args.file}: the estimation did not converge (see the note); "
+              "the estimate printed may be inaccurate", file=sys.stderr)
+        return 1
     return 0
 
 
