@@ -220,7 +220,8 @@ def _polish(graph, values, trust: float = 0.0):
 # step of s standard deviations (its decrease s^2 / 2) below
 # ~sqrt(2 |z| |dz|), with |dz| the whitened round-off of the residuals
 # (roundoff_floor; e.g. 3e7 m from the origin with 0.6 m noise: ~1e-3 sd),
-# so the polish would stop at the LM result. Below this many standard
+# so the polish would stop at the LM result (used for rotations far from the
+# origin and for the centred pose; elsewhere the polish is unchanged). Below this many standard
 # deviations the step is taken without that test: the quadratic model is
 # exact there to ~1e-3 of the relative noise, and nothing measurable can get
 # worse.
@@ -301,7 +302,9 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
 
 
 def _solve_with(problem: _Problem, x0, robust, lm, min_pairs: int):
-    trust = _FAR_POLISH_TRUST if not problem.pose and far_from_origin(problem.data) else 0.0
+    # (the pose is solved around the centroids, where the same holds at low
+    # noise: e.g. 1e-5 relative noise, LM stopping 5e-6 sd short)
+    trust = _FAR_POLISH_TRUST if problem.pose or far_from_origin(problem.data) else 0.0
     mode = _robust_mode(robust)
     notes = []
     inliers = None

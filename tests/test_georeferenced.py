@@ -22,7 +22,8 @@ Tolerances (derived, not fitted):
   x10 for the first-order approximations.
 - covariances: H = sum A_a^T W_a A_a with A_a = [-R [u_a]x, -R]; moving the
   points by delta changes H relatively by ~2 |delta| / s_min (s_min the
-  smallest RMS extent of the centred points) and moving the linearization
+  middle principal RMS extent of the centred points, a lower bound of
+  their RMS distance from any axis) and moving the linearization
   point by the difference above changes it by ~its size in standard
   deviations times the relative noise; in whitened terms
   |C - C_0|_ij <= tol sqrt(C_ii C_jj) with tol = 10 (2 |delta| / s_min +
@@ -119,7 +120,9 @@ def check_pose_offset(seed, n, spread, rel_noise, o, o_p):
     assert dist <= bound, (dist, bound)
     np.testing.assert_allclose(est.cost, ref.cost, rtol=1e-9 + 10 * bound, atol=0)
     # covariance: the centred one mapped by GTSAM's adjoint
-    s_min = float(np.sqrt(np.linalg.eigvalsh(d.T @ d / n)[0]))
+    # the RMS distance of the points from any axis is at least the middle
+    # principal extent (3 points lie in a plane: the smallest one is 0)
+    s_min = float(np.sqrt(np.linalg.eigvalsh(d.T @ d / n)[1]))
     tol = 10 * (2 * delta / s_min + 2 * STATIONARITY_TOL)
     s = np.sqrt(np.diag(ref.covariance))
     scale = tol * np.outer(np.abs(Ad) @ s, np.abs(Ad) @ s) + 20 * EPS * (np.abs(Ad) @ np.abs(ref.covariance) @ np.abs(Ad).T)
