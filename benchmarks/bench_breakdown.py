@@ -21,10 +21,11 @@ ConvergenceWarning) and silent (``converged=True``).
 Reproduce (from the repository root, package installed):
 
     python benchmarks/bench_breakdown.py                      # N = 100 and 1000
-    python benchmarks/bench_breakdown.py --sizes 100 --trials 20
+    python benchmarks/bench_breakdown.py --sizes 100 --trials 5  # quick look
 
 The figures quoted in docs/reliability.md and the README come from the
-default run (seeds fixed).
+default run (seeds fixed): 20 trials per fraction, 5 for the Cauchy kernel
+at N = 1000 (1000 Python factors, ~5 s a fit).
 """
 
 from __future__ import annotations
@@ -106,8 +107,9 @@ def breakdown(rows, name):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 1000])
-    ap.add_argument("--trials", type=int, default=10)
-    ap.add_argument("--cauchy-trials-1000", type=int, default=3,
+    # the defaults are the run quoted in README.md and docs/reliability.md
+    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--cauchy-trials-1000", type=int, default=5,
                     help="trials for the Cauchy kernel at N >= 1000 (1000 Python factors, ~5 s a fit)")
     ap.add_argument("--json", help="also write the table to this file")
     args = ap.parse_args(argv)

@@ -34,6 +34,8 @@ def _shape(a) -> str:
 
 def as_points(x, name: str, n: int | None = None) -> np.ndarray:
     """Validate an (N, 3) array of finite points; returns a float64 copy."""
+    if x is None:
+        raise ValueError(f"Expected `{name}` to be a numeric array of shape (N, 3), got None")
     try:
         a = np.array(x, dtype=np.float64, copy=True)
     except (TypeError, ValueError) as exc:
@@ -56,6 +58,8 @@ def as_covariances(c, name: str, n: int) -> np.ndarray:
     validation costs a few element-wise passes even at N = 1e5; a shared
     (3, 3) matrix is validated once.
     """
+    if c is None:  # np.asarray(None, float) is a 0-d NaN: say None, not "got ()"
+        raise ValueError(f"Expected `{name}` to be a numeric array of shape ({n}, 3, 3) or (3, 3), got None")
     try:
         a = np.asarray(c, dtype=np.float64)
     except (TypeError, ValueError) as exc:

@@ -230,3 +230,39 @@ def test_csv_utf16_is_an_error_with_a_clear_message(tmp_path, csv_file, encoding
     p.write_bytes(csv_file.read_text().encode(encoding))
     msg = _error(p)
     assert "expected UTF-8 text" in msg and "UTF-16" in msg, msg
+
+
+# ------------------------------------------------------------ small messages
+@pytest.mark.parametrize("which", [0, 1, 2, 3])
+def test_none_argument_is_named_none(which, problem):
+    import gtsam_rotfit as gr
+
+    args = [problem["r"], problem["rp"], problem["V"], problem["Vp"]]
+    names = ["r", "r_prime", "cov", "cov_prime"]
+    args[which] = None
+    for f, extra in ((gr.fns, ()), (gr.fit_rotation, ()), (gr.fit_pose, ()), (gr.kcr_bound, (np.eye(3),))):
+        with pytest.raises(ValueError, match=rf"Expected `{names[which]}` .*got None$"):
+            f(*args, *extra)
+
+
+def test_experiment_help_states_one_default_per_option(capsys):
+    import inspect
+    import re
+
+    from gtsam_rotfit.stereo import paper_scene
+
+    with pytest.raises(SystemExit):
+        main(["experiment", "--help"])
+    out = capsys.readouterr().out
+    text = " ".join(out.split())
+    assert "(default: None)" not in text and "(default: False)" not in text
+    options = re.split(r"\s(?=-{1,2}[a-z])", text)
+    for opt in options:
+        assert opt.count("(default") <= 1, opt
+    assert "(default 0.25:2:0.25)" in text and "(default: all)" in text and "(default 1 2 2)" in text
+    # the scene defaults quoted (literally, so that --help stays light) are paper_scene's
+    sig = inspect.signature(paper_scene).parameters
+    for flag, name in (("--grid-points", "grid_points"), ("--grid-size", "grid_size"), ("--distance", "distance"),
+                       ("--convergence", "convergence_deg")):
+        m = re.search(re.escape(flag) + r" [A-Z_]+ .*?\(default ([0-9.]+)", text)
+        assert m and float(m.group(1)) == float(sig[name].default), (flag, m and m.group(1))

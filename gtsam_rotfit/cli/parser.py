@@ -66,6 +66,18 @@ def _sigmas(text: str) -> list[float]:
     return vals
 
 
+class _DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends "(default: X)" only where the help does not state its default
+    already and there is a default to state (not None or False): one default
+    per option, e.g. not "(default 0.25:2:0.25) (default: None)"."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if "default" in h or action.default is None or action.default is False or action.default is argparse.SUPPRESS:
+            return h
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``gtsam-rotfit`` parser with subcommands ``experiment``, ``plot`` and ``fit``."""
     p = argparse.ArgumentParser(
@@ -83,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
         "rig (800 x 500 px, f = 600 px); pixel noise sigma; 1000 trials per sigma; the SVD, "
         "renormalization, FNS and GTSAM estimates against the KCR bound. Writes results.json, "
         "summary.csv, trials.csv, rms.png (figure 4) and scene.png (figure 2) into OUTPUT.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_DefaultsFormatter,
     )
     e.add_argument("-n", "--trials", type=_positive_int, default=1000, help="trials per noise level")
     e.add_argument("-s", "--sigmas", type=_sigmas, default=None, metavar="SIGMAS",
@@ -98,11 +110,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rotation axis through the origin (default 1 2 2)")
     e.add_argument("--angle", type=float, default=10.0, help="rotation angle, degrees")
     g = e.add_argument_group("scene (gtsam_rotfit.stereo.paper_scene)")
-    g.add_argument("--grid-points", type=_positive_int, default=None, help="grid points per side (odd)")
-    g.add_argument("--grid-size", type=_positive_float, default=None, help="grid side length")
-    g.add_argument("--distance", type=_positive_float, default=None, help="distance of the cameras from the origin")
+    g.add_argument("--grid-points", type=_positive_int, default=None, help="grid points per side (odd) (default 11, the paper's)")
+    g.add_argument("--grid-size", type=_positive_float, default=None, help="grid side length (default 10)")
+    g.add_argument("--distance", type=_positive_float, default=None, help="distance of the cameras from the origin (default 20)")
     g.add_argument("--convergence", type=_positive_float, default=None,
-                   help="angle between the lines of sight, degrees")
+                   help="angle between the lines of sight, degrees (default 10)")
     e.add_argument("--no-plot", action="store_true", help="do not draw the figures")
     e.add_argument("--progress", dest="progress", action="store_true", default=None,
                    help="show a progress bar (default: when stderr is a terminal)")
