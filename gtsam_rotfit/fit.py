@@ -196,7 +196,7 @@ def stationarity(graph, values) -> tuple[float, gtsam.VectorValues]:
     except RuntimeError:  # indeterminate system: no step, not stationary
         return float("inf"), None
     g0 = gfg.gradientAtZero()
-    return float(np.sqrt(max(-g0.dot(delta), 0.0))), delta
+    return float(np.sqrt(max(-g0.dot(delta), 0.0))) + 0.0, delta  # + 0.0: no "-0"
 
 
 def _polish(graph, values, trust: float = 0.0):
