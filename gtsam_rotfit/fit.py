@@ -118,28 +118,23 @@ def _values(value) -> gtsam.Values:
 
 
 def roundoff_floor(problem, x) -> float:
-    """The size, in standard deviations, below which the Gauss-Newton step is
-    round-off: each residual e_a = r'_a - R r_a (- t) is computed with an
-    error <= 3 eps (|r_a| + |r'_a| + |t|) (3-term dot products), i.e. in
+    """The size, in standard deviations, below which the Gauss-Newton step of
+    a rotation is round-off: each residual e_a = r'_a - R r_a is computed
+    with an error <= 3 eps (|r_a| + |r'_a|) (3-term dot products), i.e. in
     whitened units <= that / sqrt(lambda_min(Sigma_a)); the step, the
-    projection of the whitened residual onto the 3 (6) columns of the
-    Jacobian, moves by at most the norm of that error. Negligible near the
-    origin (far below ``STATIONARITY_TOL``), it exceeds it for points far
-    from the origin with small noise (e.g. 1.7e8 from the origin with 1 cm
-    noise: ~2e-5 sd; the pose is solved around the centroids, so there
-    |r_a| is the spread)."""
+    projection of the whitened residual onto the 3 columns of the Jacobian,
+    moves by at most the norm of that error. It exceeds ``STATIONARITY_TOL``
+    for points far from the origin with small noise (e.g. 1.7e8 from the
+    origin with 1 cm noise: ~2e-5 sd), and is applied only there (0
+    otherwise: near the origin the stopping rule is STATIONARITY_TOL's
+    alone, and the pose is solved around the centroids)."""
     d = problem.data
     if problem.pose or not far_from_origin(d):
-        # applied where it is needed: the pose is solved around the centroids,
-        # and near the origin the stopping rule is STATIONARITY_TOL's alone
         return 0.0
-    if problem.pose:
-        R, t = x.rotation().matrix(), float(np.abs(np.asarray(x.translation())).max())
-    else:
-        R, t = x.matrix(), 0.0
+    R = x.matrix()
     Sigma = d.Vp + la.congruence_matrix(R) @ d.V
     lam = np.linalg.eigvalsh(la.from_sym6(Sigma))[:, 0]
-    mag = np.linalg.norm(d.r, axis=0) + np.linalg.norm(d.rp, axis=0) + t
+    mag = np.linalg.norm(d.r, axis=0) + np.linalg.norm(d.rp, axis=0)
     with np.errstate(divide="ignore", invalid="ignore"):
         floor = 3.0 * np.finfo(float).eps * np.sqrt(np.sum(mag**2 / lam))
     return float(floor) if np.isfinite(floor) else 0.0
@@ -220,11 +215,11 @@ def _polish(graph, values, trust: float = 0.0):
 # step of s standard deviations (its decrease s^2 / 2) below
 # ~sqrt(2 |z| |dz|), with |dz| the whitened round-off of the residuals
 # (roundoff_floor; e.g. 3e7 m from the origin with 0.6 m noise: ~1e-3 sd),
-# so the polish would stop at the LM result (used for rotations far from the
-# origin and for the centred pose; elsewhere the polish is unchanged). Below this many standard
+# so the polish would stop at the LM result. Below this many standard
 # deviations the step is taken without that test: the quadratic model is
 # exact there to ~1e-3 of the relative noise, and nothing measurable can get
-# worse.
+# worse. Used for rotations far from the origin and for the centred pose
+# (where low noise shows the same); elsewhere the polish is unchanged.
 _FAR_POLISH_TRUST = 1e-3
 
 
@@ -523,7 +518,15 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     Returns
     -------
     PoseEstimate
-        ``covariance`` in GTSAM's Pose3 tangent (omega, v).
+        ``covariance`` in GTSAM's Pose3 tangent (omega, v), in the caller's
+        frame.
+
+    Notes
+    -----
+    The motion is solved around the centroids of both sides
+    (:func:`centre_pose_data`) and mapped back exactly
+    (:func:`pose_from_centred`), so georeferenced coordinates (1e5..1e7 m
+    from the origin) are as well-conditioned as centred ones.
     """
     data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
     # solved around the centroids (centre_pose_data), reported in the caller's frame
