@@ -405,3 +405,37 @@ def test_newton_safeguard_recovers_from_the_blind_svd_start():
     assert est.converged, est.message
     assert est.cost < 1e-8 and est.angle < 1e-7
     assert "safeguard" in est.message
+
+
+@pytest.mark.parametrize("offset", [1e6, 1e8])
+def test_rotation_far_from_origin_anisotropic_covariances(offset):
+    """Anisotropic, randomly oriented covariances (condition 100), where the
+    exact split of the reference does not apply: both solvers converge,
+    agree in J to its round-off, and J is not above J at the true rotation
+    (the ML minimum cannot be)."""
+    from gtsam_rotfit._cost import cost
+    from gtsam_rotfit._validation import validate_pairs
+
+    rng = np.random.default_rng(int(offset) % 1000 + 7)
+    n = 40
+    d = rng.uniform(-5, 5, (n, 3))
+    R = _rotation(rng)
+    o = offset * np.array([0.2, -0.7, 0.68])
+    Q = np.stack([_rotation(rng) for _ in range(2 * n)])
+    D = np.diag([1e-4, 1e-3, 1e-2]) ** 2
+    V, Vp = Q[:n] @ D @ Q[:n].transpose(0, 2, 1), Q[n:] @ D @ Q[n:].transpose(0, 2, 1)
+    r_true = o + d
+    noise_r = np.einsum("nij,nj->ni", np.linalg.cholesky(V), rng.normal(size=(n, 3)))
+    noise_p = np.einsum("nij,nj->ni", np.linalg.cholesky(Vp), rng.normal(size=(n, 3)))
+    r, rp = r_true + noise_r, r_true @ R.T + noise_p
+    a = _fit(gr.fns, r, rp, V, Vp)
+    b = _fit(gr.fit_rotation, r, rp, V, Vp)
+    assert a.converged and b.converged, (a.message, b.message)
+    J_true = cost(validate_pairs(r, rp, V, Vp), R)
+    # J's round-off: |z| |dz| with |dz| <= 3 eps sqrt(sum (|r| + |r'|)^2 / lambda_min)
+    dz = 3 * EPS * np.sqrt(np.sum((np.linalg.norm(r, axis=1) + np.linalg.norm(rp, axis=1)) ** 2 / (2 * 1e-8)))
+    slack = 10 * dz * np.sqrt(2 * J_true) + 1e-12
+    assert a.cost <= J_true + slack and b.cost <= J_true + slack
+    assert abs(a.cost - b.cost) <= slack
+    if offset >= 1e8:
+        assert "from the origin" in a.message and "from the origin" in b.message
