@@ -41,18 +41,19 @@ import gtsam
 import numpy as np
 from scipy.stats import chi2, gamma
 
+from . import _linalg as la
+from ._cost import far_from_origin
 from ._validation import PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
 from .exceptions import ConvergenceWarning, DegenerateGeometryError
 from .factors import PointPairFactor, PointSetFactor
 from .pose_estimate import PoseEstimate
 from .pose_factors import PosePointPairFactor, PosePointSetFactor
-from . import _linalg as la
-from ._rotation import matrix_to_quat
+from ._rotation import matrix_to_quat, skew
 from .result import RotationEstimate
 from .robust import GncTlsParams, gnc_tls
 
 __all__ = ["fit_rotation", "fit_pose", "default_lm_params", "kept_chi_square_range", "roundoff_floor",
-           "STATIONARITY_TOL"]
+           "STATIONARITY_TOL", "centre_pose_data", "pose_from_centred"]
 
 # The estimate counts as converged when the remaining Gauss-Newton step is
 # below this many standard deviations of the estimate (sqrt(delta^T H delta)),
@@ -128,16 +129,81 @@ def _values(value) -> gtsam.Values:
     return v
 
 
+def _far_rotation_floor(problem, x) -> float:
+    """The size, in standard deviations, below which the Gauss-Newton step of
+    a rotation is round-off: each residual e_a = r'_a - R r_a is computed
+    with an error <= 3 eps (|r_a| + |r'_a|) (3-term dot products), i.e. in
+    whitened units <= that / sqrt(lambda_min(Sigma_a)); the step, the
+    projection of the whitened residual onto the 3 columns of the Jacobian,
+    moves by at most the norm of that error. It exceeds ``STATIONARITY_TOL``
+    for points far from the origin with small noise (e.g. 1.7e8 from the
+    origin with 1 cm noise: ~2e-5 sd), and is applied only there (0
+    otherwise: near the origin the stopping rule is STATIONARITY_TOL's
+    alone, and the pose is solved around the centroids)."""
+    d = problem.data
+    if problem.pose or not far_from_origin(d):
+        return 0.0
+    R = x.matrix()
+    Sigma = d.Vp + la.congruence_matrix(R) @ d.V
+    lam = np.linalg.eigvalsh(la.from_sym6(Sigma))[:, 0]
+    mag = np.linalg.norm(d.r, axis=0) + np.linalg.norm(d.rp, axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        floor = 3.0 * np.finfo(float).eps * np.sqrt(np.sum(mag**2 / lam))
+    return float(floor) if np.isfinite(floor) else 0.0
+
+
+def _gaussian_optimize(gfg: gtsam.GaussianFactorGraph) -> gtsam.VectorValues:
+    """The Gauss-Newton step by GTSAM's Cholesky, or, where that reports an
+    indeterminate system, by QR on the Jacobian itself: the normal equations
+    square its condition number, which for points far from the origin (the
+    rotation about the direction of their centroid determined |c| / spread
+    times worse than about the others) exceeds what Cholesky accepts long
+    before the Jacobian loses its digits (relative error eps |c| / spread)."""
+    try:
+        return gfg.optimize()
+    except RuntimeError:
+        return gfg.optimize(gtsam.EliminateQR)
+
+
+class _LinearSolver:
+    """Use GTSAM's multifrontal QR in ``lm`` while active (restored after),
+    when ``qr`` and the caller had left the default Cholesky."""
+
+    def __init__(self, lm: gtsam.LevenbergMarquardtParams, qr: bool):
+        self.lm = lm
+        self.prev = lm.getLinearSolverType()
+        self.active = qr and self.prev == "MULTIFRONTAL_CHOLESKY"
+
+    def __enter__(self):
+        if self.active:
+            self.lm.setLinearSolverType("MULTIFRONTAL_QR")
+        return self
+
+    def __exit__(self, *exc):
+        if self.active:
+            self.lm.setLinearSolverType(self.prev)
+        return False
+
+
+def _cholesky_fails(graph, value) -> bool:
+    """Whether GTSAM's Cholesky rejects the linearized system at ``value``."""
+    try:
+        graph.linearize(_values(value)).optimize()
+    except RuntimeError:
+        return True
+    return False
+
+
 def stationarity(graph, values) -> tuple[float, gtsam.VectorValues]:
     """The Gauss-Newton step delta at ``values`` and its size in standard
     deviations, sqrt(delta^T H delta) = sqrt(-g^T delta) (no cancellation)."""
     gfg = graph.linearize(values)
     try:
-        delta = gfg.optimize()
+        delta = _gaussian_optimize(gfg)
     except RuntimeError:  # indeterminate system: no step, not stationary
         return float("inf"), None
     g0 = gfg.gradientAtZero()
-    return float(np.sqrt(max(-g0.dot(delta), 0.0))), delta
+    return float(np.sqrt(max(-g0.dot(delta), 0.0))) + 0.0, delta  # + 0.0: no "-0"
 
 
 def roundoff_floor(data: PairData, R: np.ndarray, t=None, weights=None) -> tuple[float, float]:
@@ -226,10 +292,11 @@ def _roundoff_floor(data, R, t, weights):
     return floor, float(np.sum(w * nrm(p, axis=1) * c))
 
 
-def _polish(graph, values, floor_of):
+def _polish(graph, values, floor_of, trust: float = 0.0):
     """Gauss-Newton steps from the LM result while they do not raise the
-    error beyond its round-off, until the step is below _POLISH_TOL or the
-    round-off floor. Returns (values, s, steps, floor)."""
+    error beyond its round-off (steps below ``trust`` standard deviations are
+    taken regardless), until the step is below _POLISH_TOL or the round-off
+    floor. Returns (values, s, steps, floor)."""
     s, delta = stationarity(graph, values)
     floor, J_slack = floor_of(values)
     steps = 0
@@ -237,8 +304,8 @@ def _polish(graph, values, floor_of):
         cand = values.retract(delta)
         J0, J1 = graph.error(values), graph.error(cand)
         # accept a decrease, or a change within the round-off of J (at least
-        # a few ulps of each of its positive terms)
-        if not (J1 <= J0 + max(_FLOOR_FACTOR * J_slack, 1e-13 * abs(J0))):
+        # a few ulps of each of its positive terms), or a step below `trust`
+        if not (J1 <= J0 + max(_FLOOR_FACTOR * J_slack, 1e-13 * abs(J0)) or s <= trust):
             break
         values, steps = cand, steps + 1
         s, delta = stationarity(graph, values)
@@ -246,22 +313,57 @@ def _polish(graph, values, floor_of):
     return values, s, steps, floor
 
 
-def _optimize(graph, initial_value, lm, floor_of):
+# For points far from the origin the error J cannot resolve a Gauss-Newton
+# step of s standard deviations (its decrease s^2 / 2) below
+# ~sqrt(2 |z| |dz|), with |dz| the whitened round-off of the residuals
+# (_far_rotation_floor; e.g. 3e7 m from the origin with 0.6 m noise: ~1e-3 sd),
+# so the polish would stop at the LM result. Below this many standard
+# deviations the step is taken without that test: the quadratic model is
+# exact there to ~1e-3 of the relative noise, and nothing measurable can get
+# worse. Used for rotations far from the origin and for the centred pose
+# (where low noise shows the same); elsewhere the polish is unchanged.
+_FAR_POLISH_TRUST = 1e-3
+
+
+def _optimize(graph, initial_value, lm, floor_of, trust: float = 0.0):
     opt = gtsam.LevenbergMarquardtOptimizer(graph, _values(initial_value), lm)
     values = opt.optimize()
     iters = int(opt.iterations())
     if iters >= lm.getMaxIterations():  # respect the iteration budget: no polish
         s, _ = stationarity(graph, values)
         return values, iters, s, 0, floor_of(values)[0]
-    values, s, steps, floor = _polish(graph, values, floor_of)
+    values, s, steps, floor = _polish(graph, values, floor_of, trust)
     return values, iters, s, steps, floor
+
+
+def _gtsam_failure(exc: Exception) -> str:
+    """GTSAM's exception in the package's words: its text is multi-line and
+    names the variable by its raw key, which means nothing to the caller."""
+    text = str(exc)
+    if "Indeterminate" in text or "ndeterminate" in text:
+        return "the information matrix is numerically singular (GTSAM: indeterminate linear system)"
+    first = next((line.strip() for line in text.splitlines() if line.strip()), type(exc).__name__)
+    return f"GTSAM: {first[:200]}"
+
+
+# With the covariance from the SVD of the Jacobian A (one key), the system
+# is singular when sigma_min / sigma_max <= this: sigma_min then keeps fewer
+# than ~2 digits (its absolute error is ~eps sigma_max).
+_JACOBIAN_RTOL = 1e-13
 
 
 def _marginal(graph, values):
     try:
         return gtsam.Marginals(graph, values).marginalCovariance(_KEY), ""
     except RuntimeError as exc:
-        return None, f"; Marginals failed ({exc})"
+        # GTSAM's Marginals factor the information (condition squared); the
+        # Jacobian of the one key keeps the digits (see _gaussian_optimize)
+        A, _ = graph.linearize(values).jacobian()
+        _, sv, Vt = np.linalg.svd(A, full_matrices=False)
+        if not (sv.size and sv[-1] > _JACOBIAN_RTOL * sv[0]):
+            return None, f"; no covariance: {_gtsam_failure(exc)}"
+        C = (Vt.T / sv**2) @ Vt
+        return 0.5 * (C + C.T), ""
 
 
 class _Problem:
@@ -348,12 +450,20 @@ def _kernel_weights(kernel, problem: _Problem):
 
 def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
     """Returns (x, cost, iterations, converged, covariance, message, inliers, method)."""
+    with _LinearSolver(lm, _cholesky_fails(_graph([problem.base]), x0)):
+        return _solve_with(problem, x0, robust, lm, min_pairs)
+
+
+def _solve_with(problem: _Problem, x0, robust, lm, min_pairs: int):
+    # (the pose is solved around the centroids, where the same holds at low
+    # noise: e.g. 1e-5 relative noise, LM stopping 5e-6 sd short)
+    trust = _FAR_POLISH_TRUST if problem.pose or far_from_origin(problem.data) else 0.0
     mode = _robust_mode(robust)
     notes = []
     inliers = None
     if mode is None:
         graph = _graph([problem.base])
-        values, iters, s, steps, floor = _optimize(graph, x0, lm, problem.floor_of())
+        values, iters, s, steps, floor = _optimize(graph, x0, lm, problem.floor_of(), trust)
         converged = True
         method = "gtsam-lm"
     elif isinstance(mode, GncTlsParams):
@@ -361,7 +471,7 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
 
         def solve(w, x):
             g = _graph([problem.base.with_weights(w)])
-            vals, it, _, _, _ = _optimize(g, x, lm, problem.floor_of(w))
+            vals, it, _, _, _ = _optimize(g, x, lm, problem.floor_of(w), trust)
             total[0] += it
             return problem.get(vals)
 
@@ -369,7 +479,7 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
         res = gnc_tls(solve, problem.distances, x_ls, problem.data.n, mode, min_pairs)
         w_in = res.inliers.astype(float)
         graph = _graph([problem.base.with_weights(w_in)])
-        values, iters, s, steps, floor = _optimize(graph, res.state, lm, problem.floor_of(w_in))
+        values, iters, s, steps, floor = _optimize(graph, res.state, lm, problem.floor_of(w_in), trust)
         iters += total[0]
         converged = res.converged
         inliers = res.inliers
@@ -377,7 +487,7 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
         method = "gtsam-lm+gnc-tls"
     else:
         graph = _graph(problem.pair_factors(mode))
-        values, iters, s, steps, floor = _optimize(graph, x0, lm, problem.floor_of(_kernel_weights(mode, problem)))
+        values, iters, s, steps, floor = _optimize(graph, x0, lm, problem.floor_of(_kernel_weights(mode, problem)), trust)
         converged = True
         method = "gtsam-lm+robust"
         x = problem.get(values)
@@ -418,7 +528,9 @@ def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
     notes.insert(0, f"LM: {iters} iterations{' (the maximum)' if hit_max else ''}, "
                     f"{steps} Gauss-Newton polish steps, remaining step {s:.2g} standard deviations"
                     + (f" (at the round-off floor {floor_tol:.2g} of these data: stopped there)" if at_floor else ""))
-    tol = max(STATIONARITY_TOL, floor_tol)
+    # (far from the origin the dense information may be too ill-conditioned
+    # for roundoff_floor: _far_rotation_floor bounds the step's round-off there)
+    tol = max(STATIONARITY_TOL, floor_tol, _far_rotation_floor(problem, problem.get(values)))
     if not (s <= tol and np.isfinite(graph.error(values))):
         converged = False
         why = "the linearized system is indeterminate" if not np.isfinite(s) else (
@@ -501,6 +613,11 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
     problem = _Problem(data, pose=False)
     rot, J, iters, conv, C, msg, inl, method = _solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3)
     R = rot.matrix()
+    from ._fns import rotation_note
+
+    note = rotation_note(data, R)  # names a poorly determined axis and its cause
+    if note:
+        msg = f"{msg}; {note}"
     return RotationEstimate(R=R, q=matrix_to_quat(R), cost=J, iterations=iters, converged=conv, method=method,
                             covariance=C, message=msg, inliers=inl)
 
@@ -521,6 +638,57 @@ def centroid_pose(r, r_prime, cov, cov_prime):
         warnings.simplefilter("ignore", ConvergenceWarning)
         R = np.array(fns(r - c, rp - cp, cov, cov_prime).R)
     return R, cp - R @ c
+
+
+def centre_pose_data(data: PairData) -> tuple[PairData, np.ndarray, np.ndarray]:
+    """The pairs in a well-conditioned frame for the pose problem.
+
+    Returns (centred data, c, c') with u_a = r_a - c, u'_a = r'_a - c' and c,
+    c' the plain centroids. The pose cost depends on the origin only through
+    the parameterization: r' = R r + t is u' = R u + t_c with
+    t_c = R c + t - c' (:func:`pose_from_centred`), and the covariances do not
+    move. Far from the origin (georeferenced data, |c| ~ 1e5..1e7 m for a
+    cloud of metres) the information in GTSAM's tangent (omega, v) has a
+    condition number ~ (|c| / spread)^2, beyond what GTSAM's Cholesky
+    accepts; around the centroid it is ~ spread^2 in the units of the
+    points. Subtracting c costs at most eps/2 |u_a| per coordinate, below the
+    eps/2 |r_a| with which r_a itself is stored.
+    """
+    c = data.r.mean(axis=1, keepdims=True)
+    cp = data.rp.mean(axis=1, keepdims=True)
+    return PairData(data.r - c, data.rp - cp, data.V, data.Vp), c[:, 0], cp[:, 0]
+
+
+def pose_to_centred(R: np.ndarray, t: np.ndarray, c: np.ndarray, cp: np.ndarray) -> np.ndarray:
+    """t_c = R c + t - c' of the pose (R, t) in the centred frame."""
+    return R @ c + t - cp
+
+
+def pose_from_centred(R: np.ndarray, t_c: np.ndarray, cov_c, c: np.ndarray, cp: np.ndarray):
+    r"""(R, t, covariance) in the caller's frame from the centred solution.
+
+    T = A_{c'} T_c A_c^{-1} with A_c the translation by c, so t = t_c + c' - R c,
+    and for every tangent vector xi_c (exactly, not only to first order)
+
+    .. math:: A_{c'} T_c \mathrm{Exp}(\xi_c) A_c^{-1} = T \mathrm{Exp}(\mathrm{Ad}_{A_c} \xi_c),
+              \qquad \mathrm{Ad}_{A_c} = \begin{pmatrix} I & 0 \\ [c]_\times & I \end{pmatrix}
+
+    (GTSAM's Pose3 adjoint [[R, 0], [[t]x R, R]] at R = I, t = c): omega is
+    unchanged and v = v_c + c x omega_c. The cost is the same function of the
+    motion in both frames, so the Gauss-Newton information maps as
+    Ad^-T H_c Ad^-1 and the covariance (omega, v) as Ad C_c Ad^T, exactly
+    (tests/test_georeferenced.py checks Ad against a numerical derivative
+    and C against GTSAM's Marginals in the caller's frame where those are
+    well-conditioned, and against Monte Carlo). The centre c' of r' does not
+    enter.
+    """
+    t = t_c + cp - R @ c
+    if cov_c is None:
+        return R, t, None
+    Ad = np.eye(6)
+    Ad[3:, :3] = skew(c)
+    C = Ad @ np.asarray(cov_c) @ Ad.T
+    return R, t, 0.5 * (C + C.T)
 
 
 def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None) -> PoseEstimate:
@@ -546,25 +714,37 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     Returns
     -------
     PoseEstimate
-        ``covariance`` in GTSAM's Pose3 tangent (omega, v).
+        ``covariance`` in GTSAM's Pose3 tangent (omega, v), in the caller's
+        frame.
+
+    Notes
+    -----
+    The motion is solved around the centroids of both sides
+    (:func:`centre_pose_data`) and mapped back exactly
+    (:func:`pose_from_centred`), so georeferenced coordinates (1e5..1e7 m
+    from the origin) are as well-conditioned as centred ones.
     """
     data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
+    # solved around the centroids (centre_pose_data), reported in the caller's frame
+    centred, c, cp = centre_pose_data(data)
     # a pose is unobservable when the points are collinear (any line)
-    c, cp = data.r.mean(axis=1, keepdims=True), data.rp.mean(axis=1, keepdims=True)
-    check_sides_not_collinear(data.r - c, data.rp - cp, centred=True)
+    check_sides_not_collinear(centred.r, centred.rp, centred=True)
     lm = _lm_params(params)
     _robust_mode(robust)
     if initial is None:
-        R0, t0 = centroid_pose(data.r.T, data.rp.T, cov, cov_prime)
-        T0 = gtsam.Pose3(gtsam.Rot3(R0), t0)
+        R0, t0 = centroid_pose(centred.r.T, centred.rp.T, cov, cov_prime)
     elif isinstance(initial, gtsam.Pose3):
-        T0 = initial
+        R0, t0 = initial.rotation().matrix(), pose_to_centred(initial.rotation().matrix(),
+                                                               np.asarray(initial.translation(), float), c, cp)
     else:
         a = np.asarray(initial, dtype=float)
         if a.shape != (4, 4):
             raise ValueError(f"Expected `initial` to be a gtsam.Pose3 or a 4x4 matrix, got shape {a.shape}")
-        T0 = gtsam.Pose3(gtsam.Rot3(as_rotation_matrix(a[:3, :3], "initial")), a[:3, 3])
-    problem = _Problem(data, pose=True)
-    T, J, iters, conv, C, msg, inl, method = _solve(problem, T0, robust, lm, min_pairs=3)
-    return PoseEstimate(R=T.rotation().matrix(), t=np.asarray(T.translation()), cost=J, iterations=iters,
-                        converged=conv, method=method, covariance=C, message=msg, inliers=inl)
+        R0 = as_rotation_matrix(a[:3, :3], "initial")
+        t0 = pose_to_centred(R0, a[:3, 3], c, cp)
+    problem = _Problem(centred, pose=True)
+    T, J, iters, conv, C, msg, inl, method = _solve(problem, gtsam.Pose3(gtsam.Rot3(R0), t0), robust, lm,
+                                                    min_pairs=3)
+    R, t, C = pose_from_centred(T.rotation().matrix(), np.asarray(T.translation()), C, c, cp)
+    return PoseEstimate(R=R, t=t, cost=J, iterations=iters, converged=conv, method=method, covariance=C,
+                        message=msg, inliers=inl)
