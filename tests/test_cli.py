@@ -222,7 +222,7 @@ def test_fit_tol_and_max_iter_are_passed_to_the_iterative_methods(csv_file, prob
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", gr.ConvergenceWarning)
         ref = getattr(gr, method)(problem["r"], problem["rp"], problem["V"], problem["Vp"], tol=1e-3, max_iter=2)
-    assert status == 0 and doc["method"] == method
+    assert status == (0 if ref.converged else 1) and doc["method"] == method  # exit 1: not converged
     assert np.allclose(doc["matrix"], ref.R, atol=1e-15) and doc["iterations"] == ref.iterations
     assert doc["converged"] is ref.converged and doc["message"] == ref.message
 
@@ -243,7 +243,7 @@ def test_fit_max_iter_is_the_lm_iteration_limit_of_gtsam_lm(csv_file, problem, p
         warnings.simplefilter("ignore", gr.ConvergenceWarning)
         ref = (gr.fit_pose if pose else gr.fit_rotation)(problem["r"], problem["rp"], problem["V"], problem["Vp"],
                                                          params=lm)
-    assert status == 0 and doc["method"] == "gtsam-lm"
+    assert status == (0 if ref.converged else 1) and doc["method"] == "gtsam-lm"  # exit 1: not converged
     assert doc["iterations"] == ref.iterations <= 1 and doc["message"] == ref.message
     if pose:  # the centroid start is not the optimum: LM uses its one iteration
         assert "LM: 1 iterations (the maximum)" in doc["message"]

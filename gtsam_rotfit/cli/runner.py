@@ -136,6 +136,15 @@ def _locate(message: str, pairs, path) -> str:
     return f"{path}: {message}"
 
 
+def _collinear_names(message: str, file: str, csv: bool) -> str:
+    """'All points of `r` ...' -> 'All points x,y,z of FILE ...' (the
+    estimator names its arguments; the command's user knows the file)."""
+    sides = {"`r`": "x,y,z" if csv else "'r'", "`r_prime`": "xp,yp,zp" if csv else "'r_prime'"}
+    for name, cols in sides.items():
+        message = message.replace(f"All points of {name}", f"All points {cols} of {file}")
+    return message
+
+
 def _fit_options(method: str, args) -> dict:
     """The keyword arguments of the estimator for --tol and --max-iter;
     an option the method has no use for is a usage error, not ignored."""
@@ -163,7 +172,9 @@ def _fit_options(method: str, args) -> dict:
 
 
 def fit(args) -> int:
-    from ..core.exceptions import RotfitError
+    import warnings
+
+    from ..core.exceptions import ConvergenceWarning, RotfitError
     from ..io import FileFormatError, read_pairs
 
     method = args.method or ("gtsam-lm" if args.pose else "fns")
@@ -178,10 +189,16 @@ def fit(args) -> int:
     rename = {"`r`": "x,y,z", "`r_prime`": "xp,yp,zp", "`cov`": "cov_*", "`cov_prime`": "covp_*"}
     if pairs.lines is None:
         rename = {"`r`": "'r'", "`r_prime`": "'r_prime'", "`cov`": "'cov'", "`cov_prime`": "'cov_prime'"}
+    # non-convergence is reported once, by the report's "converged: NO" and
+    # note (the estimator's message) and the exit status, not also by
+    # Python's warning line with a file path and source line
     try:
-        est = _estimator(method, args.pose)(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime, **options)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            est = _estimator(method, args.pose)(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime, **options)
     except RotfitError as exc:
-        raise CommandError(f"{args.file}: {exc}", status=1) from None
+        raise CommandError(f"{args.file}: {_collinear_names(str(exc), args.file, pairs.lines is not None)}",
+                           status=1) from None
     except ValueError as exc:
         msg = str(exc)
         for a, b in sorted(rename.items(), key=lambda kv: -len(kv[0])):
@@ -192,6 +209,13 @@ def fit(args) -> int:
         print(json.dumps(report, indent=2))
     else:
         print(_fit_text(report))
+    if not est.converged:
+        # exit status 1 (the help's "the estimation failed"): a script checking
+        # $? must not take a non-converged estimate for a result
+        sys.stdout.flush()
+        print(f"gtsam-rotfit fit: error: {args.file}: the estimation did not converge (see the note); "
+              "the estimate printed may be inaccurate", file=sys.stderr)
+        return 1
     return 0
 
 
