@@ -14,9 +14,11 @@ import numpy as np
 import pytest
 
 import gtsam_rotfit as gr
-from gtsam_rotfit import _fns, _linalg as la
-from gtsam_rotfit._quaternion_form import anchor, moment, residual, weights
-from gtsam_rotfit._validation import validate_pairs
+from gtsam_rotfit.estimators import fns as _fns
+from gtsam_rotfit.estimators.iteration import unweighted_start
+from gtsam_rotfit.core import linalg as la
+from gtsam_rotfit.estimators.quaternion_form import anchor, moment, residual, weights
+from gtsam_rotfit.core.validation import validate_pairs
 
 from helpers import angle_between, make_problem, ml_reference, random_rotation, rotation_about
 
@@ -112,19 +114,41 @@ def test_fns_with_one_side_noise_free_equals_safeguard_optimum():
     p = make_problem(rng)
     V = np.zeros_like(p["V"])
     est = gr.fns(p["X"], p["rp"], V, p["Vp"])
-    from gtsam_rotfit import _newton
+    from gtsam_rotfit.estimators import newton
 
     data = validate_pairs(p["X"], p["rp"], V, p["Vp"])
-    R_gn, t, _, ok = _newton.minimize(data, gr.svd_rotation(p["X"], p["rp"]).R, tol=1e-13)
-    assert ok and est.converged
-    assert angle_between(est.R, R_gn) < 1e-9
-    assert est.cost == pytest.approx(t.J, rel=1e-12)
+    gn = newton.minimize(data, gr.svd_rotation(p["X"], p["rp"]).R, tol=1e-13)
+    assert gn.converged and est.converged
+    assert angle_between(est.R, gn.R) < 1e-9
+    assert est.cost == pytest.approx(gn.terms.J, rel=1e-12)
 
 
 def _J_of_q(a, q):
     Xq = residual(a, q)
     p = la.matvec(weights(a, q), Xq)
     return 0.5 * float(np.einsum("ij,ij->", p, Xq))
+
+
+@pytest.mark.parametrize("q0", [1.0, 0.5, 1e-3])
+def test_quaternion_form_cost_is_the_two_sided_mahalanobis_cost(q0):
+    """docs/derivations.md, section 1: X_a q = A (r'_a - R r_a) with
+    A = q0 I - [q_l]x, V_a(q) = A Sigma_a A^T, so J of eq. (18) equals the
+    rotation form 1/2 sum e^T (V0' + R V0 R^T)^-1 e for every q0 != 0 (here
+    down to q0 = 1e-3, 179.9 degrees). Round-off: V_a has condition ~1/q0^2,
+    so the agreement is ~eps / q0^2 relative."""
+    from gtsam_rotfit.core.rotation import quat_to_matrix, skew
+    from gtsam_rotfit.estimators.cost import cost
+
+    rng = np.random.default_rng(31)
+    p = make_problem(rng)
+    data = validate_pairs(p["r"], p["rp"], p["V"], p["Vp"])
+    a = anchor(data, np.eye(3))
+    l = rng.normal(size=3)
+    q = np.r_[q0, np.sqrt(1.0 - q0 * q0) * l / np.linalg.norm(l)]
+    R = quat_to_matrix(q)
+    A = q[0] * np.eye(3) - skew(q[1:])
+    np.testing.assert_allclose(residual(a, q), A @ (data.rp - R @ data.r), atol=1e-12)
+    assert _J_of_q(a, q) == pytest.approx(cost(data, R), rel=1e3 * np.finfo(float).eps / q0**2)
 
 
 def test_analytic_gradient_eq32_matches_numerical_gradient():
@@ -149,8 +173,8 @@ def test_analytic_gradient_eq32_matches_numerical_gradient():
 
 
 def test_left_gradient_of_rotation_form_matches_numerical():
-    from gtsam_rotfit._cost import cost, cost_terms, gradient_left
-    from gtsam_rotfit._rotation import expmap
+    from gtsam_rotfit.estimators.cost import cost, cost_terms, gradient_left
+    from gtsam_rotfit.core.rotation import expmap
 
     rng = np.random.default_rng(7)
     p = make_problem(rng)
@@ -199,8 +223,8 @@ def test_ill_conditioned_covariances_unweighted_start_is_guarded():
     r, rp = X + sample(rng, V), X @ R.T + sample(rng, Vp)
     data = validate_pairs(r, rp, V, Vp)
     # plain FNS from eq. (34) breaks the "J must not grow" rule here
-    _, _, _, status = _fns._fns_iterations(data, _fns._unweighted_start(data), 1e-10, 100)
-    assert status == "cost increased"
+    out = _fns.fns_iterations(data, unweighted_start(data), 1e-10, 100)
+    assert out.status == "cost increased"
     a = gr.fns(r, rp, V, Vp, initial="unweighted")
     b = gr.fns(r, rp, V, Vp)
     assert a.converged and b.converged
@@ -250,7 +274,7 @@ def test_gross_outliers_fns_still_reaches_the_stationary_point():
     """Non-robust FNS on data with 30% gross outliers: plain FNS breaks the
     'J must not grow' rule, the Newton safeguard must still converge (it once
     crawled linearly with the Fisher Hessian and gave up at 100 iterations)."""
-    from gtsam_rotfit._cost import cost_terms, gradient_left, information_left
+    from gtsam_rotfit.estimators.cost import cost_terms, gradient_left, information_left
 
     for seed in range(5):
         rng = np.random.default_rng(100 + seed)
@@ -270,9 +294,9 @@ def test_renormalization_N_matrix_is_the_noise_expectation():
     """N of eq. (55) must equal E[dX^T W dX] for fixed W (dX the noise part of
     X_a, eq. 16). With zero true points X_a = dX, so the Monte Carlo mean of
     M (eq. 19) estimates N; each entry is compared within 5 standard errors
-    of that mean. This fixes the sign of the n-vector (the digest of the
-    paper prints the opposite one)."""
-    from gtsam_rotfit._renormalization import _N_matrix
+    of that mean. This fixes the sign of the n-vector (the
+    paper prints the opposite one; docs/derivations.md, section 5)."""
+    from gtsam_rotfit.estimators.renormalization import _N_matrix
     from helpers import sample
 
     rng = np.random.default_rng(30)

@@ -33,9 +33,9 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.stats import chi2, gamma
 
-__all__ = ["GncTlsParams", "gnc_tls", "tls_weights"]
+__all__ = ["GncTlsParams", "gnc_tls", "tls_weights", "kept_chi_square_range"]
 
 
 @dataclass(frozen=True)
@@ -165,3 +165,40 @@ def gnc_tls(solve: Callable, distances: Callable, state, n: int, params: GncTlsP
     return GncResult(state, w, inliers, it, converged,
                      f"gnc-tls: {reason}; {int(np.count_nonzero(~inliers))} of {n} pairs judged outliers "
                      f"(threshold d^2 > {c2:.4g})")
+
+
+# Two-sided probability of the kept pairs' chi-square test of the
+# robust-kernel option (a clean fit is flagged with this probability).
+_KEPT_CHI2_ALPHA = 1e-3
+
+
+def kept_chi_square_range(m: int, dim: int, c2: float, alpha: float = _KEPT_CHI2_ALPHA):
+    """The range of 2J over the m pairs a robust fit kept, under the model.
+
+    A kept pair is one with squared Mahalanobis distance d_a^2 <= c2. If the
+    estimate is right and the covariances are the true ones, d_a^2 of an
+    inlier is chi-square(3), so a kept pair's is chi-square(3) truncated at
+    c2, with (x f_k(x) = k f_{k+2}(x), F_k the chi-square(k) CDF)
+
+        mean = 3 F_5(c2) / F_3(c2),   E[d^4] = 15 F_7(c2) / F_3(c2);
+
+    the sum over m kept pairs, fitted with ``dim`` parameters, has m x these
+    moments times (3m - dim) / 3m (the dof the fit removes). It is
+    approximated by the gamma distribution with that mean and variance
+    (exact for the untruncated chi-square), whose alpha/2 and 1 - alpha/2
+    quantiles are returned. Past an M-estimator's breakdown point the kept
+    pairs are the ones a wrong estimate happens to fit -- d^2 spread over
+    [0, c2], mean ~c2 / 2 instead of ~2.9 -- so 2J of the kept pairs leaves
+    this range. Returns (lo, hi, dof); (nan, nan, dof) when dof <= 0.
+    """
+    dof = 3 * m - dim
+    if dof <= 0:
+        return float("nan"), float("nan"), dof
+    F3, F5, F7 = chi2.cdf(c2, 3), chi2.cdf(c2, 5), chi2.cdf(c2, 7)
+    mean1 = 3.0 * F5 / F3
+    var1 = 15.0 * F7 / F3 - mean1**2
+    shrink = dof / (3.0 * m)
+    mean, var = m * mean1 * shrink, m * var1 * shrink
+    shape, scale = mean**2 / var, var / mean
+    lo, hi = gamma.ppf([0.5 * alpha, 1.0 - 0.5 * alpha], shape, scale=scale)
+    return float(lo), float(hi), dof

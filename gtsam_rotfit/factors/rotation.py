@@ -1,7 +1,7 @@
 """GTSAM factors on a ``Rot3`` key for point pairs r' = R r with
 inhomogeneous anisotropic noise.
 
-Symbols (NOTES.md section 2; the rotation form of eq. 13-14):
+Symbols (``docs/derivations.md``, section 1; the rotation form of eq. 13-14):
 
 ==========  ===============================================================
 s_a         R r_a
@@ -20,7 +20,7 @@ With w = R d the world-frame increment,
 * de_a/dd = [s_a]x R                       (de = s_a x (R d))
 * dSigma_a/dd_j = sum_k ([E_k]x U_a - U_a [E_k]x) R_kj
 
-and dz_a follows from :func:`gtsam_rotfit._whitening.whiten`, including the
+and dz_a follows from :func:`gtsam_rotfit.factors.whitening.whiten`, including the
 derivative of the weight L_a^-1 (dropping it moves the fixed point away from
 the ML estimate).
 """
@@ -29,59 +29,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _linalg as la
-from ._factor_base import GuardedFactor, SetFactorMixin, check_key, rot3_at, unit_or_robust_noise
-from ._validation import PairData, validate_pairs
-from ._rotation import skew
-from ._whitening import commutator_right, commutator_right_dense, whiten, whiten_dense
+from ..core import linalg as la
+from ._guard import (
+    GuardedFactor, SetFactorMixin, check_key, check_weights, flatten, pair_inputs, rot3_at, set_inputs,
+    unit_or_robust_noise,
+)
+from ..core.validation import PairData
+from ..core.rotation import skew
+from .whitening import commutator_right, commutator_right_dense, whiten, whiten_dense
 
 __all__ = ["PointPairFactor", "PointSetFactor"]
-
-
-def pair_inputs(r, r_prime, cov, cov_prime, names=("r", "r_prime", "cov", "cov_prime")) -> PairData:
-    """Validate one pair: points of shape (3,), covariances (3, 3)."""
-    for x, name in zip((r, r_prime), names[:2]):
-        if np.shape(x) != (3,):
-            raise ValueError(f"Expected `{name}` to have shape (3,) (one point), got {np.shape(x)}")
-    for c, name in zip((cov, cov_prime), names[2:]):
-        if np.shape(c) != (3, 3):
-            raise ValueError(f"Expected `{name}` to have shape (3, 3) (one covariance), got {np.shape(c)}")
-    return validate_pairs(
-        np.reshape(r, (1, 3)), np.reshape(r_prime, (1, 3)), np.reshape(cov, (1, 3, 3)),
-        np.reshape(cov_prime, (1, 3, 3)), min_points=1, check_geometry=False,
-    )
-
-
-def set_inputs(r, r_prime, cov, cov_prime) -> PairData:
-    """Validate N >= 1 pairs: (N, 3) points, (N, 3, 3) or (3, 3) covariances."""
-    return validate_pairs(r, r_prime, cov, cov_prime, min_points=1, check_geometry=False)
-
-
-def check_weights(weights, n: int) -> np.ndarray | None:
-    """Per-pair weights (N,), finite and >= 0; returns their square roots."""
-    if weights is None:
-        return None
-    w = np.array(weights, dtype=np.float64, copy=True)
-    if w.shape != (n,):
-        raise ValueError(f"Expected `weights` to have shape ({n},), got {w.shape}")
-    if not (np.isfinite(w).all() and (w >= 0).all()):
-        i = int(np.argmax(~(np.isfinite(w) & (w >= 0))))
-        raise ValueError(f"Expected finite non-negative `weights`, got {w[i]!r} at index {i}")
-    return np.sqrt(w)
-
-
-def flatten(z: np.ndarray, z_D_x: np.ndarray | None, sqrt_w: np.ndarray | None):
-    """(3, N) residuals and (P, 3, N) Jacobians -> (3N,) and (3N, P), pair-major,
-    each pair scaled by its sqrt weight."""
-    if sqrt_w is not None:
-        z = z * sqrt_w
-        if z_D_x is not None:
-            z_D_x = z_D_x * sqrt_w
-    zv = z.T.ravel()
-    if z_D_x is None:
-        return zv, None
-    P = z_D_x.shape[0]
-    return zv, np.transpose(z_D_x, (2, 1, 0)).reshape(-1, P)
 
 
 class RotationPairsModel:
@@ -145,7 +102,7 @@ class RotationPairModel:
 
 
 def _rotation_matrix(R) -> np.ndarray:
-    from ._validation import as_rotation_matrix
+    from ..core.validation import as_rotation_matrix
 
     return as_rotation_matrix(R)
 
