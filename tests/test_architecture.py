@@ -23,7 +23,7 @@ PACKAGE = Path(gr.__file__).parent
 ROOT = "gtsam_rotfit"
 # Layer order, bottom up: a subpackage may import only from those before it
 # (and itself). The package root sits above all of them.
-LAYERS = ("core", "estimators", "stereo", "factors", "experiment", "io", "cli")
+LAYERS = ("core", "estimators", "stereo", "factors", "experiment", "testing", "io", "cli")
 MAX_LINES = 500
 
 
@@ -40,12 +40,13 @@ PUBLIC = {
         "triangulate", "paper_scene", "PaperScene",
     ],
     "gtsam_rotfit.experiment": [
-        "ExperimentConfig", "ExperimentResults", "StereoSource", "Truth", "Draw", "run_experiment", "METHODS",
+        "ExperimentConfig", "ExperimentResults", "StereoSource", "Truth", "Draw", "run_experiment", "METHODS", "PEERS",
         "METHOD_LABELS", "default_sigmas",
     ],
     "gtsam_rotfit.io": ["PointPairs", "FileFormatError", "read_pairs", "read_csv", "read_npz", "write_csv",
                         "CSV_COLUMNS"],
     "gtsam_rotfit.cli": ["main"],
+    "gtsam_rotfit.testing": ["Efficiency", "efficiency", "assert_efficient", "SCENES", "get_scene"],
     "gtsam_rotfit.factors": [
         "PointPairFactor", "PointSetFactor", "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor",
         "PointSetBetweenFactor", "fit_rotation", "fit_pose", "GncTlsParams",

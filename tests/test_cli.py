@@ -265,11 +265,11 @@ def test_fit_options_the_method_does_not_use_are_usage_errors(csv_file, argv, ma
 
 def test_fit_methods_are_the_experiments():
     from gtsam_rotfit.cli.parser import FIT_METHODS, build_parser
-    from gtsam_rotfit.experiment import METHODS
+    from gtsam_rotfit.experiment import METHODS, PEERS
 
     assert sorted(FIT_METHODS) == sorted(METHODS) and FIT_METHODS[0] == "fns"
     sub = build_parser()._subparsers._group_actions[0].choices
-    assert tuple(sub["experiment"]._option_string_actions["--methods"].choices) == METHODS
+    assert tuple(sub["experiment"]._option_string_actions["--methods"].choices) == METHODS + PEERS
     assert tuple(sub["fit"]._option_string_actions["--method"].choices) == FIT_METHODS
 
 

@@ -14,8 +14,8 @@ from scipy.spatial.transform import Rotation
 from helpers import angle_between, make_problem
 
 import gtsam_rotfit as gr
-from gtsam_rotfit import _peers
-from gtsam_rotfit._peers import as_rotation, fixed_weight, resolve, scipy_align
+from gtsam_rotfit.experiment import peers as _peers
+from gtsam_rotfit.experiment.peers import as_rotation, fixed_weight, resolve, scipy_align
 
 
 def _has_open3d():
@@ -70,11 +70,11 @@ def test_as_rotation_rejects(out, match):
 # ----------------------------------------------------------------- resolution
 def test_resolve_names_and_import_paths():
     assert resolve("fns").func is gr.fns and resolve("fns").spec == "fns"
-    e = resolve("mine=gtsam_rotfit._peers:fixed_weight")
-    assert e.name == "mine" and e.func is fixed_weight and e.spec == "gtsam_rotfit._peers:fixed_weight"
+    e = resolve("mine=gtsam_rotfit.experiment.peers:fixed_weight")
+    assert e.name == "mine" and e.func is fixed_weight and e.spec == "gtsam_rotfit.experiment.peers:fixed_weight"
     assert resolve("gtsam_rotfit:svd_rotation").name == "svd_rotation"
     # a module-level callable gets its import path, so worker processes can re-import it
-    assert resolve(scipy_align).spec == "gtsam_rotfit._peers:scipy_align"
+    assert resolve(scipy_align).spec == "gtsam_rotfit.experiment.peers:scipy_align"
     assert resolve(lambda *a: np.eye(3)).spec is None
     assert resolve(resolve("svd"), name="iso").name == "iso"
 
@@ -165,7 +165,7 @@ def test_missing_open3d_is_a_clear_message_and_the_rest_runs():
     raises ImportError naming the packages to install; the other peers run."""
     code = (
         "import sys; sys.modules['open3d'] = None\n"
-        "from gtsam_rotfit._peers import resolve\n"
+        "from gtsam_rotfit.experiment.peers import resolve\n"
         "from gtsam_rotfit.testing import efficiency\n"
         "try:\n    resolve('open3d-gicp')\nexcept ImportError as e:\n    print('ERR', e)\n"
         "print('OK', efficiency('fixed-weight', 'isotropic', trials=5).failures)\n"

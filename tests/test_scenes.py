@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import gtsam_rotfit as gr
-from gtsam_rotfit._scenes import SCENES, CubeScene, RangeScene, StereoScene, get_scene, kcr_squared
+from gtsam_rotfit.experiment.scenes import SCENES, CubeScene, RangeScene, StereoScene, get_scene, kcr_squared
 from gtsam_rotfit.experiment import StereoSource
 
 

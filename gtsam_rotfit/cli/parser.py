@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from ..experiment.config import METHODS
+from ..experiment.config import METHODS, PEERS, SCENE_NAMES
 
 __all__ = ["build_parser", "FIT_METHODS", "ITERATIVE_METHODS", "DEFAULT_TOL", "DEFAULT_MAX_ITER"]
 
@@ -64,7 +64,7 @@ def _sigmas(text: str) -> list[float]:
             vals = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"expected noise levels as 'S1,S2,...' or 'START:STOP:STEP' in pixels, got {text!r}"
+            f"expected noise levels as 'S1,S2,...' or 'START:STOP:STEP', got {text!r}"
         ) from None
     if not vals or not all(v > 0 and v != float("inf") for v in vals):
         raise argparse.ArgumentTypeError(f"expected positive noise levels, got {text!r}")
@@ -81,6 +81,13 @@ class _DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
         if "default" in h or action.default is None or action.default is False or action.default is argparse.SUPPRESS:
             return h
         return super()._get_help_string(action)
+
+
+def _estimator_spec(text: str) -> str:
+    name, _, path = text.partition("=")
+    if not name.strip() or path.count(":") != 1 or not all(path.split(":")):
+        raise argparse.ArgumentTypeError(f"expected NAME=package.module:function, got {text!r}")
+    return f"{name.strip()}={path.strip()}"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -104,13 +111,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument("-n", "--trials", type=_positive_int, default=1000, help="trials per noise level")
     e.add_argument("-s", "--sigmas", type=_sigmas, default=None, metavar="SIGMAS",
-                   help="pixel noise levels, 'S1,S2,...' or 'START:STOP:STEP' (default 0.25:2:0.25)")
+                   help="noise levels in the scene's unit (pixels for the stereo scenes), 'S1,S2,...' or "
+                   "'START:STOP:STEP' (default 0.25:2:0.25)")
     e.add_argument("--seed", type=int, default=0, help="random seed")
     e.add_argument("-o", "--output", default="results", help="output folder")
     e.add_argument("-j", "--jobs", type=_positive_int, default=os.cpu_count() or 1,
                    help="worker processes")
-    e.add_argument("-m", "--methods", nargs="+", choices=METHODS, default=None, metavar="METHOD",
-                   help=f"estimators to run, from {', '.join(METHODS)} (default: all)")
+    e.add_argument("-m", "--methods", nargs="+", choices=METHODS + PEERS, default=None, metavar="METHOD",
+                   help=f"built-in estimators to run, from {', '.join(METHODS)} (default: all) and the peers "
+                   f"{', '.join(PEERS)} (open3d-gicp needs open3d: pip install 'gtsam_rotfit[peers]')")
+    e.add_argument("-e", "--estimator", action="append", type=_estimator_spec, default=None,
+                   metavar="NAME=MODULE:FUNCTION",
+                   help="your estimator f(r, r_prime, cov, cov_prime) -> rotation, importable from the current "
+                   "folder or the Python path, shown as NAME beside the methods (repeatable)")
+    e.add_argument("--scene", choices=SCENE_NAMES, default="paper",
+                   help="standard scene (gtsam_rotfit.experiment.scenes); the grid options below apply to "
+                   "paper and wide-baseline, --axis and --angle to all but the cube scenes "
+                   "(anisotropic*, isotropic), which draw a random rotation per trial")
     e.add_argument("--axis", nargs=3, type=float, default=None, metavar=("X", "Y", "Z"),
                    help="rotation axis through the origin (default 1 2 2)")
     e.add_argument("--angle", type=float, default=10.0, help="rotation angle, degrees")
@@ -119,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--grid-size", type=_positive_float, default=None, help="grid side length (default 10)")
     g.add_argument("--distance", type=_positive_float, default=None, help="distance of the cameras from the origin (default 20)")
     g.add_argument("--convergence", type=_positive_float, default=None,
-                   help="angle between the lines of sight, degrees (default 10)")
+                   help="angle between the lines of sight, degrees (default 10; 40 for wide-baseline)")
     e.add_argument("--no-plot", action="store_true", help="do not draw the figures")
     e.add_argument("--progress", dest="progress", action="store_true", default=None,
                    help="show a progress bar (default: when stderr is a terminal)")

@@ -28,7 +28,10 @@ def _matplotlib_available() -> bool:
 
 # ------------------------------------------------------------- experiment
 def experiment(args) -> int:
+    import os
+
     from ..experiment import METHODS, ExperimentConfig, default_sigmas, run_experiment
+    from ..experiment.peers import resolve
     from .progress import ProgressBar
 
     methods = tuple(args.methods) if args.methods else METHODS
@@ -38,14 +41,29 @@ def experiment(args) -> int:
         v = getattr(args, key)
         if v is not None:
             scene[name] = v
+    if scene and args.scene not in ("paper", "wide-baseline"):
+        raise CommandError(f"the grid options apply to the stereo scenes (paper, wide-baseline), got --scene {args.scene}")
+    # As with `python -m`: estimators in the current folder are importable (the workers inherit sys.path).
+    if os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
+    kept = []
+    for m in methods:  # a peer whose optional package is missing is skipped with a note; the rest runs
+        try:
+            resolve(m)
+            kept.append(m)
+        except ImportError as exc:
+            print(f"note: {m} skipped: {exc}", file=sys.stderr)
     kw = {}
     if args.axis is not None:
         kw["axis"] = tuple(args.axis)
     try:
         config = ExperimentConfig(
             sigmas=tuple(args.sigmas) if args.sigmas else default_sigmas(), trials=args.trials, seed=args.seed,
-            methods=methods, angle_deg=args.angle, scene=scene, **kw,
+            methods=tuple(kept), estimators=tuple(args.estimator or ()), scene_name=args.scene,
+            angle_deg=args.angle, scene=scene, **kw,
         )
+        for e in config.estimators:
+            resolve(e)  # import errors now, as usage errors
     except ValueError as exc:
         raise CommandError(str(exc)) from None
     out = Path(args.output)
@@ -57,14 +75,15 @@ def experiment(args) -> int:
     if plot and not _matplotlib_available():
         print(f"note: figures skipped, {_MISSING_MPL}", file=sys.stderr)
         plot = False
+    names = list(config.methods) + [e.partition("=")[0] for e in config.estimators]
     print(
-        f"experiment: {len(config.sigmas)} noise levels x {config.trials} trials, methods "
-        f"{', '.join(config.methods)}, seed {config.seed}, {args.jobs} job(s)",
+        f"experiment: scene {config.scene_name}, {len(config.sigmas)} noise levels x {config.trials} trials, "
+        f"methods {', '.join(names)}, seed {config.seed}, {args.jobs} job(s)",
         file=sys.stderr,
     )
     try:
         results = run_experiment(config, jobs=args.jobs, progress=progress)
-    except ValueError as exc:
+    except (ValueError, ImportError) as exc:
         raise CommandError(str(exc)) from None
     paths = results.save(out)
     _print_report(results)
@@ -78,8 +97,9 @@ def experiment(args) -> int:
 def _print_report(results) -> None:
     print(results.markdown_table())
     print()
-    print(results.ellipsoid_table())
-    print()
+    if all(math.isfinite(v) for v in results.ellipsoid_predicted):  # scenes with viewing axes (stereo)
+        print(results.ellipsoid_table())
+        print()
     if "fns" in results.methods:
         k = results.method_index("fns")
         print(

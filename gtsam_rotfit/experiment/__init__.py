@@ -10,8 +10,9 @@ the trials of one noise level at once; any object with the same three methods
 (``truth``, ``draw``, ``describe``) can be passed instead, which is how the
 tests check the runner against a simulator with known properties.
 
-Modules: :mod:`.config` (settings, :data:`METHODS`), :mod:`.source` (data
-sources), :mod:`.runner` (:func:`run_experiment`), :mod:`.results`
+Modules: :mod:`.config` (settings, :data:`METHODS`, :data:`PEERS`), :mod:`.source` (data
+sources), :mod:`.scenes` (the standard scenes), :mod:`.peers` (peer methods, your
+estimators by name), :mod:`.runner` (:func:`run_experiment`), :mod:`.results`
 (:class:`ExperimentResults`, its files and tables), :mod:`.plotting` (figures,
 needs matplotlib). Every name of ``__all__`` is re-exported here.
 
@@ -34,7 +35,7 @@ space data with inhomogeneous noise distributions", IPSJ (Okayama Univ.),
 section 7.
 """
 
-from .config import METHOD_LABELS, METHODS, ExperimentConfig, default_sigmas
+from .config import METHOD_LABELS, METHODS, PEERS, ExperimentConfig, default_sigmas
 from .results import ExperimentResults
 from .runner import run_experiment
 from .source import Draw, StereoSource, Truth
@@ -47,6 +48,7 @@ __all__ = [
     "Draw",
     "run_experiment",
     "METHODS",
+    "PEERS",
     "METHOD_LABELS",
     "default_sigmas",
 ]

@@ -1,5 +1,6 @@
 """Settings of the Monte Carlo experiment: :class:`ExperimentConfig`, the
-estimators it runs (:data:`METHODS`) and the default noise levels."""
+estimators it runs (:data:`METHODS`, the optional :data:`PEERS`) and the
+default noise levels."""
 
 from __future__ import annotations
 
@@ -8,16 +9,26 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-__all__ = ["ExperimentConfig", "METHODS", "METHOD_LABELS", "default_sigmas", "estimator", "true_rotation"]
+__all__ = ["ExperimentConfig", "METHODS", "PEERS", "SCENE_NAMES", "METHOD_LABELS", "default_sigmas", "estimator",
+           "true_rotation"]
 
-#: Estimators run by the experiment, by name (the keys of the results).
+#: Estimators run by the experiment by default, by name (the keys of the results).
 METHODS = ("svd", "renormalization", "fns", "gtsam-lm")
+#: Peers that can be added by name (:mod:`gtsam_rotfit.experiment.peers`; open3d-gicp needs open3d).
+PEERS = ("scipy-align", "fixed-weight", "open3d-gicp")
+#: Standard scenes by name (:mod:`gtsam_rotfit.experiment.scenes`); kept literal so that the
+#: config does not import the scenes.
+SCENE_NAMES = ("paper", "wide-baseline", "lidar-precise-range", "lidar-noisy-range", "anisotropic",
+               "anisotropic-per-point", "isotropic")
 #: Legend labels, in the paper's words.
 METHOD_LABELS = {
     "svd": "isotropic SVD (A.1)",
     "renormalization": "renormalization (A.2)",
     "fns": "FNS (ML)",
     "gtsam-lm": "GTSAM factor (LM)",
+    "scipy-align": "scipy align_vectors",
+    "fixed-weight": "fixed weights (at SVD)",
+    "open3d-gicp": "Open3D GICP",
 }
 
 
@@ -68,13 +79,22 @@ class ExperimentConfig:
     Parameters
     ----------
     sigmas : tuple of float
-        Pixel noise levels (standard deviation per image coordinate).
+        Noise levels in the scene's unit: for the stereo scenes pixels
+        (standard deviation per image coordinate).
     trials : int
         Trials per noise level (the paper: 1000).
     seed : int
         Seed of the run's ``numpy.random.Generator`` (recorded in the results).
     methods : tuple of str
-        Estimators to run, from :data:`METHODS`.
+        Built-in estimators to run, from :data:`METHODS` and :data:`PEERS`.
+    estimators : tuple of str
+        Your estimators, as ``"NAME=package.module:function"`` (importable, so
+        that worker processes find them; see
+        :func:`gtsam_rotfit.experiment.peers.resolve`), run after ``methods``.
+        ``run_experiment(config, estimators=...)`` also takes callables.
+    scene_name : str
+        A standard scene from :mod:`gtsam_rotfit.experiment.scenes` (default
+        ``"paper"``, the paper's stereo grid).
     axis : tuple of float, shape (3,)
         Rotation axis through the origin (normalized). The paper does not give
         it ("some axis through the origin"); the default is an oblique axis so
@@ -82,8 +102,12 @@ class ExperimentConfig:
     angle_deg : float
         Rotation angle, degrees (the paper: 10).
     scene : dict
-        Keyword arguments of :func:`gtsam_rotfit.stereo.paper_scene` (grid size,
-        curvature, distance, convergence angle, focal length, image size).
+        Parameters of the scene: for ``paper`` and ``wide-baseline`` the keyword
+        arguments of :func:`gtsam_rotfit.stereo.paper_scene` (grid size,
+        curvature, distance, convergence angle, focal length, image size); for
+        the others those of their class (``RangeScene``, ``CubeScene``).
+        ``axis`` and ``angle_deg`` apply to the fixed-geometry scenes; the cube
+        scenes draw a random rotation per trial.
     block : int
         Trials per work unit. Each unit draws from its own generator seeded from
         the run's, so the results do not depend on ``jobs``.
@@ -93,6 +117,8 @@ class ExperimentConfig:
     trials: int = 1000
     seed: int = 0
     methods: tuple = METHODS
+    estimators: tuple = ()
+    scene_name: str = "paper"
     axis: tuple = (1.0, 2.0, 2.0)
     angle_deg: float = 10.0
     scene: dict = field(default_factory=dict)
@@ -110,10 +136,24 @@ class ExperimentConfig:
             raise ValueError(f"Expected `block` to be a positive integer, got {self.block!r}")
         object.__setattr__(self, "block", int(self.block))
         methods = tuple(self.methods)
-        unknown = [m for m in methods if m not in METHODS]
-        if unknown or not methods or len(set(methods)) != len(methods):
-            raise ValueError(f"Expected distinct `methods` from {', '.join(METHODS)}, got {list(methods)!r}")
+        unknown = [m for m in methods if m not in METHODS + PEERS]
+        if unknown or len(set(methods)) != len(methods):
+            raise ValueError(f"Expected distinct `methods` from {', '.join(METHODS + PEERS)}, got {list(methods)!r}")
         object.__setattr__(self, "methods", methods)
+        est = tuple(self.estimators)
+        names = []
+        for e in est:
+            name, _, path = str(e).partition("=")
+            if not (isinstance(e, str) and name.strip() and path.count(":") == 1):
+                raise ValueError(f"Expected `estimators` as 'NAME=package.module:function', got {e!r}")
+            names.append(name.strip())
+        if not methods + est:
+            raise ValueError("Expected at least one method or estimator, got none")
+        if len(set(names) | set(methods)) != len(names) + len(methods):
+            raise ValueError(f"Expected distinct method and estimator names, got {list(methods) + names!r}")
+        object.__setattr__(self, "estimators", est)
+        if self.scene_name not in SCENE_NAMES:
+            raise ValueError(f"Expected `scene_name` from {', '.join(SCENE_NAMES)}, got {self.scene_name!r}")
         ax = np.asarray(self.axis, dtype=float)
         if ax.shape != (3,) or not np.isfinite(ax).all() or not np.linalg.norm(ax) > 0:
             raise ValueError(f"Expected `axis` to be a non-zero 3-vector, got {self.axis!r}")

@@ -17,7 +17,15 @@ _STYLE = {
     "renormalization": dict(color="tab:orange", marker="^"),
     "fns": dict(color="tab:blue", marker="o"),
     "gtsam-lm": dict(color="tab:green", marker="x", linestyle="--"),
+    "scipy-align": dict(color="tab:pink", marker="+", linestyle=":"),
+    "fixed-weight": dict(color="tab:purple", marker="v", linestyle="-."),
+    "open3d-gicp": dict(color="tab:brown", marker="D"),
 }
+# user estimators, in order
+_USER_COLORS = ("tab:cyan", "tab:olive", "tab:gray", "gold", "navy", "darkred")
+_USER_MARKERS = ("P", "*", "h", "X", "d", "<")
+# E / E_KCR above this at every sigma is off the ratio panel's scale (SVD on the paper's scene: ~4)
+_RATIO_OFF_SCALE = 2.0
 
 
 def _figure(**kw):
@@ -57,27 +65,40 @@ def plot_rms(results, path=None, *, ax=None):
     s = np.asarray(results.sigmas)
     kcr = np.asarray(results.kcr)
     ax.plot(s, 1e3 * kcr, linestyle=":", color="black", linewidth=2, label="KCR lower bound")
+    off = []
+    user = 0
     for k, m in enumerate(results.methods):
         st = dict(_STYLE.get(m, {}))
+        if not st:
+            st = dict(color=_USER_COLORS[user % len(_USER_COLORS)], marker=_USER_MARKERS[user % len(_USER_MARKERS)])
+            user += 1
         ls = st.pop("linestyle", "-")
+        failed = int(results.failed(m).sum())
+        label = METHOD_LABELS.get(m, m) + (f" ({failed} failed)" if failed else "")
         ax.errorbar(s, 1e3 * results.rms[:, k], yerr=1e3 * results.rms_se[:, k], linestyle=ls, capsize=2,
-                    markersize=5, linewidth=1.2, label=METHOD_LABELS.get(m, m), **st)
-        if ratio_ax is not None and m != "svd":
-            ratio_ax.errorbar(s, results.rms[:, k] / kcr, yerr=results.rms_se[:, k] / kcr, linestyle=ls,
+                    markersize=5, linewidth=1.2, label=label, **st)
+        ratio = results.rms[:, k] / kcr
+        if not np.nanmin(ratio, initial=np.inf) < _RATIO_OFF_SCALE:
+            off.append(METHOD_LABELS.get(m, m).split(" (")[0])
+        elif ratio_ax is not None:
+            ratio_ax.errorbar(s, ratio, yerr=results.rms_se[:, k] / kcr, linestyle=ls,
                               capsize=2, markersize=4, linewidth=1.0, **st)
     ax.set_ylabel(r"RMS error $E \times 10^3$ (eq. 49)")
     ax.set_xlim(0, s.max() * 1.05)
     ax.set_ylim(bottom=0)
-    ax.set_title(f"3-D rotation from stereo data, {results.config['trials']} trials per sigma")
+    scene = results.config.get("scene_name", "paper")
+    what = "stereo data" if scene == "paper" else f"the {scene} scene"
+    ax.set_title(f"3-D rotation from {what}, {results.config['trials']} trials per sigma")
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", fontsize=9)
     bottom = ax
     if ratio_ax is not None:
         ratio_ax.axhline(1.0, linestyle=":", color="black", linewidth=2)
-        ratio_ax.set_ylabel(r"$E / E_{KCR}$" + ("\n(SVD off scale)" if "svd" in results.methods else ""))
+        ratio_ax.set_ylabel(r"$E / E_{KCR}$" + (f"\n({', '.join(off)} off scale)" if off else ""))
         ratio_ax.grid(alpha=0.3)
         bottom = ratio_ax
-    bottom.set_xlabel("pixel noise sigma (px)")
+    unit = results.scene.get("sigma_unit", "px")
+    bottom.set_xlabel("pixel noise sigma (px)" if unit == "px" else f"noise sigma ({unit})")
     if path is not None:
         fig.savefig(path, dpi=110)
     return fig

@@ -6,7 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +56,13 @@ class ExperimentResults:
         plus the true points and V0.
     sq_error, chi2, iterations, trial_converged : ndarray, shape (S, T, M) or None
         Per trial: |Δq|^2 (eq. 48), 2J, iterations, convergence.
+    failures : ndarray of int, shape (S, M), or None
+        Trials in which the method raised or returned no rotation (left out of
+        ``rms``, ``rms_se`` and ``mean_chi2``; NaN in the per-trial arrays).
+        None: no failures recorded (results of an older version).
+    trial_failed : ndarray of bool, shape (S, T, M) or None
+    failure_messages : dict
+        Method -> its first failure ("trial t: Error: message").
     """
 
     config: dict
@@ -77,6 +84,9 @@ class ExperimentResults:
     chi2: np.ndarray | None = None
     iterations: np.ndarray | None = None
     trial_converged: np.ndarray | None = None
+    failures: np.ndarray | None = None
+    trial_failed: np.ndarray | None = None
+    failure_messages: dict = field(default_factory=dict)
 
     # ---------------------------------------------------------- queries
     @property
@@ -99,8 +109,17 @@ class ExperimentResults:
         if self.sq_error is None:
             raise ValueError("Expected per-trial results, got results loaded without their trials CSV")
         d = self.sq_error[:, :, self.method_index(a)] - self.sq_error[:, :, self.method_index(b)]
+        if np.isnan(d).any():  # trials where either failed are left out
+            n = (~np.isnan(d)).sum(axis=1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                return np.nanmean(d, axis=1), np.nanstd(d, axis=1, ddof=1) / np.sqrt(n)
         T = d.shape[1]
         return d.mean(axis=1), d.std(axis=1, ddof=1) / math.sqrt(T)
+
+    def failed(self, method: str) -> np.ndarray:
+        """Failed trials of ``method`` per sigma, shape (S,) (zeros if none were recorded)."""
+        k = self.method_index(method)
+        return np.zeros(len(self.sigmas), int) if self.failures is None else np.asarray(self.failures)[:, k]
 
     def markdown_table(self) -> str:
         """RMS error E (eq. 49) per method and sigma with the KCR bound, as Markdown.
@@ -108,21 +127,27 @@ class ExperimentResults:
         Each cell is E x 10^3 +- its Monte Carlo standard error; the last
         columns are FNS's E / E_KCR and the mean of 2J against 3N - 3."""
         labels = [METHOD_LABELS.get(m, m) for m in self.methods]
-        head = "| sigma (px) | KCR bound | " + " | ".join(labels) + " |"
+        unit = self.scene.get("sigma_unit", "px")
+        head = f"| sigma ({unit}) | KCR bound | " + " | ".join(labels) + " |"
         extra = []
         if "fns" in self.methods:
             head += " FNS / KCR | mean 2J (FNS) |"
             extra = ["---:", "---:"]
         sep = "|" + "|".join(["---:"] * (2 + len(labels)) + extra) + "|"
-        lines = [f"RMS quaternion error E x 10^3 (eq. 49) over {self.config['trials']} trials; "
+        scene = self.config.get("scene_name", "paper")
+        lines = [f"RMS quaternion error E x 10^3 (eq. 49) over {self.config['trials']} trials, scene {scene}; "
                  f"N = {self.n_points} points, 3N - 3 = {self.dof}.", "", head, sep]
+        fail = np.zeros(self.rms.shape, int) if self.failures is None else np.asarray(self.failures)
         for i, s in enumerate(self.sigmas):
             cells = [f"{s:g}", f"{1e3 * self.kcr[i]:.4f}"]
-            cells += [f"{1e3 * self.rms[i, k]:.4f} ± {1e3 * self.rms_se[i, k]:.4f}" for k in range(len(self.methods))]
+            cells += [f"{1e3 * self.rms[i, k]:.4f} ± {1e3 * self.rms_se[i, k]:.4f}"
+                      + (f" ({fail[i, k]} failed)" if fail[i, k] else "") for k in range(len(self.methods))]
             if "fns" in self.methods:
                 k = self.method_index("fns")
                 cells += [f"{self.rms[i, k] / self.kcr[i]:.3f}", f"{self.mean_chi2[i, k]:.1f}"]
             lines.append("| " + " | ".join(cells) + " |")
+        for m, msg in self.failure_messages.items():
+            lines.append(f"\n{m}: {int(fail[:, self.method_index(m)].sum())} failed trials; first: {msg}")
         return "\n".join(lines)
 
     def ellipsoid_table(self) -> str:
@@ -174,6 +199,8 @@ class ExperimentResults:
             "ellipsoid_measured_se": self.ellipsoid_measured_se.tolist(),
             "timing": self.timing,
             "scene": self.scene,
+            "failures": None if self.failures is None else np.asarray(self.failures).tolist(),
+            "failure_messages": self.failure_messages,
         }
         if self.sq_error is not None:
             paths["trials"] = folder / "trials.csv"
@@ -181,23 +208,26 @@ class ExperimentResults:
         paths["json"].write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
         with open(paths["summary"], "w", newline="", encoding="utf-8") as fh:
             w = csv.writer(fh)
-            w.writerow(["sigma_px", "method", "rms", "rms_se", "kcr", "rms_over_kcr", "mean_2J", "dof", "converged_fraction"])
+            w.writerow(["sigma_px", "method", "rms", "rms_se", "kcr", "rms_over_kcr", "mean_2J", "dof", "converged_fraction",
+                        "failed"])
             for i, s in enumerate(self.sigmas):
                 for k, m in enumerate(self.methods):
                     w.writerow([repr(float(s)), m, repr(float(self.rms[i, k])), repr(float(self.rms_se[i, k])),
                                 repr(float(self.kcr[i])), repr(float(self.rms[i, k] / self.kcr[i])),
-                                repr(float(self.mean_chi2[i, k])), self.dof, repr(float(self.converged[i, k]))])
+                                repr(float(self.mean_chi2[i, k])), self.dof, repr(float(self.converged[i, k])),
+                                int(self.failed(m)[i])])
         if self.sq_error is not None:
             with open(paths["trials"], "w", newline="", encoding="utf-8") as fh:
                 w = csv.writer(fh)
-                w.writerow(["sigma_px", "trial", "method", "dq_squared", "two_J", "iterations", "converged"])
+                w.writerow(["sigma_px", "trial", "method", "dq_squared", "two_J", "iterations", "converged", "failed"])
                 S, T, M = self.sq_error.shape
+                tf = np.zeros((S, T, M), bool) if self.trial_failed is None else self.trial_failed
                 for i in range(S):
                     for t in range(T):
                         for k in range(M):
                             w.writerow([repr(float(self.sigmas[i])), t, self.methods[k], repr(float(self.sq_error[i, t, k])),
                                         repr(float(self.chi2[i, t, k])), int(self.iterations[i, t, k]),
-                                        int(self.trial_converged[i, t, k])])
+                                        int(self.trial_converged[i, t, k]), int(tf[i, t, k])])
         return paths
 
     @classmethod
@@ -226,9 +256,11 @@ class ExperimentResults:
             sigmas = np.array(doc["sigmas"], dtype=float)
             methods = tuple(doc["methods"])
             arrays = {}
+            if doc.get("failures") is not None:
+                arrays["failures"] = np.array(doc["failures"], int)
             tf = doc.get("trials_file")
             if tf and (path.parent / tf).exists():
-                arrays = _read_trials(path.parent / tf, sigmas, methods, doc["config"]["trials"])
+                arrays.update(_read_trials(path.parent / tf, sigmas, methods, doc["config"]["trials"]))
             return cls(
                 config=doc["config"], versions=doc["versions"], sigmas=sigmas, methods=methods,
                 n_points=int(doc["n_points"]), kcr=np.array(doc["kcr"], float), rms=np.array(doc["rms"], float),
@@ -237,7 +269,8 @@ class ExperimentResults:
                 ellipsoid_predicted=np.array(doc["ellipsoid_predicted"], float),
                 ellipsoid_measured=np.array(doc["ellipsoid_measured"], float),
                 ellipsoid_measured_se=np.array(doc["ellipsoid_measured_se"], float),
-                timing=doc["timing"], scene=doc["scene"], **arrays,
+                timing=doc["timing"], scene=doc["scene"], failure_messages=dict(doc.get("failure_messages") or {}),
+                **arrays,
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{path}: malformed results file ({type(exc).__name__}: {exc})") from None
@@ -247,7 +280,9 @@ def _read_trials(path: Path, sigmas, methods, T) -> dict:
     S, M = len(sigmas), len(methods)
     shape = (S, T, M)
     out = {"sq_error": np.full(shape, np.nan), "chi2": np.full(shape, np.nan),
-           "iterations": np.zeros(shape, int), "trial_converged": np.zeros(shape, bool)}
+           "iterations": np.zeros(shape, int), "trial_converged": np.zeros(shape, bool),
+           "trial_failed": np.zeros(shape, bool)}
+    seen = np.zeros(shape, bool)
     sidx = {float(s): i for i, s in enumerate(sigmas)}
     midx = {m: k for k, m in enumerate(methods)}
     with open(path, newline="", encoding="utf-8") as fh:
@@ -259,7 +294,9 @@ def _read_trials(path: Path, sigmas, methods, T) -> dict:
             out["chi2"][i, t, k] = float(row[4])
             out["iterations"][i, t, k] = int(row[5])
             out["trial_converged"][i, t, k] = bool(int(row[6]))
-    if np.isnan(out["sq_error"]).any():
+            out["trial_failed"][i, t, k] = len(row) > 7 and bool(int(row[7]))
+            seen[i, t, k] = True
+    if not seen.all():
         raise ValueError(f"{path}: expected {S * T * M} trial rows, got fewer")
     return out
 

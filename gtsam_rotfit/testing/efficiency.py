@@ -1,33 +1,4 @@
-"""Check your rotation estimator against the KCR bound.
-
-:func:`efficiency` runs an estimator on the Monte Carlo trials of a standard
-scene (:mod:`gtsam_rotfit._scenes`: ``paper``, ``wide-baseline``,
-``lidar-precise-range``, ``lidar-noisy-range``, ``anisotropic``,
-``anisotropic-per-point``, ``isotropic``) and returns its RMS error E over the
-KCR lower bound E_KCR (eq. 49-50) with the Monte Carlo standard error of that
-ratio. :func:`assert_efficient` is the pytest-ready assertion: the estimator is
-within ``k`` standard errors of the bound, or not significantly worse than
-FNS on the same draws (paired). An ML estimator has E / E_KCR -> 1 as the
-noise goes to zero; the scenes' ``small_sigma`` is a level where that holds.
-
-Estimators are callables ``f(r, r_prime, cov, cov_prime)`` with r, r_prime of
-shape (N, 3) and absolute covariances of shape (N, 3, 3), returning a 3x3
-rotation matrix (r' = R r), a :class:`~gtsam_rotfit.RotationEstimate`, a
-``gtsam.Rot3``, a scipy ``Rotation`` or a scalar-first quaternion; or the
-name of a built-in method or peer (``"fns"``, ``"svd"``, ``"fixed-weight"``,
-``"scipy-align"``, ``"open3d-gicp"``...), or ``"package.module:function"``.
-
-Example
--------
->>> from gtsam_rotfit.testing import assert_efficient, efficiency
->>> def my_estimator(r, r_prime, cov, cov_prime):
-...     ...                                # -> 3x3 rotation matrix
->>> efficiency(my_estimator, scene="anisotropic", trials=500)   # doctest: +SKIP
->>> assert_efficient(my_estimator, scene="paper", k=4)          # doctest: +SKIP
-
-Same scene, sigma, trials and seed give the same draws, so two results are
-paired trial by trial (:meth:`Efficiency.paired_difference`).
-"""
+"""efficiency() and assert_efficient(): see :mod:`gtsam_rotfit.testing`."""
 
 from __future__ import annotations
 
@@ -39,7 +10,7 @@ import numpy as np
 
 __all__ = ["Efficiency", "efficiency", "assert_efficient", "SCENES", "get_scene"]
 
-from ._scenes import SCENES, get_scene  # noqa: E402  (the standard scenes, by name)
+from ..experiment.scenes import SCENES, get_scene  # noqa: E402  (the standard scenes, by name)
 
 # Two estimators that agree to their convergence tolerances (|δq| ~ 1e-10)
 # differ in |Δq|^2 by 2 |Δq| |δq|, a fraction 2 |δq| / |Δq| of it: up to ~1e-6
@@ -147,7 +118,7 @@ def _ratio_and_se(e2: np.ndarray, b2: np.ndarray) -> tuple[float, float]:
 
 
 def _quat_error_sq(R_hat: np.ndarray, R_bar: np.ndarray) -> float:
-    from ._rotation import matrix_to_quat
+    from ..core.rotation import matrix_to_quat
 
     q, qb = matrix_to_quat(R_hat), matrix_to_quat(R_bar)
     dq = q - (qb @ q) * qb  # eq. (48): P_q̄ q̂
@@ -188,7 +159,7 @@ def efficiency(estimator, scene="paper", *, sigma: float | None = None, trials: 
     ImportError
         A peer whose optional package is missing.
     """
-    from ._peers import as_rotation, resolve
+    from ..experiment.peers import as_rotation, resolve
 
     est = resolve(estimator, name)
     sc = get_scene(scene, **scene_params)
@@ -202,7 +173,7 @@ def efficiency(estimator, scene="paper", *, sigma: float | None = None, trials: 
     e2 = np.full(T, np.nan)
     failures = not_converged = 0
     message = ""
-    from .exceptions import ConvergenceWarning
+    from ..core.exceptions import ConvergenceWarning
 
     with warnings.catch_warnings():
         # non-convergence is counted in `not_converged`, not announced per trial

@@ -46,10 +46,8 @@ __all__ = [
     "import_open3d",
 ]
 
-#: Peer methods, by name.
-PEERS = ("scipy-align", "fixed-weight", "open3d-gicp")
-#: This package's own estimators, by the names the experiment uses.
-BUILTIN_METHODS = ("svd", "renormalization", "fns", "gtsam-lm")
+from .config import METHODS as BUILTIN_METHODS  # this package's own estimators, by name
+from .config import PEERS  # peer methods, by name
 
 # A returned matrix may deviate from orthonormality by round-off (float32
 # estimators: ~1e-7 per entry, so |R^T R - I| up to ~1e-6); beyond 1e-5 it is
@@ -82,7 +80,7 @@ def as_rotation(out, name: str = "estimator") -> np.ndarray:
         "Expected ..., got ..." for anything else (wrong shape, non-finite,
         not orthonormal, a reflection, a zero quaternion).
     """
-    from ._rotation import project_to_rotation, quat_to_matrix
+    from ..core.rotation import project_to_rotation, quat_to_matrix
 
     obj = out
     if hasattr(obj, "R") and not isinstance(obj, np.ndarray):
@@ -145,21 +143,19 @@ class NamedEstimator:
     def __call__(self, r, r_prime, cov, cov_prime):
         return self.func(r, r_prime, cov, cov_prime)
 
+    def __reduce__(self):
+        # to another process by name: the worker imports it again (spawn)
+        if self.spec is not None:
+            return (resolve, (self.spec, self.name))
+        return (NamedEstimator, (self.name, self.func, self.spec))
+
 
 def _builtin(name: str):
-    import gtsam_rotfit as gr
+    if name in BUILTIN_METHODS:
+        from .config import estimator
 
-    table = {
-        "svd": gr.svd_rotation,
-        "renormalization": gr.renormalization,
-        "fns": gr.fns,
-        "scipy-align": scipy_align,
-        "fixed-weight": fixed_weight,
-        "open3d-gicp": open3d_gicp,
-    }
-    if name == "gtsam-lm":
-        return gr.fit_rotation
-    return table[name]
+        return estimator(name)
+    return {"scipy-align": scipy_align, "fixed-weight": fixed_weight, "open3d-gicp": open3d_gicp}[name]
 
 
 def load_callable(spec: str):
@@ -252,9 +248,9 @@ def resolve(estimator, name: str | None = None) -> NamedEstimator:
 
 # ----------------------------------------------------------------- peers
 def _estimate(R, data, method, iterations=0, converged=True, message=""):
-    from ._cost import cost
-    from ._rotation import matrix_to_quat
-    from .result import RotationEstimate
+    from ..core.results import RotationEstimate
+    from ..core.rotation import matrix_to_quat
+    from ..estimators.cost import cost
 
     return RotationEstimate(R=R, q=matrix_to_quat(R), cost=cost(data, R), iterations=iterations,
                             converged=converged, method=method, message=message)
@@ -282,7 +278,7 @@ def scipy_align(r, r_prime, cov=None, cov_prime=None):
     """
     from scipy.spatial.transform import Rotation
 
-    from ._validation import as_points, validate_pairs
+    from ..core.validation import as_points, validate_pairs
 
     if cov is not None and cov_prime is not None:
         data = validate_pairs(r, r_prime, cov, cov_prime)
@@ -330,12 +326,12 @@ def fixed_weight(r, r_prime, cov, cov_prime, *, steps: int | None = None, tol: f
         that it compares with FNS's), ``converged`` whether J_W's step met ``tol``
         (True after ``steps`` steps when they are asked for).
     """
-    from . import _linalg as la
-    from ._cost import cost_terms
-    from ._rotation import expmap
-    from ._svd import _svd_R
-    from ._validation import validate_pairs
-    from .exceptions import ConvergenceWarning
+    from ..core import linalg as la
+    from ..core.exceptions import ConvergenceWarning
+    from ..core.rotation import expmap
+    from ..core.validation import validate_pairs
+    from ..estimators.cost import cost_terms
+    from ..estimators.svd import svd_rotation_matrix
 
     if steps is not None and (int(steps) != steps or steps < 1):
         raise ValueError(f"Expected `steps` to be a positive integer or None, got {steps!r}")
@@ -344,7 +340,7 @@ def fixed_weight(r, r_prime, cov, cov_prime, *, steps: int | None = None, tol: f
     if int(max_iter) != max_iter or max_iter < 1:
         raise ValueError(f"Expected `max_iter` to be a positive integer, got {max_iter!r}")
     data = validate_pairs(r, r_prime, cov, cov_prime)
-    R = _svd_R(data.r, data.rp)                      # eq. (51)-(53)
+    R = svd_rotation_matrix(data.r, data.rp)                      # eq. (51)-(53)
     W = cost_terms(data, R).W                        # eq. (17) at the SVD estimate, then frozen
     limit = int(steps) if steps is not None else int(max_iter)
     converged = steps is not None
@@ -439,11 +435,11 @@ def open3d_gicp(r, r_prime, cov, cov_prime, *, initial="svd", tol: float = 1e-10
     ImportError
         Without open3d (the message says what to install).
     """
-    from ._rotation import logmap
-    from ._svd import _svd_R
-    from ._validation import validate_pairs
-    from . import _linalg as la
-    from .exceptions import ConvergenceWarning
+    from ..core import linalg as la
+    from ..core.exceptions import ConvergenceWarning
+    from ..core.rotation import logmap, project_to_rotation
+    from ..core.validation import validate_pairs
+    from ..estimators.svd import svd_rotation_matrix
 
     o3d = import_open3d()
     if initial not in ("svd", "identity"):
@@ -457,7 +453,7 @@ def open3d_gicp(r, r_prime, cov, cov_prime, *, initial="svd", tol: float = 1e-10
     n = data.n
     corres = o3d.utility.Vector2iVector(np.repeat(np.arange(n, dtype=np.int32)[:, None], 2, axis=1))
     est = o3d.pipelines.registration.TransformationEstimationForGeneralizedICP()
-    R = _svd_R(data.r, data.rp) if initial == "svd" else np.eye(3)
+    R = svd_rotation_matrix(data.r, data.rp) if initial == "svd" else np.eye(3)
     t = np.zeros(3)
     scale = float(np.sqrt((src_pts**2).sum(axis=1).mean())) or 1.0
     src = o3d.geometry.PointCloud()
@@ -472,8 +468,6 @@ def open3d_gicp(r, r_prime, cov, cov_prime, *, initial="svd", tol: float = 1e-10
         if float(np.linalg.norm(logmap(dR))) < tol and float(np.linalg.norm(dt)) < tol * scale:
             converged = True
             break
-    from ._rotation import project_to_rotation
-
     R = project_to_rotation(R)
     message = f"open3d-gicp: {it} iterations, translation {np.array2string(t, precision=3)} estimated"
     if not converged:

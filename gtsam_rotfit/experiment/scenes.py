@@ -28,25 +28,14 @@ name                    what
 ======================  =====================================================
 
 :func:`get_scene` makes a scene by name (with keyword overrides of its
-parameters); :data:`SCENES` lists the names.
-
-A scene has ``draw(sigma, n, rng)`` -> :class:`SceneDraw`, ``describe()``
-(a JSON-serializable dict of its parameters), ``small_sigma`` (a noise level
-at which the first-order theory holds, so that an ML estimator is at the
-bound within Monte Carlo error) and ``sigma_unit``. Scenes with one fixed
-geometry (``fixed_geometry``, all but the cube scenes) also have ``truth()``
-and so are data sources of :func:`gtsam_rotfit.experiment.run_experiment`.
-
-Symbols
--------
-=========  ==================================================================
-r̄, r̄'      true points, r̄' = R r̄
-V0, V0'    covariances at sigma = 1: cov = sigma^2 V0
-W̄_a        (V0'_a + R V0_a R^T)^-1, the weight at the true values (eq. 17)
-M̄^-        the inverse information of the quaternion; tr M̄^- = E_KCR^2
-           (eq. 50), computed here as tr(F^-1) / 4 with
-           F = sum_a [R r̄_a]x^T W̄_a [R r̄_a]x (see kcr_bound's notes)
-=========  ==================================================================
+parameters), :func:`source_for` the scene of an ExperimentConfig; a scene has
+``draw(sigma, n, rng)`` -> :class:`SceneDraw`, ``describe()`` (its parameters,
+JSON-serializable), ``small_sigma`` (where the first-order theory holds, so
+that ML attains the bound within Monte Carlo error) and ``sigma_unit``; the
+fixed-geometry ones (``fixed_geometry``: all but the cube scenes) ``truth()``.
+E_KCR^2 = tr M̄^- (eq. 50) is computed per trial as tr(F^-1) / 4 with
+F = sum_a [R r̄_a]x^T W̄_a [R r̄_a]x, W̄_a = (V0'_a + R V0_a R^T)^-1 (eq. 17),
+the information of the rotation at the true values (see kcr_bound's notes).
 
 References
 ----------
@@ -65,7 +54,7 @@ from functools import cached_property
 
 import numpy as np
 
-__all__ = ["SCENES", "SceneDraw", "StereoScene", "RangeScene", "CubeScene", "get_scene", "kcr_squared"]
+__all__ = ["SCENES", "SceneDraw", "StereoScene", "RangeScene", "CubeScene", "get_scene", "source_for", "kcr_squared"]
 
 
 # ----------------------------------------------------------------- results
@@ -150,14 +139,10 @@ def _random_rotations(rng: np.random.Generator, shape) -> np.ndarray:
     q = rng.standard_normal(tuple(shape) + (4,))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-        ],
-        axis=-2,
-    )
+    rows = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],  # eq. (6)
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+    return np.stack([np.stack(row, axis=-1) for row in rows], axis=-2)
 
 
 def _gaussian(rng, V, n) -> np.ndarray:
@@ -168,18 +153,14 @@ def _gaussian(rng, V, n) -> np.ndarray:
     return np.einsum("...aij,...aj->...ai", L, z)
 
 
-def _check_draw_args(sigma, n):
+def _check_draw(sigma, n, rng):
     if not (isinstance(sigma, (int, float, np.floating, np.integer)) and math.isfinite(sigma) and sigma > 0):
         raise ValueError(f"Expected a positive finite `sigma`, got {sigma!r}")
     if int(n) != n or n < 1:
         raise ValueError(f"Expected `n` to be a positive integer, got {n!r}")
-    return float(sigma), int(n)
-
-
-def _check_rng(rng):
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"Expected `rng` to be a numpy.random.Generator, got {type(rng).__name__}")
-    return rng
+    return float(sigma), int(n), rng
 
 
 # ----------------------------------------------------------------- fixed geometry
@@ -190,7 +171,7 @@ class _FixedGeometry:
     fixed_geometry = True
 
     def truth(self):
-        from .experiment import Truth
+        from .source import Truth
 
         P, Pp, R, V0, V0p, axes, axes_p = self._geometry
         return Truth(P, Pp, R, V0, V0p, axes, axes_p)
@@ -211,7 +192,7 @@ class _FixedGeometry:
 
     def draw(self, sigma: float, n: int, rng: np.random.Generator) -> SceneDraw:
         """``n`` trials at noise ``sigma``: Gaussian errors of covariance sigma^2 V0."""
-        (sigma, n), rng = _check_draw_args(sigma, n), _check_rng(rng)
+        sigma, n, rng = _check_draw(sigma, n, rng)
         P, Pp, _, V0, V0p, _, _ = self._geometry
         r = P + sigma * _gaussian(rng, V0, n)
         rp = Pp + sigma * _gaussian(rng, V0p, n)
@@ -256,7 +237,7 @@ class StereoScene(_FixedGeometry):
 
     @cached_property
     def source(self):
-        from .experiment import StereoSource
+        from .source import StereoSource
 
         return StereoSource(tuple(self.axis), float(self.angle_deg), dict(self.paper_scene))
 
@@ -270,7 +251,7 @@ class StereoScene(_FixedGeometry):
 
     def draw(self, sigma: float, n: int, rng: np.random.Generator) -> SceneDraw:
         """``n`` trials at pixel noise ``sigma`` (triangulated points and their predicted covariances)."""
-        (sigma, n), rng = _check_draw_args(sigma, n), _check_rng(rng)
+        sigma, n, rng = _check_draw(sigma, n, rng)
         d = self.source.draw(sigma, n, rng)
         return self._broadcast(n, sigma, d.r, d.r_prime, d.cov, d.cov_prime)
 
@@ -353,11 +334,11 @@ class RangeScene(_FixedGeometry):
 
     @cached_property
     def _geometry(self):
-        from .experiment import _true_rotation
+        from .config import true_rotation
 
         rng = np.random.default_rng(self.geometry_seed)
         P = rng.uniform(-1.0, 1.0, (int(self.n_points), 3)) * np.asarray(self.extent, dtype=float)
-        R = _true_rotation(self.axis, self.angle_deg)
+        R = true_rotation(self.axis, self.angle_deg)
         Pp = P @ R.T
         c = np.asarray(self.sensor, dtype=float)
         s_r = self.range_ratio * 1e-3 * np.linalg.norm(P - c, axis=1).mean()
@@ -428,7 +409,7 @@ class CubeScene:
 
     def draw(self, sigma: float, n: int, rng: np.random.Generator) -> SceneDraw:
         """``n`` trials at noise ``sigma``, each with its own points, rotation and covariances."""
-        (sigma, n), rng = _check_draw_args(sigma, n), _check_rng(rng)
+        sigma, n, rng = _check_draw(sigma, n, rng)
         N = int(self.n_points)
         P = rng.uniform(-0.5, 0.5, (n, N, 3)) * self.side
         R = _random_rotations(rng, (n,))
@@ -495,3 +476,22 @@ def get_scene(scene="paper", **params):
         return factory(**params)
     except TypeError as exc:
         raise ValueError(f"Expected parameters of the {scene!r} scene, got {sorted(params)} ({exc})") from None
+
+
+def source_for(config):
+    """The data source of an :class:`~gtsam_rotfit.experiment.ExperimentConfig`:
+    its ``scene_name`` with ``config.scene`` as the scene's parameters (for
+    the stereo scenes, those of ``paper_scene``) and, for the fixed-geometry
+    scenes, its ``axis`` and ``angle_deg``. The paper's scene is the
+    :class:`StereoSource` of the config, as before there were other scenes."""
+    from .source import StereoSource
+
+    name = config.scene_name
+    if name == "paper":
+        return StereoSource.from_config(config)
+    if name == "wide-baseline":
+        return get_scene(name, axis=config.axis, angle_deg=config.angle_deg, paper_scene=dict(config.scene)).source
+    params = dict(config.scene)
+    if name.startswith("lidar"):
+        params = {"axis": config.axis, "angle_deg": config.angle_deg, **params}
+    return get_scene(name, **params)
