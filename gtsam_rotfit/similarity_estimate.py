@@ -1,0 +1,113 @@
+"""The result type of similarity estimation (r' = s R r + t).
+
+GTSAM's ``Similarity3`` conventions, determined numerically (see
+``tests/test_similarity_factors.py::test_similarity3_tangent_convention``):
+
+* a ``Similarity3(R, t_g, s)`` maps p to ``s (R p + t_g)``, so the
+  translation of this package's model r' = s R r + t is t = s t_g;
+* its tangent is xi = (omega, u, lambda) (rotation, translation, log-scale),
+  with ``S.retract(xi) == S * Similarity3.Expmap(xi)``; to first order
+  R -> R Exp(omega) (body-frame rotation), log s -> log s + lambda and
+  t -> t + s R u (the lambda part of t_g -> t_g + R u - lambda t_g cancels
+  in t = s t_g).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._rotation import logmap, matrix_to_quat
+from .result import freeze_estimate
+
+__all__ = ["SimilarityEstimate"]
+
+
+@dataclass(frozen=True)
+class SimilarityEstimate:
+    """An estimated similarity r' = s R r + t (a 7-parameter Helmert transformation).
+
+    Attributes
+    ----------
+    R : ndarray, shape (3, 3)
+        Rotation matrix (read-only).
+    s : float
+        Scale, > 0.
+    t : ndarray, shape (3,)
+        Translation, in the units of r'.
+    cost : float
+        The minimized ML cost 0.5 * sum_a e_a^T (V0'[a] + s^2 R V0[a] R^T)^-1 e_a
+        with e_a = r'_a - s R r_a - t (2 * cost is chi-square with 3N - 7
+        degrees of freedom for absolute covariances). For the isotropic
+        method without covariances: 0.5 sum |e_a|^2.
+    iterations : int
+        Iterations used (0 for the closed form).
+    converged : bool
+        Whether the tolerance was met. A non-converged result is also
+        announced with a :class:`~gtsam_rotfit.exceptions.ConvergenceWarning`.
+    method : str
+        ``"umeyama"``, ``"ml"`` (numpy exact ML), ``"gtsam-lm"``, ``"gtsam-lm+gnc-tls"``,
+        ``"gtsam-lm+robust"``.
+    covariance : ndarray, shape (7, 7) or None
+        Covariance in GTSAM's ``Similarity3`` tangent (omega, u, lambda) at the
+        estimate, S_hat = S Exp(xi) (see the module docstring), when the
+        estimator provides one.
+    message : str
+        Human-readable detail.
+    inliers : ndarray of bool, shape (N,), or None
+        For robust estimation: which pairs were judged inliers.
+    """
+
+    R: np.ndarray
+    s: float
+    t: np.ndarray
+    cost: float
+    iterations: int
+    converged: bool
+    method: str
+    covariance: np.ndarray | None = None
+    message: str = ""
+    inliers: np.ndarray | None = field(default=None)
+
+    def __post_init__(self):
+        freeze_estimate(self, R=self.R, t=np.reshape(self.t, 3))
+        object.__setattr__(self, "s", float(self.s))
+
+    @property
+    def q(self) -> np.ndarray:
+        """Unit quaternion of R, scalar first, q0 >= 0."""
+        return matrix_to_quat(self.R)
+
+    @property
+    def similarity3(self):
+        """The similarity as a ``gtsam.Similarity3`` (translation t / s, see the module docstring)."""
+        import gtsam
+
+        return gtsam.Similarity3(gtsam.Rot3(np.array(self.R)), np.array(self.t) / self.s, self.s)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """4x4 homogeneous matrix [[s R, t], [0, 1]]."""
+        T = np.eye(4)
+        T[:3, :3] = self.s * self.R
+        T[:3, 3] = self.t
+        return T
+
+    @property
+    def rotvec(self) -> np.ndarray:
+        """Axis times angle of R (radians)."""
+        return logmap(self.R)
+
+    @property
+    def translation_covariance(self) -> np.ndarray | None:
+        """Covariance (3, 3) of t (world frame of r'), s^2 R C_uu R^T, or None."""
+        if self.covariance is None:
+            return None
+        A = self.s * self.R
+        return A @ self.covariance[3:6, 3:6] @ A.T
+
+    def transform(self, points) -> np.ndarray:
+        """s R p + t for points of shape (N, 3) or (3,)."""
+        p = np.asarray(points, dtype=float)
+        return self.s * (p @ self.R.T) + self.t
