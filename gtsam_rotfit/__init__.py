@@ -11,6 +11,13 @@ GTSAM factors: :class:`PointPairFactor`, :class:`PointSetFactor` (Rot3),
 :class:`PointPairBetweenFactor`, :class:`PointSetBetweenFactor` (two Pose3);
 :func:`fit_rotation`, :func:`fit_pose` (GTSAM Levenberg-Marquardt with
 marginal covariances, optionally robust: :class:`GncTlsParams`).
+
+Similarity r' = s R r + t (Sim3 / 7-parameter Helmert, e.g. monocular SLAM
+loop closures, geodetic datum transformations): :func:`umeyama_similarity`
+(isotropic), :func:`similarity_ml` (exact ML with per-point covariances on
+both sides), :func:`similarity_kcr_bound`; on ``gtsam.Similarity3`` keys
+:class:`SimilarityPointSetFactor`, :class:`SimilarityPointSetBetweenFactor`
+(and their one-pair versions) and :func:`fit_similarity`.
 """
 
 from . import stereo
@@ -21,6 +28,10 @@ from ._svd import svd_rotation
 from .exceptions import ConvergenceWarning, DegenerateGeometryError, RotfitError
 from .pose_estimate import PoseEstimate
 from .result import RotationEstimate
+# --- similarity (issue 13) ---
+from ._similarity import SimilarityBound, similarity_kcr_bound, similarity_ml, umeyama_similarity
+from .similarity_estimate import SimilarityEstimate
+# --- end similarity ---
 
 # The GTSAM side (factors, fits, GNC) imports gtsam and scipy, ~0.3-0.8 s: it
 # is loaded on first use (PEP 562), so that `import gtsam_rotfit` for the numpy
@@ -35,6 +46,13 @@ _LAZY = {
     "PosePointPairFactor": ".pose_factors",
     "PosePointSetFactor": ".pose_factors",
     "GncTlsParams": ".robust",
+    # --- similarity (issue 13) ---
+    "SimilarityPointSetFactor": ".similarity_factors",
+    "SimilarityPointPairFactor": ".similarity_factors",
+    "SimilarityPointSetBetweenFactor": ".similarity_factors",
+    "SimilarityPointPairBetweenFactor": ".similarity_factors",
+    "fit_similarity": ".similarity_factors",
+    # --- end similarity ---
 }
 
 
@@ -75,4 +93,16 @@ __all__ = [
     "fit_pose",
     "PoseEstimate",
     "GncTlsParams",
+    # --- similarity (issue 13) ---
+    "umeyama_similarity",
+    "similarity_ml",
+    "similarity_kcr_bound",
+    "SimilarityBound",
+    "SimilarityEstimate",
+    "SimilarityPointSetFactor",
+    "SimilarityPointPairFactor",
+    "SimilarityPointSetBetweenFactor",
+    "SimilarityPointPairBetweenFactor",
+    "fit_similarity",
+    # --- end similarity ---
 ]

@@ -18,11 +18,14 @@ def random_covariances(rng, n, sigma, anisotropy=4.0):
     return np.einsum("nij,nj,nkj->nik", Q, sd**2, Q)
 
 
-def make_similarity(rng, n=20, R=None, s=2.0, t=(0.3, -0.5, 1.2), lateral=0.01, depth_ratio=5.0, noise=True):
+def make_similarity(rng, n=20, R=None, s=2.0, t=(0.3, -0.5, 1.2), lateral=0.01, depth_ratio=5.0, noise=True,
+                    spread=1.0):
     """Points on a bumpy patch seen by a 'stereo camera' before and after
     r' = s R r + t; each side has its own ray-like covariances (depth error
     ``depth_ratio`` times the lateral one), those of r' scaled by s^2 (the
-    second map is s times larger)."""
+    second map is s times larger); with ``spread`` > 1 each point's
+    standard deviations are further multiplied by a log-uniform factor in
+    [1, spread] (inhomogeneous precision)."""
     if R is None:
         R = Rotation.random(random_state=rng.integers(2**31)).as_matrix()
     t = np.asarray(t, float)
@@ -31,6 +34,9 @@ def make_similarity(rng, n=20, R=None, s=2.0, t=(0.3, -0.5, 1.2), lateral=0.01, 
     Xp = s * X @ R.T + t
     cam2 = s * (R @ np.array([-0.4, 0.3, -3.2])) + t
     Vp = s**2 * ray_covariances(Xp / s, cam2 / s, lateral, depth_ratio)
+    if spread > 1.0:
+        V = V * (spread ** rng.uniform(0, 2, n))[:, None, None]
+        Vp = Vp * (spread ** rng.uniform(0, 2, n))[:, None, None]
     r, rp = X.copy(), Xp.copy()
     if noise:
         r = r + sample(rng, V)
