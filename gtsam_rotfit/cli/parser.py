@@ -133,6 +133,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="estimator (default fns; with --pose only gtsam-lm)")
     f.add_argument("--pose", action="store_true",
                    help="estimate a rigid motion r' = R r + t (GTSAM LM, 3N - 6 degrees of freedom)")
+    # --- similarity (issue 13) ---
+    f.add_argument("--similarity", action="store_true",
+                   help="estimate a similarity r' = s R r + t (7-parameter Helmert; exact ML by default, "
+                   "--method svd for Umeyama, gtsam-lm; 3N - 7 degrees of freedom)")
+    # --- end similarity ---
     f.add_argument("--json", action="store_true", help="print machine-readable JSON")
     f.add_argument("--tol", type=_positive_float, default=1e-10, help="convergence tolerance (default 1e-10)")
     f.add_argument("--max-iter", type=_positive_int, default=100, help="iteration limit (default 100)")

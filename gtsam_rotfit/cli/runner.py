@@ -137,6 +137,12 @@ def _locate(message: str, pairs, path) -> str:
 
 
 def fit(args) -> int:
+    # --- similarity (issue 13) ---
+    if getattr(args, "similarity", False):
+        from .fit_similarity import fit_similarity_command
+
+        return fit_similarity_command(args)
+    # --- end similarity ---
     import gtsam_rotfit as gr
     from ..exceptions import RotfitError
     from ..io import FileFormatError, read_pairs

@@ -1,0 +1,144 @@
+"""``gtsam-rotfit fit --similarity``: r' = s R r + t from a point-pair file.
+
+Called by :func:`gtsam_rotfit.cli.runner.fit` when ``--similarity`` is given;
+the file formats are those of ``fit`` (:mod:`gtsam_rotfit.io`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+from ._errors import CommandError
+
+__all__ = ["fit_similarity_command"]
+
+# --method for --similarity: the numpy exact ML by default (as fns is for a
+# rotation), Umeyama's closed form as the isotropic 'svd', or GTSAM LM.
+_METHODS = {None: "ml", "fns": "ml", "svd": "umeyama", "gtsam-lm": "gtsam-lm"}
+
+
+def fit_similarity_command(args) -> int:
+    import gtsam_rotfit as gr
+
+    from ..exceptions import RotfitError
+    from ..io import FileFormatError, read_pairs
+    from .runner import _locate
+
+    if args.pose:
+        raise CommandError("--pose and --similarity exclude each other (a pose is a similarity with s = 1)")
+    if args.method not in _METHODS:
+        raise CommandError(f"--similarity is estimated by fns (the exact ML, default), svd (Umeyama) or gtsam-lm, "
+                           f"got --method {args.method}")
+    method = _METHODS[args.method]
+    try:
+        pairs = read_pairs(args.file)
+    except FileFormatError as exc:
+        raise CommandError(str(exc)) from None
+    rename = {"`r`": "x,y,z", "`r_prime`": "xp,yp,zp", "`cov`": "cov_*", "`cov_prime`": "covp_*"}
+    if pairs.lines is None:
+        rename = {"`r`": "'r'", "`r_prime`": "'r_prime'", "`cov`": "'cov'", "`cov_prime`": "'cov_prime'"}
+    data = (pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime)
+    try:
+        if method == "umeyama":
+            est = gr.umeyama_similarity(*data)
+        elif method == "gtsam-lm":
+            est = gr.fit_similarity(*data)
+        else:
+            est = gr.similarity_ml(*data, tol=args.tol, max_iter=args.max_iter)
+    except RotfitError as exc:
+        raise CommandError(f"{args.file}: {exc}", status=1) from None
+    except ValueError as exc:
+        msg = str(exc)
+        for a, b in sorted(rename.items(), key=lambda kv: -len(kv[0])):
+            msg = msg.replace(a, b)
+        raise CommandError(_locate(msg, pairs, args.file)) from None
+    report = similarity_report(est, len(pairs), str(args.file))
+    print(json.dumps(report, indent=2) if args.json else similarity_text(report))
+    return 0
+
+
+def similarity_report(est, n: int, file: str) -> dict:
+    import numpy as np
+    from scipy.stats import chi2
+
+    from .._rotation import logmap
+
+    dof = 3 * n - 7  # 2J ~ chi-square(3N - 7): 7 parameters (R, s, t)
+    two_j = 2.0 * est.cost
+    p = float(chi2.sf(two_j, dof)) if dof > 0 else float("nan")
+    if not math.isfinite(p) or est.method == "umeyama":
+        verdict = "undetermined" if est.method != "umeyama" else "not tested (isotropic estimate)"
+    elif p < 0.01:
+        verdict = "too large: the covariances are too small for the residuals, or there are outliers"
+    elif p > 0.99:
+        verdict = "too small: the covariances are larger than the residuals suggest"
+    else:
+        verdict = "consistent with the covariances"
+    R = np.asarray(est.R)
+    rv = logmap(R)
+    angle = float(np.linalg.norm(rv))
+    report = {
+        "file": file,
+        "pairs": n,
+        "model": "similarity",
+        "method": est.method,
+        "scale": est.s,
+        "scale_ppm": (est.s - 1.0) * 1e6,
+        "quaternion_wxyz": est.q.tolist(),
+        "matrix": R.tolist(),
+        "axis": (rv / angle).tolist() if angle > 0 else [0.0, 0.0, 0.0],
+        "angle_deg": math.degrees(angle),
+        "rotvec_rad": rv.tolist(),
+        "rotvec_arcsec": (np.degrees(rv) * 3600.0).tolist(),
+        "translation": np.asarray(est.t).tolist(),
+        "covariance": None,
+        "sigma_deg": None,
+        "sigma_scale_ppm": None,
+        "sigma_translation": None,
+        "cost_J": est.cost,
+        "two_J": two_j,
+        "dof": dof,
+        "p_value": p,
+        "chi2_check": verdict,
+        "iterations": est.iterations,
+        "converged": est.converged,
+        "message": est.message,
+    }
+    if est.covariance is not None:
+        C = np.asarray(est.covariance)
+        report["covariance"] = C.tolist()  # Similarity3 tangent (omega, u, lambda)
+        report["sigma_deg"] = np.degrees(np.sqrt(np.diag(C[:3, :3]))).tolist()
+        report["sigma_scale_ppm"] = float(est.s * math.sqrt(C[6, 6]) * 1e6)
+        report["sigma_translation"] = np.sqrt(np.diag(est.translation_covariance)).tolist()
+    return report
+
+
+def similarity_text(r: dict) -> str:
+    lines = [
+        f"{r['file']}: {r['pairs']} point pairs, method {r['method']}",
+        "similarity r' = s R r + t:",
+        f"  scale s: {r['scale']:.12g}  ({r['scale_ppm']:+.6g} ppm)",
+        "  quaternion (w, x, y, z): " + "  ".join(f"{v:+.12f}" for v in r["quaternion_wxyz"]),
+        "  matrix R:",
+        *("    [" + "  ".join(f"{v:+.12f}" for v in row) + "]" for row in r["matrix"]),
+        "  axis-angle: axis (" + ", ".join(f"{v:+.6f}" for v in r["axis"]) + f"), angle {r['angle_deg']:.9f} deg",
+        "  rotation vector (arc-seconds): " + ", ".join(f"{v:+.6g}" for v in r["rotvec_arcsec"]),
+        "  translation t: " + "  ".join(f"{v:+.9g}" for v in r["translation"]),
+    ]
+    if r["sigma_deg"] is not None:
+        lines += [
+            "  1-sigma (deg) about the body axes x, y, z: " + ", ".join(f"{v:.4g}" for v in r["sigma_deg"]),
+            f"  1-sigma of s: {r['sigma_scale_ppm']:.4g} ppm",
+            "  1-sigma of t (x, y, z): " + ", ".join(f"{v:.4g}" for v in r["sigma_translation"]),
+        ]
+    else:
+        lines.append("  1-sigma: not available for this method")
+    lines += [
+        f"cost: J = {r['cost_J']:.6g}, 2J = {r['two_J']:.6g} against chi-square with 3N - 7 = {r['dof']} "
+        f"degrees of freedom: p = {r['p_value']:.3g}, {r['chi2_check']}",
+        f"iterations: {r['iterations']}, converged: {'yes' if r['converged'] else 'NO'}",
+    ]
+    if r["message"]:
+        lines.append(f"note: {r['message']}")
+    return "\n".join(lines)
