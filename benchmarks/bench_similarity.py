@@ -24,10 +24,11 @@ Times are the best of ``--repeat`` runs. Ratios are against Umeyama and,
 where it ran, against stock GTSAM, in the same run. The estimates of the
 three ML methods are compared (they must agree to ~1e-9).
 
-Reproduce::
+Reproduce (one BLAS thread: on a loaded 2-core machine OpenBLAS threads
+contend on every length-N dot product, measured 5-10x slower)::
 
-    python benchmarks/bench_similarity.py                       # N = 1e3, 1e5; ~1 min on 2 cores
-    python benchmarks/bench_similarity.py --sizes 1000 --repeat 5
+    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_similarity.py     # N = 1e3, 1e5; ~1 min
+    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_similarity.py --sizes 1000 --repeat 5
 """
 
 from __future__ import annotations

@@ -36,7 +36,7 @@ For given (R, s) the translation is eliminated in closed form,
 t_n = (sum W_a)^-1 sum W_a (x'_a - y_a) (dJ/dt = -sum p_a = 0), and the
 reduced J(R, sigma) is minimized by a safeguarded Newton iteration in the
 left increment R -> Exp(w) R, sigma -> sigma + d: the exact gradient (by the
-envelope theorem the partial derivative at t_n), the Hessian by central
+envelope theorem the partial derivative at t_n), the Hessian by forward
 differences of it (Fisher information where that is not positive definite),
 a backtracking line search. Each step is taken about the current rotation
 (the anchor), so no angle, 180 degrees included, is special. Derivation of
@@ -215,13 +215,15 @@ def _newton_step(P, R, sigma, T):
     if not (np.isfinite(sd).all() and np.isfinite(g).all() and (sd > 0).all()):
         raise np.linalg.LinAlgError("information matrix numerically singular")
     try:
+        # forward differences of the exact gradient (4 evaluations): their
+        # O(h / sd) = 1e-4 relative truncation error only slows the quadratic
+        # convergence to a linear rate of ~1e-4 near the optimum, never moves
+        # the fixed point (the gradient is exact)
         H = np.empty((4, 4))
         for k in range(4):
             e = np.zeros(4)
             e[k] = _FD_STEP * sd[k]
-            gp = _gradient(_terms(P, *_move(R, sigma, e)))
-            gm = _gradient(_terms(P, *_move(R, sigma, -e)))
-            H[:, k] = (gp - gm) / (2.0 * e[k])
+            H[:, k] = (_gradient(_terms(P, *_move(R, sigma, e))) - g) / e[k]
         H = 0.5 * (H + H.T)
         np.linalg.cholesky(H)  # positive definite, else use F4
     except np.linalg.LinAlgError:
