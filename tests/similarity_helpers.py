@@ -77,10 +77,8 @@ def similarity_reference(r, rp, V, Vp, R0, s0, t0):
     residuals whitened by the inverse Cholesky factors of both covariances
     (both must be positive definite). Returns (R, s, t, J).
 
-    MINPACK stops on its cost-reduction test, which has no digits left
-    within ~1e-7 standard deviations of the optimum: measured 1e-11 to 3e-9
-    rad (sd ~1e-2 rad) from the exact stationary point of J(R, s), so
-    agreement beyond ~1e-9 is not resolved by this reference."""
+    scipy's MINPACK LM, then Gauss-Newton steps on an analytic Jacobian
+    (see the comment there)."""
     n = len(r)
     Li = np.linalg.inv(np.linalg.cholesky(V))
     Lpi = np.linalg.inv(np.linalg.cholesky(Vp))
@@ -103,5 +101,31 @@ def similarity_reference(r, rp, V, Vp, R0, s0, t0):
     d0 = s0 * np.einsum("nij,kj,nkl,nl->ni", V, R0, np.linalg.inv(Sig), e)
     x0 = np.concatenate([np.zeros(7), d0.ravel()])
     sol = least_squares(res, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15, method="lm", x_scale="jac")
-    Rm, s, t, _ = unpack(sol.x)
-    return Rm, s, t, 0.5 * float(sol.fun @ sol.fun)
+    Rm, s, t, d = unpack(sol.x)
+    # MINPACK stops on its cost-reduction test, which has no digits left
+    # within ~1e-7 standard deviations of the optimum (measured: 1e-11 to
+    # 1e-8 rad short). Finish with Gauss-Newton steps on the analytic
+    # Jacobian, re-anchored at every step (rotation vector 0), which resolve
+    # the gradient instead of the cost: the residuals are small, so GN
+    # converges at a rate ~ the noise level.
+    for _ in range(3):
+        p = r + d
+        y = s * p @ Rm.T
+        b = np.einsum("nij,nj->ni", Lpi, rp - y - t)
+        f = np.concatenate([np.einsum("nij,nj->ni", Li, -d).ravel(), b.ravel()])
+        A = np.zeros((6 * n, 7 + 3 * n))
+        for a in range(n):
+            Ya = np.array([[0.0, -y[a, 2], y[a, 1]], [y[a, 2], 0.0, -y[a, 0]], [-y[a, 1], y[a, 0], 0.0]])
+            rows = slice(3 * n + 3 * a, 3 * n + 3 * a + 3)
+            A[3 * a : 3 * a + 3, 7 + 3 * a : 10 + 3 * a] = -Li[a]  # da/dd
+            A[rows, 0:3] = Lpi[a] @ Ya  # d(-s Exp(w) R p)/dw = [y]x
+            A[rows, 3] = -Lpi[a] @ y[a]  # d/dlog s
+            A[rows, 4:7] = -Lpi[a]  # d/dt
+            A[rows, 7 + 3 * a : 10 + 3 * a] = -s * Lpi[a] @ Rm  # d/dd
+        cn = np.linalg.norm(A, axis=0)
+        step = np.linalg.lstsq(A / cn, -f, rcond=None)[0] / cn
+        Rm = Rotation.from_rotvec(step[:3]).as_matrix() @ Rm
+        s, t, d = s * np.exp(step[3]), t + step[4:7], d + step[7:].reshape(n, 3)
+    b = np.einsum("nij,nj->ni", Lpi, rp - s * (r + d) @ Rm.T - t)
+    a = np.einsum("nij,nj->ni", Li, -d)
+    return Rm, s, t, 0.5 * float((a * a).sum() + (b * b).sum())

@@ -2,10 +2,11 @@
 
 Tolerances:
 
-* agreement with the independent ML solve: the issue's 1e-8 (relative in s,
-  rad in R); that reference (scipy MINPACK over all 3N + 7 unknowns) stops
-  ~1e-7 standard deviations short of the optimum (see
-  ``similarity_helpers.similarity_reference``), measured 1e-11 .. 3e-9 here;
+* agreement with the independent ML solve (scipy MINPACK over all 3N + 7
+  unknowns, finished by Gauss-Newton steps, see
+  ``similarity_helpers.similarity_reference``): the issue's 1e-8 (relative in
+  s, rad in R); measured 1e-14 .. 2e-11, the round-off of J's gradient over
+  its curvature for these O(1)-conditioned problems;
 * noise-free recovery: 1e-12, a few hundred ulps of the O(1) normalized
   problem (Earth-centred: relative to the coordinates, whose ulp is the
   data's own precision);
@@ -116,6 +117,8 @@ def test_ml_equals_independent_solve_sweep(seed):
         est = gr.similarity_ml(d["r"], d["rp"], d["V"], d["Vp"])
         R, s, _, _ = _reference(d)
         _agree(est, R, s)
+        worst_geo = max(worst_geo if k else 0.0, angle_between(np.asarray(est.R), R), abs(est.s / s - 1))
+    print(f"\nworst difference from the independent solve: {worst:.2g} (sweep), {worst_geo:.2g} (Earth-centred)")
 
 
 # --------------------------------------------------------- noise-free
@@ -182,6 +185,9 @@ def test_monte_carlo_ml_at_the_kcr_bound_umeyama_above(trials):
     assert abs(rms_s / bound.rms_log_scale - 1) < tol, (rms_s, bound.rms_log_scale)
     rms_R_um = math.sqrt(np.mean(np.sum(Eu[:, :3] ** 2, axis=1)))
     rms_s_um = math.sqrt(np.mean(Eu[:, 6] ** 2))
+    print(f"\nML/KCR: R {rms_R / bound.rms_angle:.3f}, s {rms_s / bound.rms_log_scale:.3f}; Umeyama/KCR: "
+          f"R {rms_R_um / bound.rms_angle:.3f}, s {rms_s_um / bound.rms_log_scale:.3f}; mean Mahalanobis "
+          f"{maha.mean():.3f} (7 +- {math.sqrt(14 / trials):.3f})")
     assert rms_R_um > 1.5 * bound.rms_angle and rms_s_um > 1.5 * bound.rms_log_scale, (rms_R_um, rms_s_um)
     # predicted covariance (at each estimate) = Monte Carlo: the mean of
     # xi^T C^-1 xi is 7 with standard error sqrt(14 / M)
@@ -193,6 +199,7 @@ def test_monte_carlo_ml_at_the_kcr_bound_umeyama_above(trials):
     Cmc = E.T @ E / trials
     ev = np.linalg.eigvalsh(Lc.T @ Cmc @ Lc)
     q = 1.5 * math.sqrt(7 / trials)
+    print(f"whitened MC covariance eigenvalues {np.array2string(ev, precision=3)}")
     assert (1 - q) ** 2 < ev.min() and ev.max() < (1 + q) ** 2, ev
 
 
