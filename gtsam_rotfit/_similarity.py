@@ -321,7 +321,9 @@ def check_similarity_observable(data: PairData) -> None:
     check_sides_not_collinear(*centred, centred=True)
 
 
-def _validate(r, r_prime, cov, cov_prime) -> PairData:
+def validate_similarity_pairs(r, r_prime, cov, cov_prime) -> PairData:
+    """:func:`~gtsam_rotfit._validation.validate_pairs` plus the similarity's
+    observability check (:func:`check_similarity_observable`)."""
     data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
     check_similarity_observable(data)
     return data
@@ -375,7 +377,7 @@ def umeyama_similarity(r, r_prime, cov=None, cov_prime=None) -> SimilarityEstima
     if (cov is None) != (cov_prime is None):
         raise ValueError("Expected both `cov` and `cov_prime` or neither, got only one")
     if cov is not None:
-        data = _validate(r, r_prime, cov, cov_prime)
+        data = validate_similarity_pairs(r, r_prime, cov, cov_prime)
     else:
         a = as_points(r, "r")
         b = as_points(r_prime, "r_prime", a.shape[0])
@@ -504,10 +506,12 @@ def similarity_ml(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-1
     ConvergenceWarning
         If the Newton iteration did not meet ``tol`` (``converged=False``).
     """
-    return _ml(_validate(r, r_prime, cov, cov_prime), initial, tol, max_iter)
+    return similarity_ml_from_data(validate_similarity_pairs(r, r_prime, cov, cov_prime), initial=initial, tol=tol,
+                                   max_iter=max_iter)
 
 
-def _ml(data: PairData, initial, tol, max_iter) -> SimilarityEstimate:
+def similarity_ml_from_data(data: PairData, *, initial=None, tol: float = 1e-10, max_iter: int = 100) -> SimilarityEstimate:
+    """:func:`similarity_ml` on already validated pairs (no second validation)."""
     _check_params(tol, max_iter)
     P = _Normalized.of(data)
     R0, sigma0, how = _initial(P, initial)

@@ -40,12 +40,13 @@ import numpy as np
 from . import _linalg as la
 from ._factor_base import GuardedFactor, SetFactorMixin, _fetch, check_key, key_name, unit_or_robust_noise
 from ._rotation import skew
-from ._similarity import _ml, _validate
+from ._similarity import similarity_ml_from_data, validate_similarity_pairs
 from ._validation import PairData, as_rotation_matrix
 from ._whitening import commutator_right, whiten
 from .exceptions import ConvergenceWarning
 from .factors import check_weights, flatten, pair_inputs, set_inputs
 from .fit import _KEY, _lm_params, _robust_mode, _solve
+from .pose_factors import _between_inputs
 from .similarity_estimate import SimilarityEstimate
 
 __all__ = [
@@ -252,12 +253,6 @@ class SimilarityPointPairFactor(GuardedFactor):
         return self._model.pair_errors(*_as_similarity(S))
 
 
-def _between_inputs(r_i, r_j, cov_i, cov_j, single: bool) -> PairData:
-    from .pose_factors import _between_inputs as between_inputs
-
-    return between_inputs(r_i, r_j, cov_i, cov_j, single)
-
-
 def _distinct(key_i, key_j):
     key_i, key_j = check_key(key_i, "key_i"), check_key(key_j, "key_j")
     if key_i == key_j:
@@ -442,14 +437,14 @@ def fit_similarity(r, r_prime, cov, cov_prime, *, robust=None, params=None, init
     ConvergenceWarning
         If LM did not reach a stationary point, or GNC did not settle.
     """
-    data = _validate(r, r_prime, cov, cov_prime)
+    data = validate_similarity_pairs(r, r_prime, cov, cov_prime)
     lm = _lm_params(params)
     _robust_mode(robust)  # fail fast on a bad argument
     frame = _Centred(data)
     if initial is None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)  # a start only; LM decides
-            est = _ml(data, None, 1e-10, 100)
+            est = similarity_ml_from_data(data)
         R0, tg0, s0 = np.array(est.R), np.array(est.t) / est.s, est.s
     else:
         R0, tg0, s0 = _as_similarity(initial)
