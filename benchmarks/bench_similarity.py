@@ -34,7 +34,6 @@ contend on every length-N dot product, measured 5-10x slower)::
 from __future__ import annotations
 
 import argparse
-import math
 import platform
 import time
 import warnings

@@ -8,46 +8,19 @@ Kanatani and Niitsuma's similarity extension of the rotation paper):
 .. math:: J(R, s, t) = \frac12 \sum_a e_a^T (V_0[r'_a] + s^2 R V_0[r_a] R^T)^{-1} e_a,
           \qquad e_a = r'_a - s R r_a - t.
 
-Symbols:
+It is evaluated in a centred, scaled frame (symbols, gradient and
+information in :mod:`gtsam_rotfit._similarity_cost`), where the coordinates
+are O(1) whatever the user's origin and units: Earth-centred coordinates
+(~6.4e6 m) with mm covariances keep full accuracy.
 
-==========  ===============================================================
-c, c'       centroids of r and r'; L, L' their RMS spreads
-x, x'       (r - c) / L and (r' - c') / L', the normalized points
-V, V'       V0[r] / L^2 and V0[r'] / L'^2, their covariances
-s_n         s L / L', the scale in the normalized frame; sigma = log s_n
-t_n         (s R c + t - c') / L', the translation in the normalized frame
-y_a         s_n R x_a
-U_a         s_n^2 R V_a R^T
-Sigma_a     V'_a + U_a, the covariance of e_a = x'_a - y_a - t_n
-W_a         Sigma_a^-1; p_a = W_a e_a
-m_a         y_a + U_a p_a = s_n R x^_a, with x^_a = x_a + s_n V_a R^T p_a the
-            ML estimate of the true point (the correction of eq. 44 for a
-            similarity); m_a = s_n R x_a-bar at the true values
-==========  ===============================================================
-
-Everything is computed in the normalized frame, where the coordinates are
-O(1) whatever the user's origin and units: Earth-centred coordinates
-(~6.4e6 m) with mm covariances keep full accuracy (the translation would
-otherwise be the difference of two 1e7-sized terms in every residual and the
-information matrix would mix entries 1e13 apart). J is invariant under the
-normalization.
-
-For given (R, s) the translation is eliminated in closed form,
-t_n = (sum W_a)^-1 sum W_a (x'_a - y_a) (dJ/dt = -sum p_a = 0), and the
-reduced J(R, sigma) is minimized by a safeguarded Newton iteration in the
-left increment R -> Exp(w) R, sigma -> sigma + d: the exact gradient (by the
-envelope theorem the partial derivative at t_n), the Hessian by forward
-differences of it (Fisher information where that is not positive definite),
-a backtracking line search. Each step is taken about the current rotation
-(the anchor), so no angle, 180 degrees included, is special. Derivation of
-the gradient (dJ = p^T de - (1/2) p^T dSigma p):
-
-* w:     de = [y]x w, dSigma = [w]x U - U [w]x  ->  dJ/dw = sum p x (y + U p)
-* sigma: de = -y d, dSigma = 2 U d              ->  dJ/dsigma = -sum (p.y + p^T U p)
-
-The information (the KCR bound at the true values; at an estimate its
-covariance) of (w, sigma, t_n) is F = sum A_a^T W_a A_a with
-A_a = de_a/d(w, sigma, t_n) = [[m_a]x, -m_a, -I].
+For given (R, s) the translation is eliminated in closed form and the
+reduced J(R, sigma = log s_n) is minimized by a safeguarded Newton iteration
+in the left increment R -> Exp(w) R, sigma -> sigma + d (as
+:mod:`gtsam_rotfit._newton` does for a rotation): the exact gradient, the
+Hessian by forward differences of it (Fisher information where that is not
+positive definite), a backtracking line search. Each step is taken about the
+current rotation (the anchor), so no angle, 180 degrees included, is
+special; the scale stays positive (it is exp(sigma)).
 
 References
 ----------
@@ -63,32 +36,29 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
 
 import numpy as np
 
 from . import _linalg as la
-from ._cost import INFO_RTOL, SingularCovarianceError
+from ._cost import SingularCovarianceError
 from ._fns import _check_params
-from ._rotation import expmap, skew
-from ._validation import (
-    SINGULAR_RTOL,
-    PairData,
-    as_points,
-    as_rotation_matrix,
-    check_sides_not_collinear,
-    validate_pairs,
+from ._rotation import expmap
+from ._similarity_cost import (
+    Normalized,
+    check_similarity_observable,
+    covariance_from_information,
+    describe_unobservable,
+    gradient,
+    information,
+    reduced_information,
+    terms,
+    validate_similarity_pairs,
 )
+from ._validation import PairData, as_points, as_rotation_matrix, validate_pairs
 from .exceptions import ConvergenceWarning, DegenerateGeometryError
-from .similarity_estimate import SimilarityEstimate
+from .similarity_estimate import SimilarityBound, SimilarityEstimate
 
-__all__ = ["umeyama_similarity", "similarity_ml", "similarity_kcr_bound", "SimilarityBound"]
-
-# All points of one side "coincide" when their spread about the centroid is
-# below this fraction of their largest coordinate: the centring itself
-# leaves a round-off of ~eps * log2(N) * max|r| (numpy's pairwise sum), far
-# below it, and any usable network is many orders above it.
-COINCIDE_RTOL = 1e-10
+__all__ = ["umeyama_similarity", "similarity_ml", "similarity_ml_from_data", "similarity_kcr_bound"]
 
 # Newton settings (as in _newton, which they mirror for the 4 parameters
 # (w, sigma)): difference step and trust region as fractions of each
@@ -99,107 +69,6 @@ _MAX_ROTATION = np.pi / 4
 _MAX_LOG_SCALE = 1.0
 
 
-# ----------------------------------------------------------------- problem
-@dataclass(frozen=True)
-class _Normalized:
-    """The pairs in the normalized frame (see the module docstring)."""
-
-    x: np.ndarray  # (3, N)
-    xp: np.ndarray  # (3, N)
-    V: np.ndarray  # (6, N)
-    Vp: np.ndarray  # (6, N)
-    c: np.ndarray  # (3,)
-    cp: np.ndarray  # (3,)
-    L: float
-    Lp: float
-
-    @classmethod
-    def of(cls, data: PairData) -> "_Normalized":
-        c = data.r.mean(axis=1)
-        cp = data.rp.mean(axis=1)
-        x = data.r - c[:, None]
-        xp = data.rp - cp[:, None]
-        L = math.sqrt(la.dot_sum(x, x) / data.n)
-        Lp = math.sqrt(la.dot_sum(xp, xp) / data.n)
-        return cls(x / L, xp / Lp, data.V / L**2, data.Vp / Lp**2, c, cp, L, Lp)
-
-    def sigma_of(self, s: float) -> float:
-        return math.log(s) + math.log(self.L) - math.log(self.Lp)
-
-    def scale_of(self, sigma: float) -> float:
-        return math.exp(sigma + math.log(self.Lp) - math.log(self.L))
-
-    def t_n_of(self, R, s, t) -> np.ndarray:
-        return (s * (R @ self.c) + t - self.cp) / self.Lp
-
-    def t_of(self, R, s, t_n) -> np.ndarray:
-        return self.Lp * t_n + self.cp - s * (R @ self.c)
-
-
-@dataclass(frozen=True)
-class _Terms:
-    J: float
-    t_n: np.ndarray  # (3,)
-    y: np.ndarray  # (3, N)
-    U: np.ndarray  # (6, N)
-    W: np.ndarray  # (6, N)
-    p: np.ndarray  # (3, N)
-
-
-def _terms(P: _Normalized, R: np.ndarray, sigma: float, t_n: np.ndarray | None = None) -> _Terms:
-    """J and its parts at (R, sigma), with t_n eliminated unless given."""
-    sn = math.exp(sigma)
-    y = sn * (R @ P.x)
-    U = (sn * sn) * (la.congruence_matrix(R) @ P.V)
-    Sigma = P.Vp + U
-    bad = ~(la.relative_min_eigenvalue(Sigma) > SINGULAR_RTOL)
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise SingularCovarianceError(
-            f"Expected V0[r'_a] + s^2 R V0[r_a] R^T to be positive definite, got a singular one at index {i} "
-            "for the current estimate (both sides of that pair are singular along the same direction)"
-        )
-    W, _ = la.inv(Sigma)
-    d = P.xp - y
-    if t_n is None:
-        t_n = np.linalg.solve(la.sum_full(W), la.matvec(W, d).sum(axis=1))  # dJ/dt = 0
-    e = d - t_n[:, None]
-    p = la.matvec(W, e)
-    return _Terms(0.5 * la.dot_sum(p, e), t_n, y, U, W, p)
-
-
-def _gradient(T: _Terms) -> np.ndarray:
-    """dJ/d(w, sigma) at the eliminated t_n (module docstring)."""
-    Up = la.matvec(T.U, T.p)
-    g = np.empty(4)
-    g[:3] = la.cross_sum(T.p, T.y + Up)
-    g[3] = -(la.dot_sum(T.p, T.y) + la.dot_sum(T.p, Up))
-    return g
-
-
-def _information(T: _Terms) -> np.ndarray:
-    """F = sum A^T W A of (w, sigma, t_n), 7x7, with m_a = y_a + U_a p_a."""
-    m = T.y + la.matvec(T.U, T.p)
-    n = m.shape[1]
-    A = np.zeros((3, 7, n))
-    A[:, :3] = -np.einsum("ijk,kn->ijn", _EPS3, m)  # [m]x, with [m]x_ij = -eps_ijk m_k
-    A[:, 3] = -m
-    A[0, 4], A[1, 5], A[2, 6] = -1.0, -1.0, -1.0
-    WA = np.einsum("ijn,jqn->iqn", T.W[la._FULL], A)
-    F = np.einsum("ipn,iqn->pq", A, WA)
-    return 0.5 * (F + F.T)
-
-
-_EPS3 = np.zeros((3, 3, 3))
-_EPS3[0, 1, 2] = _EPS3[1, 2, 0] = _EPS3[2, 0, 1] = 1.0
-_EPS3[0, 2, 1] = _EPS3[2, 1, 0] = _EPS3[1, 0, 2] = -1.0
-
-
-def _reduced(F: np.ndarray) -> np.ndarray:
-    """Information of (w, sigma) with t_n eliminated (Schur complement)."""
-    return F[:4, :4] - F[:4, 4:] @ np.linalg.solve(F[4:, 4:], F[4:, :4])
-
-
 # ------------------------------------------------------------------ Newton
 def _move(R, sigma, step):
     return expmap(step[:3]) @ R, sigma + float(step[3])
@@ -208,8 +77,8 @@ def _move(R, sigma, step):
 def _newton_step(P, R, sigma, T):
     """(step, F4): the Newton step of (w, sigma) and the reduced information.
     Raises LinAlgError when the information is numerically singular."""
-    g = _gradient(T)
-    F4 = _reduced(_information(T))
+    g = gradient(T)
+    F4 = reduced_information(information(T))
     with np.errstate(invalid="ignore"):
         sd = np.sqrt(np.diag(np.linalg.inv(F4)))
     if not (np.isfinite(sd).all() and np.isfinite(g).all() and (sd > 0).all()):
@@ -223,7 +92,7 @@ def _newton_step(P, R, sigma, T):
         for k in range(4):
             e = np.zeros(4)
             e[k] = _FD_STEP * sd[k]
-            H[:, k] = (_gradient(_terms(P, *_move(R, sigma, e))) - g) / e[k]
+            H[:, k] = (gradient(terms(P, *_move(R, sigma, e))) - g) / e[k]
         H = 0.5 * (H + H.T)
         np.linalg.cholesky(H)  # positive definite, else use F4
     except np.linalg.LinAlgError:
@@ -237,7 +106,7 @@ def _newton_step(P, R, sigma, T):
 def _newton(P, R, sigma, tol, max_iter):
     """Returns (R, sigma, terms, iterations, converged). Convergence: the
     full Newton step below ``tol`` (rad and log-scale)."""
-    T = _terms(P, R, sigma)
+    T = terms(P, R, sigma)
     for it in range(1, max_iter + 1):
         try:
             step, F4 = _newton_step(P, R, sigma, T)
@@ -251,7 +120,7 @@ def _newton(P, R, sigma, tol, max_iter):
         alpha = min(1.0, _MAX_ROTATION / nw if nw > 0 else 1.0, _MAX_LOG_SCALE / ns if ns > 0 else 1.0)
         while True:
             R_new, sigma_new = _move(R, sigma, alpha * step)
-            T_new = _terms(P, R_new, sigma_new)
+            T_new = terms(P, R_new, sigma_new)
             if trusted or T_new.J <= T.J + 1e-13 * abs(T.J):
                 break
             alpha *= 0.5
@@ -261,72 +130,6 @@ def _newton(P, R, sigma, tol, max_iter):
         if size < tol:
             return R, sigma, T, it, True
     return R, sigma, T, max_iter, False
-
-
-# ------------------------------------------------------------ conventions
-def _to_similarity3_tangent(P: _Normalized, R: np.ndarray, s: float) -> np.ndarray:
-    """K (7x7) with xi = K (w, sigma, t_n): the GTSAM Similarity3 tangent
-    (omega, u, lambda) from the internal parameters.
-
-    t = L' t_n + c' - s R c gives dt = L' dt_n - s R c dsigma + s [R c]x w;
-    Similarity3 has omega = R^T w, lambda = dsigma and dt = s R u
-    (similarity_estimate's docstring), so u = [c]x R^T w - c dsigma + (L'/s) R^T dt_n.
-    """
-    K = np.zeros((7, 7))
-    K[:3, :3] = R.T
-    K[3:6, :3] = skew(P.c) @ R.T
-    K[3:6, 3] = -P.c
-    K[3:6, 4:] = (P.Lp / s) * R.T
-    K[6, 3] = 1.0
-    return K
-
-
-def _covariance(P, R, s, F):
-    """(C or None, w, U): the Similarity3-tangent covariance from the
-    internal information F (None when F is numerically singular, judged in
-    the normalized frame where it is well scaled)."""
-    w, U = np.linalg.eigh(F)
-    if not (w[0] > INFO_RTOL * w[-1]):
-        return None, w, U
-    K = _to_similarity3_tangent(P, R, s)
-    C = K @ ((U / w) @ U.T) @ K.T
-    return 0.5 * (C + C.T), w, U
-
-
-def _describe_null(P, R, U0) -> str:
-    """Words for the unobservable direction U0 of F (7,)."""
-    names = ("rotation", "scale", "translation")
-    k = int(np.argmax([np.linalg.norm(U0[:3]), abs(U0[3]), np.linalg.norm(U0[4:])]))
-    if k == 0:
-        return f"the rotation about the axis {np.array2string(R.T @ (U0[:3] / np.linalg.norm(U0[:3])), precision=6)} (body frame)"
-    return f"the {names[k]}"
-
-
-# ------------------------------------------------------------- geometry
-def check_similarity_observable(data: PairData) -> None:
-    """Raise DegenerateGeometryError when a side's points coincide (scale
-    and rotation unobservable) or lie on one line (any line: the rotation
-    about it is unobservable)."""
-    centred = []
-    for P, name in ((data.r, "`r`"), (data.rp, "`r_prime`")):
-        D = P - P.mean(axis=1, keepdims=True)
-        size = float(np.abs(P).max())
-        if not float(np.abs(D).max()) > COINCIDE_RTOL * size:
-            raise DegenerateGeometryError(
-                f"All points of {name} coincide: the scale and the rotation are unobservable. "
-                "Use points spread in at least two directions.",
-                axis=None,
-            )
-        centred.append(D)
-    check_sides_not_collinear(*centred, centred=True)
-
-
-def validate_similarity_pairs(r, r_prime, cov, cov_prime) -> PairData:
-    """:func:`~gtsam_rotfit._validation.validate_pairs` plus the similarity's
-    observability check (:func:`check_similarity_observable`)."""
-    data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
-    check_similarity_observable(data)
-    return data
 
 
 # --------------------------------------------------------------- Umeyama
@@ -386,7 +189,7 @@ def umeyama_similarity(r, r_prime, cov=None, cov_prime=None) -> SimilarityEstima
         z = np.zeros((6, a.shape[0]))
         data = PairData(np.ascontiguousarray(a.T), np.ascontiguousarray(b.T), z, z)
         check_similarity_observable(data)
-    P = _Normalized.of(data)
+    P = Normalized.of(data)
     R, sn, t_n = _umeyama(P.x, P.xp)
     if not sn > 0:
         raise DegenerateGeometryError(
@@ -397,7 +200,7 @@ def umeyama_similarity(r, r_prime, cov=None, cov_prime=None) -> SimilarityEstima
     t = P.t_of(R, s, t_n)
     if cov is not None:
         try:
-            J = _terms(P, R, math.log(sn), t_n).J
+            J = terms(P, R, math.log(sn), t_n).J
         except SingularCovarianceError as exc:
             raise ValueError(str(exc)) from None
     else:
@@ -407,7 +210,7 @@ def umeyama_similarity(r, r_prime, cov=None, cov_prime=None) -> SimilarityEstima
 
 
 # ------------------------------------------------------------------- ML
-def _initial(P: _Normalized, initial):
+def _initial(P: Normalized, initial):
     """(R, sigma, description) of the start."""
     if initial is None or (isinstance(initial, str) and initial == "umeyama"):
         R, sn, _ = _umeyama(P.x, P.xp)
@@ -513,7 +316,7 @@ def similarity_ml(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-1
 def similarity_ml_from_data(data: PairData, *, initial=None, tol: float = 1e-10, max_iter: int = 100) -> SimilarityEstimate:
     """:func:`similarity_ml` on already validated pairs (no second validation)."""
     _check_params(tol, max_iter)
-    P = _Normalized.of(data)
+    P = Normalized.of(data)
     R0, sigma0, how = _initial(P, initial)
     notes = []
     try:
@@ -527,7 +330,7 @@ def similarity_ml_from_data(data: PairData, *, initial=None, tol: float = 1e-10,
                 if out[4] and (not np.isfinite(T.J) or out[2].J <= T.J * (1.0 + 1e-12)):
                     R, sigma, T, _, converged = out
         s = P.scale_of(sigma)
-        F = _information(T)
+        F = information(T)
     except SingularCovarianceError as exc:
         raise ValueError(str(exc)) from None
     t = P.t_of(R, s, T.t_n)
@@ -535,11 +338,11 @@ def similarity_ml_from_data(data: PairData, *, initial=None, tol: float = 1e-10,
     if not (np.isfinite(s) and s > 0 and np.isfinite(t).all() and np.isfinite(T.J)):
         raise DegenerateGeometryError(f"The estimate is not finite (s = {s!r}, t = {t.tolist()}): {'; '.join(notes)}")
     if np.isfinite(F).all():
-        cov, w, U = _covariance(P, R, s, F)
+        cov, w, U = covariance_from_information(P, R, s, F)
         if cov is None:
             notes.append(
                 f"the information matrix is numerically singular (eigenvalue ratio {max(w[0], 0.0) / w[-1]:.2g}): "
-                f"{_describe_null(P, R, U[:, 0])} is not determined in floating point; no covariance"
+                f"{describe_unobservable(P, R, U[:, 0])} is not determined in floating point; no covariance"
             )
     else:
         notes.append("the information matrix is not finite; no covariance")
@@ -553,30 +356,6 @@ def similarity_ml_from_data(data: PairData, *, initial=None, tol: float = 1e-10,
 
 
 # ------------------------------------------------------------------ KCR
-@dataclass(frozen=True)
-class SimilarityBound:
-    """The KCR lower bound of a similarity at given values.
-
-    Attributes
-    ----------
-    covariance : ndarray, shape (7, 7)
-        Lower bound on the covariance of the error xi in GTSAM's Similarity3
-        tangent (omega, u, lambda), S_hat = S Exp(xi).
-    rms_angle : float
-        sqrt(tr C_omega), the bound on the RMS rotation angle error (rad).
-    rms_log_scale : float
-        sqrt(C_lambda), the bound on the RMS of log(s_hat / s), i.e. the
-        relative scale error.
-    translation_covariance : ndarray, shape (3, 3)
-        Bound on the covariance of t (world frame of r'), s^2 R C_u R^T.
-    """
-
-    covariance: np.ndarray
-    rms_angle: float
-    rms_log_scale: float
-    translation_covariance: np.ndarray
-
-
 def similarity_kcr_bound(r, r_prime, cov, cov_prime, R, s, t) -> SimilarityBound:
     r"""KCR lower bound (7x7 Fisher bound) of the similarity r' = s R r + t.
 
@@ -615,15 +394,15 @@ def similarity_kcr_bound(r, r_prime, cov, cov_prime, R, s, t) -> SimilarityBound
     t = np.asarray(t, dtype=float)
     if t.shape != (3,) or not np.isfinite(t).all():
         raise ValueError(f"Expected `t` to be a finite vector of shape (3,), got {np.shape(t)}")
-    P = _Normalized.of(data)
+    P = Normalized.of(data)
     try:
-        T = _terms(P, R, P.sigma_of(s), P.t_n_of(R, s, t))
+        T = terms(P, R, P.sigma_of(s), P.t_n_of(R, s, t))
     except SingularCovarianceError as exc:
         raise ValueError(str(exc)) from None
-    C, w, U = _covariance(P, R, s, _information(T))
+    C, w, U = covariance_from_information(P, R, s, information(T))
     if C is None:
         raise DegenerateGeometryError(
-            f"The similarity is unobservable: the information matrix is singular ({_describe_null(P, R, U[:, 0])} "
+            f"The similarity is unobservable: the information matrix is singular ({describe_unobservable(P, R, U[:, 0])} "
             "is not determined). Add points off that axis.",
         )
     A = s * R

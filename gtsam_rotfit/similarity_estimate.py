@@ -21,7 +21,7 @@ import numpy as np
 from ._rotation import logmap, matrix_to_quat
 from .result import freeze_estimate
 
-__all__ = ["SimilarityEstimate"]
+__all__ = ["SimilarityEstimate", "SimilarityBound"]
 
 
 @dataclass(frozen=True)
@@ -111,3 +111,27 @@ class SimilarityEstimate:
         """s R p + t for points of shape (N, 3) or (3,)."""
         p = np.asarray(points, dtype=float)
         return self.s * (p @ self.R.T) + self.t
+
+
+@dataclass(frozen=True)
+class SimilarityBound:
+    """The KCR lower bound of a similarity at given values.
+
+    Attributes
+    ----------
+    covariance : ndarray, shape (7, 7)
+        Lower bound on the covariance of the error xi in GTSAM's Similarity3
+        tangent (omega, u, lambda), S_hat = S Exp(xi).
+    rms_angle : float
+        sqrt(tr C_omega), the bound on the RMS rotation angle error (rad).
+    rms_log_scale : float
+        sqrt(C_lambda), the bound on the RMS of log(s_hat / s), i.e. the
+        relative scale error.
+    translation_covariance : ndarray, shape (3, 3)
+        Bound on the covariance of t (world frame of r'), s^2 R C_u R^T.
+    """
+
+    covariance: np.ndarray
+    rms_angle: float
+    rms_log_scale: float
+    translation_covariance: np.ndarray

@@ -24,10 +24,9 @@ import numpy as np
 import pytest
 
 import gtsam_rotfit as gr
-from gtsam_rotfit import _similarity
 from gtsam_rotfit.exceptions import DegenerateGeometryError
 
-from helpers import angle_between, random_rotation, rotation_about, sample
+from helpers import angle_between, rotation_about, sample
 from similarity_helpers import geodetic_network, make_similarity, similarity_reference
 
 AGREE = 1e-8
@@ -112,12 +111,13 @@ def test_ml_equals_independent_solve_sweep(seed):
             R, s, _, _ = _reference(d)
             _agree(est, R, s)
             worst = max(worst, angle_between(np.asarray(est.R), R), abs(est.s / s - 1))
-    for k in range(3):
+    worst_geo = 0.0
+    for _ in range(3):
         d = geodetic_network(rng, n=int(rng.integers(5, 30)))
         est = gr.similarity_ml(d["r"], d["rp"], d["V"], d["Vp"])
         R, s, _, _ = _reference(d)
         _agree(est, R, s)
-        worst_geo = max(worst_geo if k else 0.0, angle_between(np.asarray(est.R), R), abs(est.s / s - 1))
+        worst_geo = max(worst_geo, angle_between(np.asarray(est.R), R), abs(est.s / s - 1))
     print(f"\nworst difference from the independent solve: {worst:.2g} (sweep), {worst_geo:.2g} (Earth-centred)")
 
 
