@@ -232,3 +232,18 @@ def test_between_factor_in_a_graph_with_stock_similarity3_factors():
     assert out.atSimilarity3(K1).equals(S01, 1e-6)
     m = gtsam.Marginals(g, out).marginalCovariance(K2)
     assert m.shape == (7, 7) and np.isfinite(m).all()
+
+
+def test_fit_similarity_from_a_given_start_and_weights():
+    rng = np.random.default_rng(45)
+    d = make_similarity(rng, n=12, s=0.5, lateral=0.002)
+    ml = gr.similarity_ml(d["r"], d["rp"], d["V"], d["Vp"])
+    start = gtsam.Similarity3(gtsam.Rot3(np.asarray(ml.R) @ gtsam.Rot3.Rx(0.2).matrix()), np.zeros(3), 0.6)
+    fit = gr.fit_similarity(d["r"], d["rp"], d["V"], d["Vp"], initial=start)
+    assert fit.converged and angle_between(np.asarray(fit.R), np.asarray(ml.R)) < 1e-8
+    f = gr.SimilarityPointSetFactor(KA, d["r"], d["rp"], d["V"], d["Vp"])
+    w = np.zeros(12)
+    w[:4] = 1.0
+    g = f.with_weights(w)
+    assert g.n == 12 and np.array_equal(g.weights, w)
+    assert g.error(_values(a=ml.similarity3)) == pytest.approx(f.pair_errors(ml.similarity3)[:4].sum(), rel=1e-12)
