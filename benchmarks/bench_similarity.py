@@ -71,6 +71,15 @@ def _skew(v):
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+def lm_params():
+    """LM settings as the package's fits use them (relative tolerance 1e-10, no absolute one)."""
+    p = gtsam.LevenbergMarquardtParams()
+    p.setRelativeErrorTol(1e-10)
+    p.setAbsoluteErrorTol(0.0)
+    p.setMaxIterations(100)
+    return p
+
+
 def stock_ml(r, rp, V, Vp, start):
     """Exact ML with every true point a variable (stock GTSAM priors + one
     CustomFactor per point r'_a = S x_a). Returns (R, s, t, covariance)."""
@@ -98,7 +107,7 @@ def stock_ml(r, rp, V, Vp, start):
         g.add(gtsam.PriorFactorPoint3(X(a), r[a], gtsam.noiseModel.Gaussian.Covariance(V[a])))
         g.add(transform_factor(rp[a], gtsam.noiseModel.Gaussian.Covariance(Vp[a]), X(a)))
         v.insert(X(a), r[a])
-    p = gr.fit.default_lm_params()
+    p = lm_params()
     out = gtsam.LevenbergMarquardtOptimizer(g, v, p).optimize()
     S = out.atSimilarity3(KS)
     C = gtsam.Marginals(g, out).marginalCovariance(KS)

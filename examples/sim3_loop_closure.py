@@ -59,6 +59,15 @@ def positions(values, keys):
     return np.array([values.atSimilarity3(k).transformFrom(np.zeros(3)) for k in keys])
 
 
+def lm_params():
+    """LM settings as the package's fits use them (relative tolerance 1e-10, no absolute one)."""
+    p = gtsam.LevenbergMarquardtParams()
+    p.setRelativeErrorTol(1e-10)
+    p.setAbsoluteErrorTol(0.0)
+    p.setMaxIterations(100)
+    return p
+
+
 def main(keyframes=16, landmarks=40, seed=0):
     rng = np.random.default_rng(seed)
     n = keyframes
@@ -114,7 +123,7 @@ def main(keyframes=16, landmarks=40, seed=0):
         g = gtsam.NonlinearFactorGraph(graph)
         for f in extra:
             g.add(f)
-        out = gtsam.LevenbergMarquardtOptimizer(g, initial, gr.fit.default_lm_params()).optimize() if extra else initial
+        out = gtsam.LevenbergMarquardtOptimizer(g, initial, lm_params()).optimize() if extra else initial
         err = np.linalg.norm(positions(out, [X(k) for k in range(n)]) - centres, axis=1)
         s_last = out.atSimilarity3(X(n - 1)).scale()
         print(f"{name:40s} {math.sqrt(np.mean(err**2)):24.4f} {s_last:14.4f} (true {drift[-1]:.4f})")

@@ -186,7 +186,7 @@ def similarity3_tangent_map(P: Normalized, R: np.ndarray, s: float) -> np.ndarra
 
     t = L' t_n + c' - s R c gives dt = L' dt_n - s R c dsigma + s [R c]x w;
     Similarity3 has omega = R^T w, lambda = dsigma and dt = s R u
-    (similarity_estimate's docstring), so u = [c]x R^T w - c dsigma + (L'/s) R^T dt_n.
+    (the convention stated with SimilarityEstimate), so u = [c]x R^T w - c dsigma + (L'/s) R^T dt_n.
     """
     K = np.zeros((7, 7))
     K[:3, :3] = R.T

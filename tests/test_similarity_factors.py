@@ -22,6 +22,15 @@ JAC_RTOL = 1e-7
 KA, KB = gtsam.symbol("S", 0), gtsam.symbol("S", 1)
 
 
+def lm_params():
+    """LM settings as the package's fits use them (relative tolerance 1e-10, no absolute one)."""
+    p = gtsam.LevenbergMarquardtParams()
+    p.setRelativeErrorTol(1e-10)
+    p.setAbsoluteErrorTol(0.0)
+    p.setMaxIterations(100)
+    return p
+
+
 def _values(**kv):
     v = gtsam.Values()
     for k, x in kv.items():
@@ -47,7 +56,7 @@ def _assert_jacobian(H, Hn):
 
 # ------------------------------------------------------- conventions
 def test_similarity3_tangent_convention():
-    """What similarity_estimate's docstring states: S(p) = s (R p + t_g);
+    """What the module of SimilarityEstimate states: S(p) = s (R p + t_g);
     retract(xi) = S Exp(xi) with xi = (omega, u, lambda) moving, to first
     order, R -> R Exp(omega), log s -> log s + lambda, t = s t_g -> t + s R u."""
     rng = np.random.default_rng(0)
@@ -222,7 +231,7 @@ def test_between_factor_in_a_graph_with_stock_similarity3_factors():
     v.insert(K0, gtsam.Similarity3())
     v.insert(K1, S01)
     v.insert(K2, S01)
-    out = gtsam.LevenbergMarquardtOptimizer(g, v, gr.fit.default_lm_params()).optimize()
+    out = gtsam.LevenbergMarquardtOptimizer(g, v, lm_params()).optimize()
     S12 = out.atSimilarity3(K1).between(out.atSimilarity3(K2))
     # the loose stock factor (sigma 1e3) moves the optimum by ~(1e-2 / 1e3)^2
     # of the landmark information's standard deviations: far below 1e-3 sd
