@@ -45,7 +45,8 @@ def fit_similarity_command(args) -> int:
         elif method == "gtsam-lm":
             est = gr.fit_similarity(*data)
         else:
-            est = gr.similarity_ml(*data, tol=args.tol, max_iter=args.max_iter)
+            est = gr.similarity_ml(*data, tol=1e-10 if args.tol is None else args.tol,
+                                   max_iter=100 if args.max_iter is None else args.max_iter)
     except RotfitError as exc:
         raise CommandError(f"{args.file}: {exc}", status=1) from None
     except ValueError as exc:
