@@ -164,7 +164,7 @@ def information(T: Terms) -> np.ndarray:
     A[:, :3] = -np.einsum("ijk,kn->ijn", _EPS3, m)  # [m]x, with [m]x_ij = -eps_ijk m_k
     A[:, 3] = -m
     A[0, 4], A[1, 5], A[2, 6] = -1.0, -1.0, -1.0
-    WA = np.einsum("ijn,jqn->iqn", T.W[la._FULL], A)
+    WA = np.einsum("nij,jqn->iqn", la.from_sym6(T.W), A)
     F = np.einsum("ipn,iqn->pq", A, WA)
     return 0.5 * (F + F.T)
 

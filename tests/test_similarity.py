@@ -24,7 +24,6 @@ import numpy as np
 import pytest
 
 import gtsam_rotfit as gr
-from gtsam_rotfit.exceptions import DegenerateGeometryError
 
 from helpers import angle_between, rotation_about, sample
 from similarity_helpers import geodetic_network, make_similarity, similarity_reference
@@ -217,11 +216,11 @@ def test_coincident_points_raise_scale_and_rotation_unobservable():
     rng = np.random.default_rng(9)
     r = np.tile([[1.0, 2.0, 3.0]], (6, 1))
     rp = rng.normal(size=(6, 3))
-    with pytest.raises(DegenerateGeometryError, match="coincide: the scale and the rotation are unobservable"):
+    with pytest.raises(gr.DegenerateGeometryError, match="coincide: the scale and the rotation are unobservable"):
         gr.similarity_ml(r, rp, np.eye(3) * 1e-4, np.eye(3) * 1e-4)
-    with pytest.raises(DegenerateGeometryError, match="`r_prime` coincide"):
+    with pytest.raises(gr.DegenerateGeometryError, match="`r_prime` coincide"):
         gr.similarity_ml(rp, np.tile([[6.4e6, 1.0, 2.0]], (6, 1)), np.eye(3) * 1e-4, np.eye(3) * 1e-4)
-    with pytest.raises(DegenerateGeometryError, match="coincide"):
+    with pytest.raises(gr.DegenerateGeometryError, match="coincide"):
         gr.umeyama_similarity(r, rp)
 
 
@@ -230,10 +229,10 @@ def test_collinear_points_raise_rotation_about_the_line_unobservable():
     u = np.array([1.0, 2.0, 2.0]) / 3.0
     r = 6.4e6 * np.array([0.6, 0.0, 0.8]) + np.outer(rng.normal(size=8) * 1e4, u)  # any line, far from the origin
     rp = rng.normal(size=(8, 3))
-    with pytest.raises(DegenerateGeometryError, match="one line.*rotation about that axis is unobservable") as exc:
+    with pytest.raises(gr.DegenerateGeometryError, match="one line.*rotation about that axis is unobservable") as exc:
         gr.similarity_ml(r, rp, np.eye(3) * 1e-6, np.eye(3) * 1e-6)
     assert abs(abs(exc.value.axis @ u) - 1) < 1e-9
-    with pytest.raises(DegenerateGeometryError, match="one line"):
+    with pytest.raises(gr.DegenerateGeometryError, match="one line"):
         gr.similarity_kcr_bound(rp, r, np.eye(3) * 1e-6, np.eye(3) * 1e-6, np.eye(3), 1.0, np.zeros(3))
 
 
