@@ -18,12 +18,13 @@ __all__ = ["fit_similarity_command"]
 _METHODS = {None: "ml", "fns": "ml", "svd": "umeyama", "gtsam-lm": "gtsam-lm"}
 
 
-def fit_similarity_command(args) -> int:
+def fit_similarity_command(args, locate) -> int:
+    """Run ``fit --similarity``; ``locate(message, pairs, path)`` (the
+    runner's) turns "at index i" into the file line of pair i."""
     import gtsam_rotfit as gr
 
     from ..exceptions import RotfitError
     from ..io import FileFormatError, read_pairs
-    from .runner import _locate
 
     if args.pose:
         raise CommandError("--pose and --similarity exclude each other (a pose is a similarity with s = 1)")
@@ -53,7 +54,7 @@ def fit_similarity_command(args) -> int:
         msg = str(exc)
         for a, b in sorted(rename.items(), key=lambda kv: -len(kv[0])):
             msg = msg.replace(a, b)
-        raise CommandError(_locate(msg, pairs, args.file)) from None
+        raise CommandError(locate(msg, pairs, args.file)) from None
     report = similarity_report(est, len(pairs), str(args.file))
     print(json.dumps(report, indent=2) if args.json else similarity_text(report))
     return 0

@@ -141,7 +141,7 @@ def fit(args) -> int:
     if getattr(args, "similarity", False):
         from .fit_similarity import fit_similarity_command
 
-        return fit_similarity_command(args)
+        return fit_similarity_command(args, _locate)
     # --- end similarity ---
     import gtsam_rotfit as gr
     from ..exceptions import RotfitError
