@@ -45,7 +45,7 @@ from ._validation import PairData, as_rotation_matrix
 from ._whitening import commutator_right, whiten
 from .exceptions import ConvergenceWarning
 from .factors import check_weights, flatten, pair_inputs, set_inputs
-from .fit import _KEY, _lm_params, _robust_mode, _solve
+from .fit import _KEY, _lm_params, _robust_mode, _solve, roundoff_floor
 from .pose_factors import _between_inputs
 from .similarity_estimate import SimilarityEstimate
 
@@ -370,7 +370,14 @@ class _Centred:
 
 
 class _SimilarityProblem:
-    """The similarity case of fit._solve's problem interface."""
+    """The similarity case of fit._solve's problem interface.
+
+    ``pose = True``: a translation is estimated, so _solve treats it as the
+    (centred) pose: the polish's small-step trust, and 6 parameters in its
+    kept-pairs chi-square range for robust kernels (7 here: a one-dof
+    difference in a range of 3m - 6 dof)."""
+
+    pose = True
 
     def __init__(self, data: PairData):
         self.data = data
@@ -378,6 +385,22 @@ class _SimilarityProblem:
 
     def get(self, values):
         return values.atSimilarity3(_KEY)
+
+    def floor_of(self, weights=None):
+        """values -> fit.roundoff_floor at that estimate: the similarity's
+        residual r' - s R r - t is the pose residual of the points s r (with
+        covariances s^2 V0[r]); the floor leaves out the scale's column of
+        the Jacobian, a tolerance, not a result."""
+
+        def f(values):
+            S = self.get(values)
+            s = float(S.scale())
+            w = weights(S) if callable(weights) else weights
+            d = self.data
+            scaled = PairData(s * d.r, d.rp, (s * s) * d.V, d.Vp)
+            return roundoff_floor(scaled, S.rotation().matrix(), s * np.asarray(S.translation()), w)
+
+        return f
 
     def distances(self, x) -> np.ndarray:
         return 2.0 * self.base.pair_errors(x)

@@ -79,3 +79,9 @@ def test_fit_similarity_degenerate_and_bad_files(tmp_path, capsys):
               np.abs(V))
     status, _, err = run(["fit", "--similarity", str(q)], capsys)
     assert status == 2 and "positive semidefinite" in err and "line" in err
+
+
+def test_fit_similarity_not_converged_exits_1_with_the_report(csv_file, capsys):
+    status, out, err = run(["fit", "--similarity", "--max-iter", "1", str(csv_file)], capsys)
+    assert status == 1 and "converged: NO" in out and "did not converge" in err
+    assert "ConvergenceWarning" not in err  # reported once, not also as a Python warning

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import math
+import sys
+import warnings
 
 from ._errors import CommandError
 
@@ -21,9 +23,7 @@ _METHODS = {None: "ml", "fns": "ml", "svd": "umeyama", "gtsam-lm": "gtsam-lm"}
 def fit_similarity_command(args, locate) -> int:
     """Run ``fit --similarity``; ``locate(message, pairs, path)`` (the
     runner's) turns "at index i" into the file line of pair i."""
-    import gtsam_rotfit as gr
-
-    from ..exceptions import RotfitError
+    from ..exceptions import ConvergenceWarning, RotfitError
     from ..io import FileFormatError, read_pairs
 
     if args.pose:
@@ -36,20 +36,23 @@ def fit_similarity_command(args, locate) -> int:
         pairs = read_pairs(args.file)
     except FileFormatError as exc:
         raise CommandError(str(exc)) from None
+    # the names of the data in the estimator's messages are the file's
     rename = {"`r`": "x,y,z", "`r_prime`": "xp,yp,zp", "`cov`": "cov_*", "`cov_prime`": "covp_*"}
     if pairs.lines is None:
         rename = {"`r`": "'r'", "`r_prime`": "'r_prime'", "`cov`": "'cov'", "`cov_prime`": "'cov_prime'"}
+    sides = {k: rename[k] for k in ("`r`", "`r_prime`")}
     data = (pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime)
+    # non-convergence is reported once, as for a rotation: by the report's
+    # "converged: NO" and note, and by the exit status
     try:
-        if method == "umeyama":
-            est = gr.umeyama_similarity(*data)
-        elif method == "gtsam-lm":
-            est = gr.fit_similarity(*data)
-        else:
-            est = gr.similarity_ml(*data, tol=1e-10 if args.tol is None else args.tol,
-                                   max_iter=100 if args.max_iter is None else args.max_iter)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            est = _estimate(method, data, args)
     except RotfitError as exc:
-        raise CommandError(f"{args.file}: {exc}", status=1) from None
+        msg = str(exc)
+        for name, cols in sides.items():  # the estimator names its arguments; the user knows the file
+            msg = msg.replace(f"All points of {name}", f"All points {cols} of {args.file}")
+        raise CommandError(f"{args.file}: {msg}", status=1) from None
     except ValueError as exc:
         msg = str(exc)
         for a, b in sorted(rename.items(), key=lambda kv: -len(kv[0])):
@@ -57,7 +60,23 @@ def fit_similarity_command(args, locate) -> int:
         raise CommandError(locate(msg, pairs, args.file)) from None
     report = similarity_report(est, len(pairs), str(args.file))
     print(json.dumps(report, indent=2) if args.json else similarity_text(report))
+    if not est.converged:
+        sys.stdout.flush()
+        print(f"gtsam-rotfit fit: error: {args.file}: the estimation did not converge (see the note); "
+              "the estimate printed may be inaccurate", file=sys.stderr)
+        return 1
     return 0
+
+
+def _estimate(method: str, data, args):
+    import gtsam_rotfit as gr
+
+    if method == "umeyama":
+        return gr.umeyama_similarity(*data)
+    if method == "gtsam-lm":
+        return gr.fit_similarity(*data)
+    return gr.similarity_ml(*data, tol=1e-10 if args.tol is None else args.tol,
+                            max_iter=100 if args.max_iter is None else args.max_iter)
 
 
 def similarity_report(est, n: int, file: str) -> dict:
