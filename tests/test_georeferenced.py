@@ -43,7 +43,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import gtsam_rotfit as gr
-from gtsam_rotfit.fit import STATIONARITY_TOL, pose_from_centred
+from gtsam_rotfit.factors import lm as fit_lm
+from gtsam_rotfit.factors.fit import STATIONARITY_TOL, pose_from_centred
 
 EPS = np.finfo(float).eps
 
@@ -325,7 +326,7 @@ def check_rotation_offset(seed, n, spread, rel_noise, offset):
             # FNS's own guarantee: Newton step < 100 tol + 1e-12 rad (tol = 1e-10)
             assert np.linalg.norm(dw) <= 100 * 1e-10 + 1e-12 + 10 * dz / sv[-1] + 4 * EPS, f.__name__
         else:
-            tol = max(STATIONARITY_TOL, gr.fit._far_rotation_floor(_problem(r, rp, V), gtsam.Rot3(est.R)))
+            tol = max(STATIONARITY_TOL, fit_lm._far_rotation_floor(_problem(r, rp, V), gtsam.Rot3(est.R)))
             assert np.linalg.norm(A @ dw) <= 2 * tol + 10 * dz + 4 * EPS * sv[0], f.__name__
         # no worse than the reference: J within the round-off of both and the
         # quadratic change at the measured distance
@@ -343,8 +344,8 @@ def check_rotation_offset(seed, n, spread, rel_noise, offset):
 
 
 def _problem(r, rp, V):
-    from gtsam_rotfit._validation import validate_pairs
-    from gtsam_rotfit.fit import _Problem
+    from gtsam_rotfit.core.validation import validate_pairs
+    from gtsam_rotfit.factors.fit import _Problem
 
     return _Problem(validate_pairs(r, rp, V, V), pose=False)
 
@@ -396,7 +397,7 @@ def test_issue_example_rotation_at_1e8(solver):
 def test_newton_safeguard_recovers_from_the_blind_svd_start():
     """From the plain SVD start (42 degrees off about the centroid's axis: the
     SVD of sum r' r^T cannot see it), the safeguard reaches R = I."""
-    from gtsam_rotfit._svd import _svd_R
+    from gtsam_rotfit.estimators.svd import svd_rotation_matrix as _svd_R
 
     r, rp, V = _issue_rotation_case()
     R0 = _svd_R(r.T, rp.T)
@@ -413,8 +414,8 @@ def test_rotation_far_from_origin_anisotropic_covariances(offset):
     exact split of the reference does not apply: both solvers converge,
     agree in J to its round-off, and J is not above J at the true rotation
     (the ML minimum cannot be)."""
-    from gtsam_rotfit._cost import cost
-    from gtsam_rotfit._validation import validate_pairs
+    from gtsam_rotfit.estimators.cost import cost
+    from gtsam_rotfit.core.validation import validate_pairs
 
     rng = np.random.default_rng(int(offset) % 1000 + 7)
     n = 40

@@ -23,7 +23,7 @@ _METHODS = {None: "ml", "fns": "ml", "svd": "umeyama", "gtsam-lm": "gtsam-lm"}
 def fit_similarity_command(args, locate) -> int:
     """Run ``fit --similarity``; ``locate(message, pairs, path)`` (the
     runner's) turns "at index i" into the file line of pair i."""
-    from ..exceptions import ConvergenceWarning, RotfitError
+    from ..core.exceptions import ConvergenceWarning, RotfitError
     from ..io import FileFormatError, read_pairs
 
     if args.pose:
@@ -69,21 +69,23 @@ def fit_similarity_command(args, locate) -> int:
 
 
 def _estimate(method: str, data, args):
-    import gtsam_rotfit as gr
+    from ..estimators.similarity import similarity_ml, umeyama_similarity
 
     if method == "umeyama":
-        return gr.umeyama_similarity(*data)
+        return umeyama_similarity(*data)
     if method == "gtsam-lm":
-        return gr.fit_similarity(*data)
-    return gr.similarity_ml(*data, tol=1e-10 if args.tol is None else args.tol,
-                            max_iter=100 if args.max_iter is None else args.max_iter)
+        from ..factors.similarity import fit_similarity
+
+        return fit_similarity(*data)
+    return similarity_ml(*data, tol=1e-10 if args.tol is None else args.tol,
+                         max_iter=100 if args.max_iter is None else args.max_iter)
 
 
 def similarity_report(est, n: int, file: str) -> dict:
     import numpy as np
     from scipy.stats import chi2
 
-    from .._rotation import logmap
+    from ..core.rotation import logmap
 
     dof = 3 * n - 7  # 2J ~ chi-square(3N - 7): 7 parameters (R, s, t)
     two_j = 2.0 * est.cost

@@ -92,7 +92,7 @@ def _print_report(results) -> None:
 
 
 def _draw(results, folder: Path, fmt: str, ellipsoid_scale) -> dict:
-    from .. import plotting
+    from ..experiment import plotting
 
     folder.mkdir(parents=True, exist_ok=True)
     paths = {"rms_plot": folder / f"rms.{fmt}"}
@@ -145,14 +145,30 @@ def _collinear_names(message: str, file: str, csv: bool) -> str:
     return message
 
 
-def _estimate(gr, method: str, pairs, args):
-    if method == "svd":
-        return gr.svd_rotation(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime)
+def _fit_options(method: str, args) -> dict:
+    """The keyword arguments of the estimator for --tol and --max-iter;
+    an option the method has no use for is a usage error, not ignored."""
+    from .parser import DEFAULT_MAX_ITER, DEFAULT_TOL, ITERATIVE_METHODS
+
+    given = [opt for opt, v in (("--tol", args.tol), ("--max-iter", args.max_iter)) if v is not None]
+    if method in ITERATIVE_METHODS:
+        return {"tol": DEFAULT_TOL if args.tol is None else args.tol,
+                "max_iter": DEFAULT_MAX_ITER if args.max_iter is None else args.max_iter}
+    if method == "svd" and given:
+        raise CommandError(f"{' and '.join(given)} do not apply to --method svd (a closed form)")
     if method == "gtsam-lm":
-        solver = gr.fit_pose if args.pose else gr.fit_rotation
-        return solver(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime)
-    solver = {"fns": gr.fns, "renormalization": gr.renormalization}[method]
-    return solver(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime, tol=args.tol, max_iter=args.max_iter)
+        if args.tol is not None:
+            raise CommandError(
+                "--tol does not apply to gtsam-lm (it stops at a stationary point, see "
+                "gtsam_rotfit.factors.fit.STATIONARITY_TOL); use --max-iter for its iteration limit"
+            )
+        if args.max_iter is not None:
+            from ..factors.fit import default_lm_params
+
+            lm = default_lm_params()
+            lm.setMaxIterations(args.max_iter)
+            return {"params": lm}
+    return {}
 
 
 def fit(args) -> int:
@@ -164,10 +180,13 @@ def fit(args) -> int:
     # --- end similarity ---
     import warnings
 
-    import gtsam_rotfit as gr
-    from ..exceptions import ConvergenceWarning, RotfitError
+    from ..core.exceptions import ConvergenceWarning, RotfitError
     from ..io import FileFormatError, read_pairs
 
+    method = args.method or ("gtsam-lm" if args.pose else "fns")
+    if args.pose and method != "gtsam-lm":
+        raise CommandError(f"--pose is estimated by gtsam-lm only, got --method {method}")
+    options = _fit_options(method, args)
     try:
         pairs = read_pairs(args.file)
     except FileFormatError as exc:
@@ -176,16 +195,13 @@ def fit(args) -> int:
     rename = {"`r`": "x,y,z", "`r_prime`": "xp,yp,zp", "`cov`": "cov_*", "`cov_prime`": "covp_*"}
     if pairs.lines is None:
         rename = {"`r`": "'r'", "`r_prime`": "'r_prime'", "`cov`": "'cov'", "`cov_prime`": "'cov_prime'"}
-    method = args.method or ("gtsam-lm" if args.pose else "fns")
-    if args.pose and method != "gtsam-lm":
-        raise CommandError(f"--pose is estimated by gtsam-lm only, got --method {method}")
     # non-convergence is reported once, by the report's "converged: NO" and
     # note (the estimator's message) and the exit status, not also by
     # Python's warning line with a file path and source line
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            est = _estimate(gr, method, pairs, args)
+            est = _estimator(method, args.pose)(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime, **options)
     except RotfitError as exc:
         raise CommandError(f"{args.file}: {_collinear_names(str(exc), args.file, pairs.lines is not None)}",
                            status=1) from None
@@ -209,11 +225,21 @@ def fit(args) -> int:
     return 0
 
 
+def _estimator(method: str, pose: bool):
+    from ..experiment.config import estimator
+
+    if pose:
+        from ..factors.fit import fit_pose
+
+        return fit_pose
+    return estimator(method)
+
+
 def _fit_report(est, n: int, args) -> dict:
     import numpy as np
     from scipy.stats import chi2
 
-    from .._rotation import logmap, matrix_to_quat
+    from ..core.rotation import logmap, matrix_to_quat
 
     pose = bool(args.pose)
     # 2J ~ chi-square with 3N - 3 (rotation: 3 parameters) or 3N - 6 (pose) degrees of freedom

@@ -1,0 +1,257 @@
+"""Input validation shared by every estimator and factor.
+
+Everything user-facing passes through :func:`validate_pairs` (or the smaller
+helpers), which returns float64 copies in the internal layout and raises a
+``ValueError`` of the form "Expected ..., got ..." on bad input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import linalg as la
+from .exceptions import DegenerateGeometryError
+
+# Relative tolerances. Symmetry: a covariance computed in floating point (e.g.
+# J V J^T) is symmetric to a few ulps of its largest entry; 1e-8 leaves room
+# for user-side round-off while catching transposition mistakes.
+SYMMETRY_RTOL = 1e-8
+# Positive semidefiniteness: principal minors may be negative by round-off,
+# of the order of eps times the matrix scale to the minor's power.
+PSD_RTOL = 1e-10
+# A summed covariance V0' + V0 is treated as singular when its condition
+# number exceeds ~1e13 (between 1.1e12 and 1e13: the test is
+# det / (c2 tr) <= SINGULAR_RTOL, see _linalg.relative_min_eigenvalue), beyond
+# which its inverse (accurate to ~eps * cond) keeps fewer than 2 digits.
+SINGULAR_RTOL = 1e-13
+
+
+def shape_of(a) -> str:
+    """The shape of ``a`` as text, e.g. "(4, 2)", for "Expected ..., got ..." messages."""
+    return str(tuple(np.shape(a)))
+
+
+def as_points(x, name: str, n: int | None = None) -> np.ndarray:
+    """Validate an (N, 3) array of finite points; returns a float64 copy."""
+    if x is None:
+        raise ValueError(f"Expected `{name}` to be a numeric array of shape (N, 3), got None")
+    try:
+        a = np.array(x, dtype=np.float64, copy=True)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"Expected `{name}` to be a numeric array of shape (N, 3), got {type(x).__name__}") from exc
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"Expected `{name}` to have shape (N, 3), got {shape_of(a)}")
+    if n is not None and a.shape[0] != n:
+        raise ValueError(f"Expected `{name}` to have shape ({n}, 3) to match `r`, got {shape_of(a)}")
+    bad = ~np.isfinite(a).all(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(f"Expected finite values in `{name}`, got {a[i].tolist()} at index {i}")
+    return a
+
+
+def as_covariances(c, name: str, n: int) -> np.ndarray:
+    """Validate (N, 3, 3) or (3, 3) symmetric PSD covariances; returns (6, N).
+
+    Works on the nine component rows (no (N, 3, 3) temporaries), so that
+    validation costs a few element-wise passes even at N = 1e5; a shared
+    (3, 3) matrix is validated once.
+    """
+    if c is None:  # np.asarray(None, float) is a 0-d NaN: say None, not "got ()"
+        raise ValueError(f"Expected `{name}` to be a numeric array of shape ({n}, 3, 3) or (3, 3), got None")
+    try:
+        a = np.asarray(c, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(
+            f"Expected `{name}` to be a numeric array of shape ({n}, 3, 3) or (3, 3), got {type(c).__name__}"
+        ) from exc
+    shared = a.shape == (3, 3)
+    if shared:
+        a = a[None]
+    elif a.shape != (n, 3, 3):
+        raise ValueError(f"Expected `{name}` to have shape ({n}, 3, 3) or (3, 3), got {shape_of(a)}")
+    C = a.reshape(-1, 9).T.copy()  # one pass to contiguous component rows
+    finite = np.isfinite(C).all(axis=0)
+    if not finite.all():
+        i = int(np.argmin(finite))
+        raise ValueError(f"Expected finite values in `{name}`, got non-finite entries at index {i}")
+    upper, lower = C[[1, 2, 5]], C[[3, 6, 7]]  # (xy, xz, yz) and (yx, zx, zy)
+    S = np.empty((6, C.shape[1]))
+    S[:3] = C[[0, 4, 8]]
+    # halves first: (u + l) / 2 and u - l overflow for entries near the float maximum
+    np.multiply(upper, 0.5, out=S[3:])
+    S[3:] += 0.5 * lower
+    scale = np.abs(S).max(axis=0)
+    asym = 2.0 * np.abs(0.5 * upper - 0.5 * lower).max(axis=0)
+    bad = asym > SYMMETRY_RTOL * np.maximum(scale, np.finfo(float).tiny)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise ValueError(
+            f"Expected `{name}` to hold symmetric matrices, got an asymmetric one at index {i} "
+            f"(max |C - C^T| = {asym[i]:.3g}, max |C| = {scale[i]:.3g})"
+        )
+    # minors of S / max|S|, which are O(1): those of S itself under- or
+    # overflow beyond entries of ~1e-100 or ~1e100 (as s^3)
+    s = np.maximum(scale, np.finfo(float).tiny)
+    d1, d2, d3 = la.min_principal_minors(S / s)
+    bad = (d1 < -PSD_RTOL) | (d2 < -PSD_RTOL) | (d3 < -PSD_RTOL)
+    if bad.any():
+        i = int(np.argmax(bad))
+        ev = np.linalg.eigvalsh(la.from_sym6(S[:, i : i + 1])[0])
+        raise ValueError(
+            f"Expected `{name}` to hold positive semidefinite matrices, got one with eigenvalues "
+            f"{np.array2string(ev, precision=3)} at index {i}"
+        )
+    if shared:
+        S = np.repeat(S, n, axis=1)
+    return np.ascontiguousarray(S)
+
+
+@dataclass(frozen=True)
+class PairData:
+    """Validated point pairs in the internal layout.
+
+    r, rp : (3, N) points before and after the rotation (r' = R r).
+    V, Vp : (6, N) their covariances (V0[r_a], V0[r'_a]) in sym6 layout.
+    """
+
+    r: np.ndarray
+    rp: np.ndarray
+    V: np.ndarray
+    Vp: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return self.r.shape[1]
+
+
+def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geometry: bool = True) -> PairData:
+    """Validate the common inputs of every estimator.
+
+    Raises
+    ------
+    ValueError
+        On wrong shapes, fewer than ``min_points`` pairs, non-finite values,
+        covariances that are not symmetric positive semidefinite, or a pair whose
+        summed covariance V0[r] + V0[r'] is singular.
+    DegenerateGeometryError
+        When all points lie on one line through the origin.
+    """
+    r = as_points(r, "r")
+    n = r.shape[0]
+    rp = as_points(r_prime, "r_prime", n)
+    if n < min_points:
+        raise ValueError(f"Expected at least {min_points} point pairs, got {n}")
+    V = as_covariances(cov, "cov", n)
+    Vp = as_covariances(cov_prime, "cov_prime", n)
+    # The covariance of r' - R r is V0' + R V0 R^T; it must be invertible. Its
+    # determinant depends on R only through the orientation of V0, so checking
+    # the two parts' combined rank here (at R = I, and by the trace-scaled
+    # determinant) catches the practical cases: both sides noise-free, or both
+    # singular along the same direction.
+    with np.errstate(over="ignore"):
+        Vs = V + Vp
+    finite = np.isfinite(Vs).all(axis=0)
+    if not finite.all():
+        i = int(np.argmin(finite))
+        raise ValueError(
+            f"Expected covariances whose sum cov[a] + cov_prime[a] is finite, got an overflow at index {i}"
+        )
+    bad = ~(la.relative_min_eigenvalue(Vs) > SINGULAR_RTOL)
+    if bad.any():
+        i = int(np.argmax(bad))
+        ev = np.linalg.eigvalsh(la.from_sym6(Vs[:, i : i + 1])[0])
+        raise ValueError(
+            "Expected the summed covariance cov[a] + cov_prime[a] of every pair to be positive definite "
+            f"(condition number below ~1e13), got a singular one at index {i} (eigenvalues "
+            f"{np.array2string(ev, precision=3)}); at most one side of a pair may be noise-free"
+        )
+    data = PairData(np.ascontiguousarray(r.T), np.ascontiguousarray(rp.T), V, Vp)
+    if check_geometry:
+        check_observable(data)
+    return data
+
+
+# A rotation about a line is unobservable when all points lie on it. Test: the
+# second singular value of the stacked points P = (r, r') below 1e-10 of the
+# first (singular values carry an absolute error ~eps * s_max, so 1e-10 is
+# far above round-off): points on one line to 1e-10 relative.
+COLLINEAR_RTOL = 1e-10
+
+
+def check_not_collinear(P: np.ndarray, centred: bool = False, name: str | None = None) -> None:
+    """Raise DegenerateGeometryError when the (3, M) points P lie on one line
+    (through the origin, or through their centroid when ``centred``).
+    ``name`` (e.g. "`r`") is the side the points come from, for the message.
+
+    The 3x3 scatter P P^T screens cheaply; only when it is nearly rank one
+    (its eigenvalues carry errors ~eps s_max^2, so they cannot resolve ratios
+    below ~1e-8 of the singular values) is the SVD of P computed."""
+    m = np.abs(P).max() if P.size else 0.0
+    if m > 0:
+        P = P / m  # a relative test; P P^T would overflow beyond coordinates of ~1e150
+    w, U = np.linalg.eigh(P @ P.T)
+    if w[-1] > 0 and w[1] > 1e-10 * w[-1]:
+        return
+    U, sv, _ = np.linalg.svd(P, full_matrices=False)
+    if sv[0] > 0 and sv[1] > COLLINEAR_RTOL * sv[0]:
+        return
+    points = "All points" if name is None else f"All points of {name}"
+    if not sv[0] > 0:
+        where = "coincide" if centred else "are at the origin"
+        raise DegenerateGeometryError(f"{points} {where}: the rotation is unobservable", axis=None)
+    axis = U[:, 0]
+    where = "one line" if centred else "one line through the origin"
+    raise DegenerateGeometryError(
+        f"{points} lie on {where}, along the axis {np.array2string(axis, precision=6)}: "
+        "the rotation about that axis is unobservable. Add points off that line.",
+        axis=axis,
+    )
+
+
+def check_sides_not_collinear(r: np.ndarray, rp: np.ndarray, centred: bool = False) -> None:
+    """Each side's (3, N) points must not lie on one line (through the origin,
+    or through their centroid when ``centred``).
+
+    If the points of one side lie on a line along u, the residuals
+    r'_a - R r_a do not change when R is followed (u in the frame of r) or
+    preceded (u in the frame of r') by a rotation about that line: only the
+    orientation of the covariances, not the data, would then pick the angle
+    about it (the information matrix is singular at the true values). Testing
+    the two sides stacked together misses this whenever R moves the line, as
+    r on u and r' on R u span a plane. The axis reported is that of the first
+    collinear side, in its own frame."""
+    check_not_collinear(r, centred, "`r`")
+    check_not_collinear(rp, centred, "`r_prime`")
+
+
+def check_observable(data: PairData) -> None:
+    check_sides_not_collinear(data.r, data.rp)
+
+
+def as_rotation_matrix(R, name: str = "R") -> np.ndarray:
+    """Accept a 3x3 rotation matrix, a gtsam.Rot3, or a unit quaternion
+    (w, x, y, z); returns a float64 3x3 matrix."""
+    if hasattr(R, "matrix") and callable(R.matrix):
+        R = R.matrix()
+    a = np.array(R, dtype=np.float64)
+    if a.shape == (4,):
+        from .rotation import quat_to_matrix
+
+        nq = np.linalg.norm(a)
+        if not np.isfinite(nq) or abs(nq - 1.0) > 1e-6:
+            raise ValueError(f"Expected `{name}` as a unit quaternion (w, x, y, z), got norm {nq:.6g}")
+        return quat_to_matrix(a)
+    if a.shape != (3, 3):
+        raise ValueError(f"Expected `{name}` to be a 3x3 rotation matrix, a gtsam.Rot3 or a quaternion, got shape {shape_of(a)}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"Expected finite values in `{name}`, got {a.tolist()}")
+    err = np.abs(a.T @ a - np.eye(3)).max()
+    if err > 1e-6 or np.linalg.det(a) < 0:
+        raise ValueError(
+            f"Expected `{name}` to be a proper rotation matrix (R^T R = I, det R = +1), got "
+            f"|R^T R - I| = {err:.3g}, det = {np.linalg.det(a):.6g}"
+        )
+    return a

@@ -1,0 +1,153 @@
+"""Safeguarded Newton on SO(3) for the rotation-form cost J(R).
+
+The fallback of the iterative estimators. The gradient is exact (so the fixed
+point is the exact stationary point of J); the Hessian is the central
+difference of that exact gradient (6 extra cost evaluations, quadratic
+convergence even when residuals are large, as with gross outliers), replaced
+by the Fisher information (always positive definite; linear convergence)
+wherever it is not positive definite; a backtracking line search makes J
+decrease monotonically, so it cannot wander off.
+
+Convergence means that the full step, the distance to the stationary point
+predicted from the exact gradient, is below ``tol`` radians. A step that the
+line search shortened says nothing about that distance and never counts.
+Within a small fraction of the statistical uncertainty the quadratic model is
+trusted without a line search: J cannot resolve such steps in floating point
+(its round-off, ~eps cond(Sigma_a) J, exceeds the decrease).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core.rotation import expmap
+from ..core.validation import PairData
+from .cost import (
+    DENSE_INFO_RTOL, FACTOR_INFO_RTOL, CostTerms, cost_terms, far_from_origin, gradient_left, information_factor,
+    information_left,
+)
+
+# Difference step, as a fraction of the rotation's standard deviation
+# sqrt(tr F^-1): truncation error ~(h/sd)^2, round-off ~eps / (h/sd), both
+# far below the 1e-10-level tolerances for h/sd = 1e-4.
+_FD_STEP = 1e-4
+
+# Below this fraction of sd the quadratic model of J is exact to ~1e-3
+# relative, while the decrease it predicts is below (1/2) 1e-6, less than the
+# round-off of J once eps cond(Sigma_a) J exceeds it (e.g. condition 1e7 and
+# J ~ 10): the full step is taken there.
+_TRUST_FRACTION = 1e-3
+
+# Longest rotation tried in one step (rad). Far from the optimum (J large, the
+# Hessian indefinite) the Gauss-Newton step can be tens of radians; Exp wraps
+# such a vector around, so the line search then starts at an arbitrary
+# rotation, and a decrease of J there can put the iteration into another basin
+# (found: a 25.9 rad step from the SVD start accepted in full, ending at a
+# stationary point 0.9 rad from the optimum with J 3.5e4 times larger). The
+# iteration starts from a consistent estimate, so a quarter turn per step,
+# well inside the injectivity radius pi of Exp, costs nothing else.
+_MAX_STEP = np.pi / 4
+
+
+def newton_step(data: PairData, R: np.ndarray, t):
+    """The Newton step w (R -> Exp(w) R) and the rotation's standard
+    deviation sd = sqrt(tr F^-1). Raises LinAlgError if F is singular."""
+    g = gradient_left(t)
+    F = information_left(t, t.s)
+    w_F, U_F = np.linalg.eigh(F)
+    if not (np.isfinite(w_F).all() and w_F[0] > DENSE_INFO_RTOL * w_F[-1]) and far_from_origin(data):
+        return _preconditioned_step(data, R, t, g)
+    with np.errstate(invalid="ignore"):
+        sd = float(np.sqrt(np.trace(np.linalg.inv(F))))
+    if not np.isfinite(sd) or not np.isfinite(g).all():  # numerically singular F (NaN, not an exception)
+        raise np.linalg.LinAlgError("information matrix numerically singular")
+    try:
+        h = _FD_STEP * sd
+        H = np.empty((3, 3))
+        for j, e in enumerate(np.eye(3)):
+            gp = gradient_left(cost_terms(data, expmap(h * e) @ R))
+            gm = gradient_left(cost_terms(data, expmap(-h * e) @ R))
+            H[:, j] = (gp - gm) / (2.0 * h)
+        H = 0.5 * (H + H.T)
+        np.linalg.cholesky(H)  # positive definite, else use F
+    except np.linalg.LinAlgError:
+        H = F
+    w = -np.linalg.solve(H, g)
+    if not np.isfinite(w).all():
+        raise np.linalg.LinAlgError("Newton step not finite")
+    return w, sd
+
+
+def _preconditioned_step(data: PairData, R: np.ndarray, t, g: np.ndarray):
+    """:func:`newton_step` where the dense information F is ill-conditioned
+    (eigenvalue ratio below DENSE_INFO_RTOL, e.g. points far from the origin:
+    the rotation about the direction of their centroid is determined
+    |c| / spread times worse than about the others). Solving with F, or
+    with a Hessian of that condition, loses the poorly determined axis
+    entirely (found: FNS and this safeguard stopping 35 degrees from R = I
+    with J = 3.6e4 where J(I) = 0). Instead, in the coordinates y with
+    w = P y, P = V Sigma^-1 from the SVD B = U Sigma V^T of a square root of F
+    (accurate to eps cond(F)^(1/2)), the information is the identity; the
+    Hessian there is differenced along the columns of P (one standard
+    deviation each), and the step solved in that well-conditioned basis."""
+    _, sv, Vt = np.linalg.svd(information_factor(t, t.s), full_matrices=False)
+    if not (sv[-1] > 0 and sv[-1] ** 2 > FACTOR_INFO_RTOL * sv[0] ** 2) or not np.isfinite(g).all():
+        raise np.linalg.LinAlgError("information matrix numerically singular")
+    P = Vt.T / sv
+    sd = float(np.sqrt(np.sum(1.0 / sv**2)))
+    gy = P.T @ g
+    try:
+        HP = np.empty((3, 3))
+        for j in range(3):
+            d = _FD_STEP * P[:, j]
+            gp = gradient_left(cost_terms(data, expmap(d) @ R))
+            gm = gradient_left(cost_terms(data, expmap(-d) @ R))
+            HP[:, j] = (gp - gm) / (2.0 * _FD_STEP)
+        H = P.T @ HP
+        H = 0.5 * (H + H.T)
+        np.linalg.cholesky(H)
+    except np.linalg.LinAlgError:
+        H = np.eye(3)  # the information, in these coordinates
+    w = -P @ np.linalg.solve(H, gy)
+    if not np.isfinite(w).all():
+        raise np.linalg.LinAlgError("Newton step not finite")
+    return w, sd
+
+
+@dataclass(frozen=True)
+class NewtonResult:
+    """The end of :func:`minimize`: the rotation, its cost terms, the
+    iterations used and whether the full step fell below ``tol``."""
+
+    R: np.ndarray
+    terms: CostTerms
+    iterations: int
+    converged: bool
+
+
+def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int = 100) -> NewtonResult:
+    """Safeguarded Newton from ``R``; see the module docstring."""
+    t = cost_terms(data, R)
+    for it in range(1, max_iter + 1):
+        try:
+            w, sd = newton_step(data, R, t)
+        except np.linalg.LinAlgError:
+            return NewtonResult(R, t, it, False)
+        step = float(np.linalg.norm(w))
+        trusted = step < _TRUST_FRACTION * sd
+        alpha = min(1.0, _MAX_STEP / step) if step > 0 else 1.0
+        while True:
+            R_new = expmap(alpha * w) @ R
+            t_new = cost_terms(data, R_new)
+            # accept a decrease, or a change at round-off level near the optimum
+            if trusted or t_new.J <= t.J + 1e-13 * abs(t.J):
+                break
+            alpha *= 0.5
+            if alpha * step < 1e-3 * tol:
+                return NewtonResult(R, t, it, False)  # J does not decrease along a step it should resolve
+        R, t = R_new, t_new
+        if step < tol:
+            return NewtonResult(R, t, it, True)
+    return NewtonResult(R, t, max_iter, False)
