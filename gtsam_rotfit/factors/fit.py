@@ -91,6 +91,7 @@ class _Problem:
     def __init__(self, data: PairData, pose: bool):
         self.data = data
         self.pose = pose
+        self.dim = 6 if pose else 3  # parameters of the estimate (tangent dimension)
         self.set_cls = PosePointSetFactor if pose else PointSetFactor
         self.pair_cls = PosePointPairFactor if pose else PointPairFactor
         self.base = self.set_cls._from_data(_KEY, data)
@@ -204,7 +205,7 @@ def _solve_with(problem: _Problem, x0, robust, lm, min_pairs: int):
         # the kept pairs must fit as the covariances say (past the kernel's
         # breakdown point they do not: kept_chi_square_range)
         m = int(np.count_nonzero(inliers))
-        dim = 6 if problem.pose else 3
+        dim = problem.dim
         lo, hi, dof = kept_chi_square_range(m, dim, c2)
         chi = float(np.sum(d2[inliers]))
         if dof <= dim:

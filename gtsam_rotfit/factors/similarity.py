@@ -385,11 +385,11 @@ class _SimilarityProblem:
     """The similarity case of fit._solve's problem interface.
 
     ``pose = True``: a translation is estimated, so _solve treats it as the
-    (centred) pose: the polish's small-step trust, and 6 parameters in its
-    kept-pairs chi-square range for robust kernels (7 here: a one-dof
-    difference in a range of 3m - 6 dof)."""
+    (centred) pose for the polish's small-step trust; ``dim = 7`` parameters
+    in its kept-pairs chi-square range for robust kernels."""
 
     pose = True
+    dim = 7
 
     def __init__(self, data: PairData):
         self.data = data
