@@ -34,6 +34,10 @@ PUBLIC = {
         "DegenerateGeometryError", "ConvergenceWarning", "stereo", "PointPairFactor", "PointSetFactor",
         "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor",
         "fit_rotation", "fit_pose", "PoseEstimate", "GncTlsParams",
+        # similarity (issue 13)
+        "umeyama_similarity", "similarity_ml", "similarity_kcr_bound", "SimilarityBound", "SimilarityEstimate",
+        "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
+        "SimilarityPointPairBetweenFactor", "fit_similarity",
     ],
     "gtsam_rotfit.stereo": [
         "Camera", "StereoRig", "StereoPoints", "Correction", "TriangulationError", "correct_matches",
@@ -50,6 +54,9 @@ PUBLIC = {
     "gtsam_rotfit.factors": [
         "PointPairFactor", "PointSetFactor", "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor",
         "PointSetBetweenFactor", "fit_rotation", "fit_pose", "GncTlsParams",
+        # similarity (issue 13)
+        "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
+        "SimilarityPointPairBetweenFactor", "fit_similarity",
     ],
 }
 

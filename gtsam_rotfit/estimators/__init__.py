@@ -6,6 +6,11 @@
 :mod:`.renormalization`     :func:`renormalization`: Ohta-Kanatani (A.2)
 :mod:`.fns`                 :func:`fns`: exact maximum likelihood (section 5)
 :mod:`.kcr`                 :func:`kcr_bound`: the KCR lower bound (eq. 50)
+:mod:`.similarity`          the similarity r' = s R r + t: :func:`umeyama_similarity`,
+                            :func:`similarity_ml` (exact ML),
+                            :func:`similarity_kcr_bound`
+:mod:`.similarity_cost`     its cost in a centred, scaled frame, gradient,
+                            information, observability checks
 :mod:`.iteration`           the guards, anchors and second start shared by FNS
                             and renormalization
 :mod:`.newton`              the safeguarded Newton iteration on SO(3)
