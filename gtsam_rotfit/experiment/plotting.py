@@ -94,7 +94,10 @@ def plot_rms(results, path=None, *, ax=None):
     bottom = ax
     if ratio_ax is not None:
         ratio_ax.axhline(1.0, linestyle=":", color="black", linewidth=2)
-        ratio_ax.set_ylabel(r"$E / E_{KCR}$" + (f"\n({', '.join(off)} off scale)" if off else ""))
+        ratio_ax.set_ylabel(r"$E / E_{KCR}$")
+        if off:
+            ratio_ax.text(0.01, 0.96, "off scale: " + ", ".join(off), transform=ratio_ax.transAxes, va="top",
+                          fontsize=8)
         ratio_ax.grid(alpha=0.3)
         bottom = ratio_ax
     unit = results.scene.get("sigma_unit", "px")
