@@ -58,6 +58,20 @@ rounding. With ``quantized`` the estimate is floored at sqrt(1/12) = 0.289 px
 (rounding alone gives that much; a smaller estimate is sampling noise).
 ``quantized="auto"`` detects integer pixels (all four coordinates integral).
 
+Rectified rigs: a systematic vertical misalignment
+--------------------------------------------------
+On a rectified rig the signed residual is d_a = (y_a - y'_a) / sqrt(2)
+(d_a^2 = e_a). Real rectifications are not perfect: on the KITTI snippets a
+smooth function of the image position (and of the frame) holds most of the
+vertical disparity -- a quadratic surface in (x, y) removes about 70% of
+its variance. That part is a calibration error, not pixel noise, and a
+trimmed second moment of the raw residuals would count it as noise.
+:func:`estimate_noise_level_rectified` fits a polynomial trend p(x, y) of
+``degree`` (default 2, 6 coefficients) to d_a by least squares on the
+trimmed set (iterated with the estimate), and estimates sigma from
+d_a - p(x_a, y_a) with the degrees-of-freedom correction n / (n - k) for the
+k fitted coefficients.
+
 Gross mismatches
 ----------------
 A correspondence is flagged when e_a / sigma^2 exceeds the ``flag_probability``
@@ -75,7 +89,7 @@ from scipy.stats import chi2
 
 from .exceptions import ConvergenceWarning
 
-__all__ = ["NoiseLevel", "estimate_noise_level", "QUANTIZATION_VARIANCE"]
+__all__ = ["NoiseLevel", "estimate_noise_level", "estimate_noise_level_rectified", "QUANTIZATION_VARIANCE"]
 
 # Variance of the rounding error, uniform on [-1/2, 1/2] (pixels^2).
 QUANTIZATION_VARIANCE = 1.0 / 12.0
@@ -115,6 +129,9 @@ class NoiseLevel:
         Fixed-point iterations of eq. (3).
     converged : bool
     message : str
+    trend_rms : float
+        RMS (pixels) of the systematic trend removed from the signed
+        residuals (:func:`estimate_noise_level_rectified`; 0 otherwise).
     """
 
     sigma: float
@@ -126,6 +143,7 @@ class NoiseLevel:
     iterations: int
     converged: bool
     message: str
+    trend_rms: float = 0.0
 
 
 def _as_squared_error(e) -> np.ndarray:
@@ -251,3 +269,84 @@ def estimate_noise_level(
         msg += f"; fixed point not reached in {_MAX_ITER} iterations"
         warnings.warn(msg, ConvergenceWarning, stacklevel=2)
     return NoiseLevel(sigma, sig_c, quantized, x, flags, int(keep.sum()), it, converged, msg)
+
+
+def _design(xy, degree, scale):
+    u = xy / scale - 1.0           # about [-1, 1] over the image
+    cols = [np.ones(len(u))]
+    for d in range(1, degree + 1):
+        for i in range(d + 1):
+            cols.append(u[:, 0] ** (d - i) * u[:, 1] ** i)
+    return np.stack(cols, axis=1)
+
+
+def estimate_noise_level_rectified(
+    x1,
+    x2,
+    *,
+    degree: int = 2,
+    quantized: bool | str = False,
+    trim: float = 0.99,
+    flag_probability: float = 0.999,
+    rounds: int = 3,
+) -> NoiseLevel:
+    """Noise level of a rectified rig from the vertical disparities, with the
+    smooth systematic misalignment removed (see the module docstring).
+
+    Parameters
+    ----------
+    x1, x2 : array-like, shape (N, 2)
+        Observed left and right pixels of the correspondences (rectified:
+        epipolar lines are the rows).
+    degree : int, default 2
+        Degree of the polynomial trend in the left pixel position; -1 for no
+        trend (then this is :func:`estimate_noise_level` of (y - y')^2 / 2).
+    quantized : bool or "auto"
+        As in :func:`estimate_noise_level` (``"auto"`` tests x1 and x2).
+    trim, flag_probability
+        As in :func:`estimate_noise_level`.
+    rounds : int, default 3
+        Trend fits alternated with the trimmed estimate.
+
+    Returns
+    -------
+    NoiseLevel
+        ``chi2`` and ``outliers`` of the detrended residuals; ``trend_rms``
+        the RMS of the removed trend over the kept correspondences.
+    """
+    a = np.asarray(x1, dtype=float)
+    b = np.asarray(x2, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 2 or b.shape != a.shape:
+        raise ValueError(f"Expected `x1` and `x2` of one shape (N, 2), got {a.shape} and {b.shape}")
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        raise ValueError("Expected finite pixel coordinates in `x1` and `x2`, got NaN or inf")
+    if int(degree) != degree or degree < -1:
+        raise ValueError(f"Expected `degree` to be an integer >= -1, got {degree!r}")
+    if quantized == "auto":
+        quantized = _is_integral((a, b))
+    d = (a[:, 1] - b[:, 1]) / np.sqrt(2.0)      # signed residual, d^2 = squared_error
+    n = len(d)
+    k = 0 if degree < 0 else (degree + 1) * (degree + 2) // 2
+    if n < max(2 * k, 2) + 2:
+        raise ValueError(f"Expected at least {max(2 * k, 2) + 2} correspondences for a degree-{degree} trend, got {n}")
+    trend = np.zeros(n)
+    est = estimate_noise_level(d**2, quantized=quantized, trim=trim, flag_probability=flag_probability)
+    if k:
+        scale = np.maximum(np.abs(a).max(axis=0), 1.0) / 2.0
+        A = _design(a, degree, scale)
+        c = float(chi2.ppf(trim, 1))
+        keep = np.ones(n, bool)
+        for _ in range(int(rounds)):
+            coef, *_ = np.linalg.lstsq(A[keep], d[keep], rcond=None)
+            trend = A @ coef
+            res2 = (d - trend) ** 2 * (n / (n - k))       # dof correction
+            est = estimate_noise_level(res2, quantized=quantized, trim=trim, flag_probability=flag_probability)
+            keep = res2 <= c * est.sigma**2
+            if keep.sum() <= 2 * k:
+                break
+        rms = float(np.sqrt(np.mean(trend[keep] ** 2))) if keep.any() else 0.0
+        est = NoiseLevel(est.sigma, est.sigma_continuous, est.quantized, est.chi2, est.outliers, est.n_used,
+                         est.iterations, est.converged,
+                         est.message + f"; degree-{degree} trend of the vertical disparity removed "
+                         f"(RMS {rms:.3g} px)", rms)
+    return est

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from ..stereo import StereoRig, triangulate
-from ..stereo_noise_level import NoiseLevel, estimate_noise_level
+from ..stereo_noise_level import NoiseLevel, estimate_noise_level_rectified
 
 __all__ = [
     "detect",
@@ -42,7 +42,8 @@ __all__ = [
 ]
 
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.001)
-_LK_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.001)
+# KLT stops after 20 iterations or an update below 0.01 px (the noise is ~0.2 px)
+_LK_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 20, 0.01)
 
 
 def as_gray(image, name: str = "image") -> np.ndarray:
@@ -239,7 +240,7 @@ def _empty_matches(sigma):
 
 def triangulate_matches(rig: StereoRig, x_left, x_right, *, sigma: float | None = None, min_for_sigma: int = 30,
                         fallback_sigma: float = 1.0, flag_probability: float = 0.999,
-                        max_depth: float | None = None) -> StereoMatches:
+                        max_depth: float | None = None, trend_degree: int = 2) -> StereoMatches:
     """Triangulate stereo matches with covariances, dropping gross mismatches.
 
     Parameters
@@ -248,8 +249,9 @@ def triangulate_matches(rig: StereoRig, x_left, x_right, *, sigma: float | None 
     x_left, x_right : array-like (N, 2)
     sigma : float or None
         Pixel noise; None estimates it from these matches
-        (:func:`~gtsam_rotfit.stereo_noise_level.estimate_noise_level`) when
-        there are at least ``min_for_sigma`` of them, else uses ``fallback_sigma``.
+        (:func:`~gtsam_rotfit.stereo_noise_level.estimate_noise_level_rectified`
+        with a polynomial trend of ``trend_degree``; -1: none) when there are
+        at least ``min_for_sigma`` of them, else uses ``fallback_sigma``.
     flag_probability : float, default 0.999
         Matches with squared_error / sigma^2 above this chi-square(1)
         quantile are dropped.
@@ -281,7 +283,8 @@ def triangulate_matches(rig: StereoRig, x_left, x_right, *, sigma: float | None 
     noise = None
     if sigma is None:
         if len(idx) >= min_for_sigma:
-            noise = estimate_noise_level(sp.squared_error, flag_probability=flag_probability)
+            noise = estimate_noise_level_rectified(xl[idx], xr[idx], degree=trend_degree,
+                                                   flag_probability=flag_probability)
             s = noise.sigma
             keep = ~noise.outliers
         else:
@@ -292,6 +295,10 @@ def triangulate_matches(rig: StereoRig, x_left, x_right, *, sigma: float | None 
         keep = sp.squared_error / s**2 <= _chi2_1(flag_probability)
     if max_depth is not None:
         keep &= sp.depths[:, 0] <= max_depth
+    # nearly parallel rays (disparity ~ 0) give covariances that are not
+    # numerically positive definite: drop them (vectorized eigenvalues)
+    ev = np.linalg.eigvalsh(np.asarray(sp.covariances))
+    keep &= np.isfinite(ev).all(axis=1) & (ev[:, 0] > 1e-12 * np.maximum(ev[:, 2], 1e-300))
     cov = np.asarray(sp.covariances)[keep] * s**2  # covariances scale with sigma^2 (eq. 47)
     return StereoMatches(xl[idx[keep]], xr[idx[keep]], np.asarray(sp.points)[keep], cov, idx[keep], noise, s)
 

@@ -277,13 +277,20 @@ def _stationary(R, t, r, rp, cov, covp) -> float:
 
 
 def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransac_iterations: int = 200,
-                    rng=None, R0=None, t0=None, min_inliers: int = 10) -> MotionEstimate:
-    """Robust ML motion r' = R r + t: RANSAC (3-point Kabsch, Mahalanobis
-    scoring) for the inlier set, then :func:`gtsam_rotfit.fit_pose` with
-    ``robust="gnc-tls"`` from the RANSAC motion on those inliers, then the
-    inliers re-classified at the ML motion (d_a^2 <= the ``inlier_probability``
-    quantile of chi-square(3)) and, if they changed, a final plain ML fit on
-    them.
+                    rng=None, R0=None, t0=None, min_inliers: int = 10, robust: str = "ransac",
+                    max_rounds: int = 4) -> MotionEstimate:
+    """Robust ML motion r' = R r + t from stereo points with covariances.
+
+    1. :func:`ransac_motion` (3-point hypotheses refined on their sample with
+       the covariances, Mahalanobis scoring, the prediction (R0, t0) as one
+       more hypothesis) gives a start and an inlier set.
+    2. ``robust="ransac"`` (default): :func:`gtsam_rotfit.fit_pose` (exact ML)
+       on the inliers, the inliers re-classified at the ML motion (d_a^2 <=
+       the ``inlier_probability`` quantile of chi-square(3)), refitted until
+       the set is stable (at most ``max_rounds`` fits).
+       ``robust="gnc-tls"``: ``fit_pose(..., robust="gnc-tls")`` on all pairs
+       from the RANSAC motion (its inliers are GNC's; about 10x slower, the
+       same motions on KITTI).
 
     Raises
     ------
@@ -292,6 +299,8 @@ def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransa
     """
     from ..fit import fit_pose
 
+    if robust not in ("ransac", "gnc-tls"):
+        raise ValueError(f"Expected `robust` to be 'ransac' or 'gnc-tls', got {robust!r}")
     r, rp = np.asarray(r, float), np.asarray(rp, float)
     cov, covp = np.asarray(cov, float), np.asarray(covp, float)
     n = len(r)
@@ -305,19 +314,23 @@ def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransa
     notes = [f"RANSAC: {n_ransac} of {n} inliers"]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)  # reported through `converged`
-        est = fit_pose(r[mask], rp[mask], cov[mask], covp[mask], robust="gnc-tls", initial=_pose(R, t))
-        R, t = np.array(est.R), np.array(est.t)
+        if robust == "gnc-tls":
+            est = fit_pose(r, rp, cov, covp, robust="gnc-tls", initial=_pose(R, t))
+            R, t, mask = np.array(est.R), np.array(est.t), np.asarray(est.inliers, bool).copy()
+            notes.append(est.message.split("; ")[-1] if est.message else "gnc-tls")
+        else:
+            for k in range(int(max_rounds)):
+                est = fit_pose(r[mask], rp[mask], cov[mask], covp[mask], initial=_pose(R, t))
+                R, t = np.array(est.R), np.array(est.t)
+                new = mahalanobis2(R, t, r, rp, cov, covp) <= c2
+                if np.array_equal(new, mask) or new.sum() < min_inliers:
+                    break
+                mask = new
+            notes.append(f"ML fit: {k + 1} rounds, {int(mask.sum())} inliers within chi2_3 {inlier_probability:g}")
         converged = est.converged
         d2 = mahalanobis2(R, t, r, rp, cov, covp)
-        final = d2 <= c2
-        if final.sum() >= min_inliers and not np.array_equal(final, mask):
-            est2 = fit_pose(r[final], rp[final], cov[final], covp[final], initial=_pose(R, t))
-            R, t = np.array(est2.R), np.array(est2.t)
-            d2 = mahalanobis2(R, t, r, rp, cov, covp)
-            mask, converged, est = final, est2.converged, est2
-            notes.append(f"ML refit on {int(final.sum())} pairs within chi2_3 {inlier_probability:g}")
-        else:
-            mask = mask if est.inliers is None else _expand(mask, est.inliers)
+    if mask.sum() < min_inliers:
+        raise DegenerateGeometryError(f"Expected at least {min_inliers} inliers of the ML fit, got {int(mask.sum())}")
     if not converged:
         step = _stationary(R, t, r[mask], rp[mask], cov[mask], covp[mask])
         if step <= STATIONARITY_TOL:

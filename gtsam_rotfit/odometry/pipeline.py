@@ -60,11 +60,17 @@ class OdometryConfig:
     Noise
         ``sigma`` (None: estimated per frame from the stereo residuals; a
         number fixes it, px); ``flag_probability`` (0.999) chi-square(1)
-        quantile beyond which a stereo match is a mismatch.
+        quantile beyond which a stereo match is a mismatch; ``trend_degree``
+        (2) of the polynomial misalignment removed from the vertical
+        disparities before the estimate (-1: none), see
+        :func:`~gtsam_rotfit.stereo_noise_level.estimate_noise_level_rectified`.
     Motion
         ``inlier_probability`` (0.99) chi-square(3) inlier quantile;
         ``ransac_iterations`` (200); ``min_inliers`` (12); ``seed`` (0) of
-        the RANSAC generator.
+        the RANSAC generator; ``robust`` ("ransac": RANSAC inliers then
+        ML refits until the inlier set is stable; "gnc-tls": ``fit_pose(...,
+        robust="gnc-tls")`` from the RANSAC motion), see
+        :func:`~gtsam_rotfit.odometry.motion.estimate_motion`.
     Back-end
         ``window`` (5 frames; 0 or 1 disables it: poses = frame-to-frame);
         ``backend_iterations`` (30) LM iterations per solve.
@@ -87,9 +93,11 @@ class OdometryConfig:
     max_depth: float | None = None
     sigma: float | None = None
     flag_probability: float = 0.999
+    trend_degree: int = 2
     inlier_probability: float = 0.99
     ransac_iterations: int = 200
     min_inliers: int = 12
+    robust: str = "ransac"
     seed: int = 0
     window: int = 5
     backend_iterations: int = 30
@@ -107,6 +115,8 @@ class OdometryConfig:
         for name in ("min_distance", "fb_tol", "max_dy"):
             if not (getattr(self, name) > 0):
                 raise ValueError(f"Expected a positive `{name}`, got {getattr(self, name)!r}")
+        if self.robust not in ("ransac", "gnc-tls"):
+            raise ValueError(f"Expected `robust` to be 'ransac' or 'gnc-tls', got {self.robust!r}")
         if self.sigma is not None and not (np.isfinite(self.sigma) and self.sigma > 0):
             raise ValueError(f"Expected `sigma` to be None or a positive number (px), got {self.sigma!r}")
         for name in ("flag_probability", "inlier_probability"):
@@ -183,6 +193,9 @@ class OdometryResult:
         (px); the given ``config.sigma`` if fixed.
     time : float
         Wall-clock seconds.
+    timings : dict
+        Seconds spent in the ``"frontend"`` (features, matching,
+        triangulation), ``"motion"`` (frame-to-frame fits) and ``"backend"``.
     correspondences : tuple of FrameCorrespondences or None
     """
 
@@ -191,6 +204,7 @@ class OdometryResult:
     frames: tuple
     sigma: float
     time: float = 0.0
+    timings: dict = field(default_factory=dict)
     correspondences: tuple | None = field(default=None)
 
     @property
@@ -233,7 +247,8 @@ class _Engine:
                                   window=c.klt_window, levels=c.klt_levels, fb_tol=c.fb_tol)
         sel = np.flatnonzero(ok)
         m = fe.triangulate_matches(self.rig, x_left[sel], x_r[sel], sigma=c.sigma,
-                                   flag_probability=c.flag_probability, max_depth=c.max_depth)
+                                   flag_probability=c.flag_probability, max_depth=c.max_depth,
+                                   trend_degree=c.trend_degree)
         if m.noise is not None:
             self.residuals.append(np.asarray(m.noise.chi2) * m.noise.sigma**2)
         return m, sel[m.index]
@@ -320,7 +335,10 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
     velocity = np.eye(4)   # last frame-to-frame motion (one frame)
     have_velocity = False
     shape = None
+    tm = {"frontend": 0.0, "motion": 0.0, "backend": 0.0}
+    clock = time.perf_counter
     for i, left, right in _frames_iter(frames):
+        t0 = clock()
         if shape is None:
             shape = left.shape
         if left.shape != shape or right.shape != shape:
@@ -328,6 +346,7 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         if ref is None:
             pose = np.eye(4) if i == 0 else f2f[-1] @ velocity
             ref, s = eng.new_ref(i, left, right)
+            tm["frontend"] += clock() - t0
             f2f.append(pose)
             ok = len(ref.ids) >= cfg.min_inliers
             if i == 0 and ok:
@@ -340,8 +359,10 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
                                            "pose carried by constant velocity"))
             if ok:
                 if window is not None:
+                    t0 = clock()
                     window.reset()
                     window.add(i, pose, ref.ids, ref.points, ref.cov)
+                    tm["backend"] += clock() - t0
             else:
                 carried[i] = (i - 1, velocity) if i > 0 else None
                 ref = None
@@ -365,16 +386,19 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         is_tracked = used < len(tr)
         ref_rows = tr[used[is_tracked]]            # rows of ref for tracked landmarks with stereo
         n_match = int(is_tracked.sum())
+        t1 = clock()
+        tm["frontend"] += t1 - t0
         try:
             if n_match < max(cfg.min_inliers, 3):
                 raise DegenerateGeometryError(f"only {n_match} tracked landmarks with stereo (min {cfg.min_inliers})")
             mot: MotionEstimate = estimate_motion(
                 m.points[is_tracked], ref.points[ref_rows], m.covariances[is_tracked], ref.cov[ref_rows],
                 inlier_probability=cfg.inlier_probability, ransac_iterations=cfg.ransac_iterations, rng=eng.rng,
-                R0=T_pred[:3, :3], t0=T_pred[:3, 3], min_inliers=cfg.min_inliers)
+                R0=T_pred[:3, :3], t0=T_pred[:3, 3], min_inliers=cfg.min_inliers, robust=cfg.robust)
         except (DegenerateGeometryError, np.linalg.LinAlgError) as exc:
             mot = None
             why = str(exc)
+        tm["motion"] += clock() - t1
         if mot is None:
             # lost: carry the pose by constant velocity; keep the reference
             f2f.append(f2f[-1] @ velocity)
@@ -413,7 +437,9 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         keep |= new
         ref = _Ref(i, left, m.x_left[keep], ids[keep], m.points[keep], m.covariances[keep])
         if window is not None:
+            t0 = clock()
             window.add(i, pose, ref.ids, ref.points, ref.cov)
+            tm["backend"] += clock() - t0
             if not window.last_converged:
                 r = reports[-1]
                 reports[-1] = FrameReport(r.index, r.converged, r.lost, r.inliers, r.matches, r.sigma,
@@ -447,7 +473,7 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
     if bad:
         warnings.warn(f"run_odometry: {len(bad)} frames lost or not converged (frames {bad[:10]}); see `frames`",
                       ConvergenceWarning, stacklevel=2)
-    return OdometryResult(poses, f2f, tuple(reports), sigma, time.perf_counter() - t_start,
+    return OdometryResult(poses, f2f, tuple(reports), sigma, time.perf_counter() - t_start, tm,
                           tuple(corr) if cfg.keep_correspondences else None)
 
 

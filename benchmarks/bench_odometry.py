@@ -1,0 +1,203 @@
+"""Stereo odometry on real sequences: our engine against the usual baselines,
+on the same features and frames, in one run.
+
+Usage::
+
+    python benchmarks/bench_odometry.py /work/data/KITTI_sequence_1 /work/data/KITTI_sequence_2
+
+A SEQUENCE is a directory with ``image_l/`` (or ``image_0/``), ``image_r/``
+(or ``image_1/``), ``calib.txt`` (two 3x4 projection matrices, labelled
+``P0:``/``P1:`` or not) and ``poses.txt`` (KITTI ground truth, 12 numbers a
+line, camera-to-world of the left camera).
+
+One run of :func:`gtsam_rotfit.odometry.pipeline.run_odometry` produces the
+features: for every frame, the landmarks tracked from the previous frame with
+their stereo points and covariances in both frames and their left pixels in
+the new frame. On exactly those correspondences:
+
+``pnp``
+    ``cv2.solvePnPRansac`` (3-D points of the previous frame to 2-D left pixels
+    of the new one; ``--pnp-threshold`` px, 200 iterations, confidence 0.999)
+    then ``cv2.solvePnPRefineLM`` on its inliers: what a VO user picks today.
+``svd``
+    Kabsch/Umeyama (no scale) inside RANSAC on the 3-D points (isotropic:
+    inliers within ``--svd-threshold`` metres), then Kabsch on the inliers.
+``f2f``
+    Ours, frame to frame: RANSAC + ``fit_pose(robust="gnc-tls")`` with the
+    stereo covariances (``OdometryResult.frame_to_frame``).
+``window``
+    Ours, the sliding-window back-end (``OdometryResult.poses``).
+
+Columns: RPE rotation (deg/frame) and translation (m/frame) RMS over all
+consecutive frame pairs, ATE (RMS position error after the rigid alignment
+of the whole trajectory, metres), time per sequence (the estimator alone for
+the baselines; our engine: the whole run, front-end included, and the
+back-end share), the ratios of the RPE of PnP to each method (> 1: better
+than PnP), and the sigma consistency: the mean over frames of 2J/(3N - 6) of
+the ML cost J (eq. 7 with translation) at each method's motion over its
+inliers with our stereo covariances (about 1 when the estimated sigma
+explains the frame-to-frame residuals, for the ML fit). The machine load
+(1-minute average) is printed with the times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import sys
+import time
+import warnings
+
+import cv2
+import numpy as np
+
+from gtsam_rotfit.exceptions import ConvergenceWarning
+from gtsam_rotfit.odometry.motion import kabsch, mahalanobis2, ransac_motion
+from gtsam_rotfit.odometry.pipeline import OdometryConfig, run_odometry
+from gtsam_rotfit.stereo import StereoRig
+
+
+def load_sequence(d):
+    def imgs(*names):
+        for n in names:
+            f = sorted(glob.glob(os.path.join(d, n, "*.png")))
+            if f:
+                return f
+        sys.exit(f"error: no images in {d}/{'|'.join(names)}")
+
+    left, right = imgs("image_l", "image_0"), imgs("image_r", "image_1")
+    if len(left) != len(right):
+        sys.exit(f"error: {len(left)} left and {len(right)} right images in {d}")
+    rows = []
+    with open(os.path.join(d, "calib.txt")) as fh:
+        for line in fh:
+            parts = line.split()
+            if parts and parts[0].endswith(":"):
+                parts = parts[1:]
+            if len(parts) == 12:
+                rows.append(np.array(parts, float).reshape(3, 4))
+    P1, P2 = rows[0], rows[1]
+    K = P1[:, :3]
+    b = -(P2[0, 3] - P1[0, 3]) / P2[0, 0]
+    rig = StereoRig.from_opencv(K, P2[:, :3], np.eye(3), [-b, 0.0, 0.0])
+    gt = np.loadtxt(os.path.join(d, "poses.txt")).reshape(-1, 3, 4)
+    G = np.tile(np.eye(4), (len(gt), 1, 1))
+    G[:, :3] = gt
+    frames = [(cv2.imread(a, cv2.IMREAD_GRAYSCALE), cv2.imread(c, cv2.IMREAD_GRAYSCALE)) for a, c in zip(left, right)]
+    return frames, rig, G
+
+
+def inv(T):
+    Ti = np.eye(4)
+    Ti[:3, :3] = T[:3, :3].T
+    Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return Ti
+
+
+def rpe(P, G):
+    """RMS rotation (deg) and translation (m) of the per-frame relative pose error."""
+    E = np.array([inv(inv(G[k]) @ G[k + 1]) @ (inv(P[k]) @ P[k + 1]) for k in range(len(P) - 1)])
+    ang = np.degrees(np.arccos(np.clip((np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    return float(np.sqrt(np.mean(ang**2))), float(np.sqrt(np.mean(np.sum(E[:, :3, 3] ** 2, axis=1))))
+
+
+def ate(P, G):
+    """RMS position error after the least-squares rigid alignment (no scale)."""
+    R, t = kabsch(P[:, :3, 3], G[:, :3, 3])
+    return float(np.sqrt(np.mean(np.sum((P[:, :3, 3] @ R.T + t - G[:, :3, 3]) ** 2, axis=1))))
+
+
+def chain(n, rels):
+    P = np.tile(np.eye(4), (n, 1, 1))
+    for k, (ref, T) in sorted(rels.items()):
+        P[k] = P[ref] @ T
+    return P
+
+
+def pnp(c, K, threshold):
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(c.r_ref.astype(np.float64), c.x_left.astype(np.float64), K, None,
+                                             iterationsCount=200, reprojectionError=threshold, confidence=0.999,
+                                             flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok or inl is None or len(inl) < 6:
+        raise RuntimeError(f"solvePnPRansac failed at frame {c.index}")
+    inl = inl.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(c.r_ref[inl], c.x_left[inl], K, None, rvec, tvec)
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T[:3, 3] = tvec.ravel()
+    mask = np.zeros(len(c.r), bool)
+    mask[inl] = True
+    return inv(T), mask          # T maps ref points into the new camera: invert
+
+
+def svd(c, threshold, rng):
+    R, t, mask = ransac_motion(c.r, c.r_ref, None, None, threshold=0.0, iterations=200, rng=rng,
+                               isotropic=threshold)
+    if mask.sum() >= 3:
+        R, t = kabsch(c.r[mask], c.r_ref[mask])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T, mask
+
+
+def consistency(c, T, mask):
+    d2 = mahalanobis2(T[:3, :3], T[:3, 3], c.r[mask], c.r_ref[mask], c.cov[mask], c.cov_ref[mask])
+    return float(d2.sum() / (3 * mask.sum() - 6))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("sequences", nargs="+")
+    ap.add_argument("--pnp-threshold", type=float, default=1.0, help="solvePnPRansac reprojection error, px")
+    ap.add_argument("--svd-threshold", type=float, default=0.2, help="SVD-RANSAC inlier distance, m")
+    ap.add_argument("--window", type=int, default=OdometryConfig().window)
+    a = ap.parse_args(argv)
+    print(f"cv2 {cv2.__version__}, threads {cv2.getNumThreads()}, CPUs {os.cpu_count()}")
+    for d in a.sequences:
+        frames, rig, G = load_sequence(d)
+        n = len(frames)
+        if len(G) != n:
+            sys.exit(f"error: {len(G)} ground-truth poses for {n} frames in {d}")
+        load0 = os.getloadavg()[0]
+        cpu0 = time.process_time()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            res = run_odometry(frames, rig, OdometryConfig(window=a.window, keep_correspondences=True))
+        load1 = os.getloadavg()[0]
+        cpu = time.process_time() - cpu0
+        K = np.array(rig.camera1.K)
+        rng = np.random.default_rng(0)
+        rows = {}
+        for name in ("pnp", "svd"):
+            rels, cons, t0 = {}, [], time.perf_counter()
+            masks = {}
+            for c in res.correspondences:
+                T, mask = pnp(c, K, a.pnp_threshold) if name == "pnp" else svd(c, a.svd_threshold, rng)
+                rels[c.index] = (c.ref_index, T)
+                masks[c.index] = mask
+            dt = time.perf_counter() - t0
+            cons = [consistency(c, rels[c.index][1], masks[c.index]) for c in res.correspondences]
+            P = chain(n, rels)
+            rows[name] = (*rpe(P, G), ate(P, G), dt, float(np.mean(cons)))
+        cons = [float(2 * c.cost / (3 * c.inliers.sum() - 6)) for c in res.correspondences]
+        tm = res.timings
+        rows["f2f"] = (*rpe(res.frame_to_frame, G), ate(res.frame_to_frame, G), res.time - tm["backend"],
+                       float(np.mean(cons)))
+        rows["window"] = (*rpe(res.poses, G), ate(res.poses, G), res.time, float("nan"))
+        lost = len(res.lost)
+        print(f"\n{d}: {n} frames, sigma = {res.sigma:.3f} px (estimated), {lost} lost, "
+              f"mean inliers {np.mean([f.inliers for f in res.frames[1:]]):.0f} of "
+              f"{np.mean([f.matches for f in res.frames[1:]]):.0f} matches; "
+              f"engine {res.time:.2f} s (front-end {tm['frontend']:.2f}, motion {tm['motion']:.2f}, "
+              f"back-end {tm['backend']:.2f}), CPU time {cpu:.2f} s, load {load0:.1f} -> {load1:.1f}")
+        p_rot, p_tr = rows["pnp"][0], rows["pnp"][1]
+        print(f"{'method':<8} {'RPE rot':>9} {'RPE trans':>10} {'ATE':>7} {'time':>7} {'PnP/rot':>8} {'PnP/trans':>9}"
+              f" {'2J/(3N-6)':>9}")
+        print(f"{'':<8} {'deg/fr':>9} {'m/fr':>10} {'m':>7} {'s':>7}")
+        for name, (rr, rt, at, dt, cs) in rows.items():
+            print(f"{name:<8} {rr:9.4f} {rt:10.4f} {at:7.3f} {dt:7.2f} {p_rot / rr:8.2f} {p_tr / rt:9.2f} {cs:9.3f}")
+
+
+if __name__ == "__main__":
+    main()
