@@ -499,6 +499,88 @@ class StereoRig:
         cam2 = Camera(K2, R.T, -R.T @ T, dist2, image_size)
         return cls(cam1, cam2, f0)
 
+    # [issue 11] from_projection_matrices: moves to stereo/camera.py with the class.
+    @classmethod
+    def from_projection_matrices(cls, P1, P2, image_size=None, *, f0: float = DEFAULT_F0) -> "StereoRig":
+        """Rig from the 3x4 projection matrices of a rectified left-right pair.
+
+        For KITTI's ``calib.txt`` (``P0``, ``P1``: the rectified grey cameras)
+        or the ``P1``, ``P2`` of ``cv2.stereoRectify``: P_k = K_k [I | t_k]
+        in pixels, the cameras parallel, camera 2 to the right of camera 1
+        (for KITTI P1 = K [I | -b e_x], b the baseline). The world frame is
+        camera 1's (x right, y down, z forward), as in :meth:`from_opencv`.
+
+        Parameters
+        ----------
+        P1, P2 : array-like, shape (3, 4)
+            Projection matrices of the left and the right camera, any common
+            positive or negative scale each.
+        image_size : (width, height) or None
+            Only for :meth:`Camera.in_image`.
+        f0 : float, default 600
+            Scale constant (pixels).
+
+        Returns
+        -------
+        StereoRig
+            Ideal pinhole cameras (no distortion: the images are rectified),
+            both with R = I; camera 1 at the origin, camera 2 at t1 - t2
+            (t_k = K_k^-1 P_k[:, 3]).
+
+        Raises
+        ------
+        ValueError
+            If a matrix is not of the rectified form K [I | t] (a rotated
+            camera), the two cameras differ in fx, fy, skew or cy (rows not
+            aligned; cx may differ, as ``stereoRectify`` allows), the baseline
+            is not horizontal (off-axis components above 5 % of it) or the
+            second camera is not to the right of the first.
+        """
+        mats = []
+        for name, P in (("P1", P1), ("P2", P2)):
+            P = _as_matrix(P, name, (3, 4))
+            M = P[:, :3]
+            scale = np.abs(M).max()
+            # a rectified camera K [I | t] has a left block with last row (0, 0, 1), up to scale;
+            # 1e-9 of its largest entry is round-off of a written file, not a rotation
+            if not (abs(M[2, 2]) > 1e-9 * scale) or np.abs(M[[1, 2, 2], [0, 0, 1]]).max() > 1e-9 * scale:
+                raise ValueError(
+                    f"Expected `{name}` of a rectified camera, K [I | t] with K upper triangular, got "
+                    f"the left 3x3 block {M.tolist()}: for cameras rotated relative to each other use "
+                    "StereoRig.from_opencv with R and T"
+                )
+            P = P / M[2, 2]
+            P[[1, 2, 2], [0, 0, 1]] = 0.0    # the round-off checked above
+            mats.append(P)
+        K1, K2 = mats[0][:, :3], mats[1][:, :3]
+        # same fx, skew, fy, cy: the image rows are aligned; ~7 significant digits survive a text file
+        same = (K1[0, 0], K1[0, 1], K1[1, 1], K1[1, 2]), (K2[0, 0], K2[0, 1], K2[1, 1], K2[1, 2])
+        if not np.allclose(same[0], same[1], rtol=1e-6, atol=1e-6 * K1[0, 0]):
+            raise ValueError(
+                "Expected rectified cameras with the same fx, skew, fy and cy (aligned image rows), got "
+                f"(fx, s, fy, cy) = {list(same[0])} in `P1` and {list(same[1])} in `P2`"
+            )
+        t1 = np.linalg.solve(K1, mats[0][:, 3])
+        t2 = np.linalg.solve(K2, mats[1][:, 3])
+        c2 = t1 - t2                         # camera 2's lens centre in camera 1's frame
+        b = float(c2[0])
+        if not np.linalg.norm(c2[1:]) <= 0.05 * abs(b) or b == 0:
+            raise ValueError(
+                f"Expected a horizontal baseline (camera 2 beside camera 1 along x), got camera 2's centre "
+                f"at {c2.tolist()} in camera 1's frame"
+            )
+        if b < 0:
+            raise ValueError(
+                f"Expected `P2` to be the right camera (its centre at +x of the left one's), got its centre "
+                f"at x = {b:.6g}: swap P1 and P2"
+            )
+        I = np.eye(3)
+        return cls(
+            Camera(K1, I, np.zeros(3), None, image_size),
+            Camera(K2, I, c2, None, image_size),
+            f0,
+        )
+
     # --------------------------------------------------------------- geometry
     @property
     def baseline(self) -> float:
