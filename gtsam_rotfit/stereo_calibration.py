@@ -280,14 +280,14 @@ def read_opencv_calib(path, *, rectified: bool | None = None, f0: float = DEFAUL
         _, D2 = need("D2", "distCoeffs2", what="distortion coefficients of camera 2")
         _, R = need("R", what="rotation of camera 2 relative to camera 1, x2 = R x1 + T")
         _, T = need("T", what="translation of camera 2 relative to camera 1, x2 = R x1 + T")
+        if R.size == 3:  # a rotation vector (cv2.Rodrigues)
+            R = cv2.Rodrigues(R.reshape(3, 1))[0]
         checks = ((k1, K1, (3, 3)), (k2, K2, (3, 3)), ("R", R, (3, 3)))
         for name, M, shape in checks:
             if M.shape != shape:
                 raise CalibrationError(p, f"expected '{name}' of shape {shape}, got {M.shape}")
         if T.size != 3:
             raise CalibrationError(p, f"expected 'T' with 3 elements, got shape {T.shape}")
-        if R.size == 3:  # a rotation vector (cv2.Rodrigues)
-            R = cv2.Rodrigues(R.reshape(3, 1))[0]
         try:
             return StereoRig.from_opencv(K1, K2, R, T.ravel(), D1.ravel(), D2.ravel(), image_size, f0=f0)
         except ValueError as exc:

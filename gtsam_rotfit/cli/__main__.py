@@ -31,7 +31,8 @@ def main(argv=None) -> int:
     from . import runner
     from ._errors import CommandError
 
-    command = {"experiment": runner.experiment, "plot": runner.plot, "fit": runner.fit}[args.command]
+    command = {"experiment": runner.experiment, "plot": runner.plot, "fit": runner.fit,
+               "odometry": runner.odometry}[args.command]
     try:
         return int(command(args) or 0)
     except CommandError as exc:

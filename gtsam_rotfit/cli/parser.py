@@ -66,7 +66,7 @@ def _sigmas(text: str) -> list[float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``gtsam-rotfit`` parser with subcommands ``experiment``, ``plot`` and ``fit``."""
+    """The ``gtsam-rotfit`` parser with subcommands ``experiment``, ``plot``, ``fit`` and ``odometry``."""
     p = argparse.ArgumentParser(
         prog="gtsam-rotfit",
         description="Optimal 3-D rotation from point pairs with inhomogeneous, anisotropic noise "
@@ -136,4 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--json", action="store_true", help="print machine-readable JSON")
     f.add_argument("--tol", type=_positive_float, default=1e-10, help="convergence tolerance (default 1e-10)")
     f.add_argument("--max-iter", type=_positive_int, default=100, help="iteration limit (default 100)")
+
+    # [issue 11] odometry: its options live in cli/odometry.py (argparse only at import)
+    from .odometry import add_parser as _add_odometry
+
+    _add_odometry(sub)
     return p

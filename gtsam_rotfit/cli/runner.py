@@ -15,7 +15,7 @@ from pathlib import Path
 
 from ._errors import CommandError
 
-__all__ = ["experiment", "plot", "fit"]
+__all__ = ["experiment", "plot", "fit", "odometry"]
 
 _MISSING_MPL = "matplotlib is not installed: install the plot extra, pip install 'gtsam_rotfit[plot]'"
 
@@ -267,3 +267,11 @@ def _fit_text(r: dict) -> str:
     if r["message"]:
         lines.append(f"note: {r['message']}")
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------- odometry
+def odometry(args) -> int:
+    """[issue 11] ``gtsam-rotfit odometry``: see :mod:`.odometry`."""
+    from .odometry import run
+
+    return run(args)

@@ -131,10 +131,29 @@ class StereoSequence:
     def _read(self, path: Path) -> np.ndarray:
         import cv2
 
-        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        log = cv2.utils.logging
+        level = log.getLogLevel()
+        log.setLogLevel(log.LOG_LEVEL_SILENT)  # the error below says it in one line
+        try:
+            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        finally:
+            log.setLogLevel(level)
         if img is None or img.size == 0:
-            raise SequenceError(f"{path}: expected an image OpenCV can read, got an unreadable file")
+            raise SequenceError(f"{path}: expected an image OpenCV can read, got an unreadable or corrupt file")
         return img
+
+    def check_files(self) -> None:
+        """Check every image file's signature without decoding it (fast); raise a
+        :class:`SequenceError` for the first that OpenCV has no reader for.
+
+        A file with a valid header but corrupt data is only found when the
+        frame is loaded.
+        """
+        import cv2
+
+        for p in self.left + self.right:
+            if not (p.is_file() and p.stat().st_size > 0 and cv2.haveImageReader(str(p))):
+                raise SequenceError(f"{p}: expected an image OpenCV can read, got an unreadable file")
 
     def __getitem__(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         if not isinstance(i, (int, np.integer)):
