@@ -14,10 +14,12 @@ Pixel (x, y) of a camera with intrinsics K and camera-to-world pose (R, c)
 sees the ray c + lambda R K^-1 (x, y, 1); it meets plane k (n_k . r = n_k . o_k)
 at lambda_k = n_k . (o_k - c) / n_k . (R K^-1 (x, y, 1)), which is also the
 depth (K^-1 (x, y, 1) has unit z). The nearest plane in front (lambda > 0, and
-inside its extent when finite) wins; its texture is sampled bilinearly at
-the hit point's plane coordinates. Each pixel averages ``supersample`` x
-``supersample`` such rays spread over the pixel's area (a box filter against
-aliasing of the far texture). Pixel centres are at integer coordinates
+inside its extent when finite) wins; its texture is sampled at the hit
+point's plane coordinates, trilinearly from a mip pyramid (2^l x 2^l texel
+averages) at the level of the pixel's footprint on the plane, so that far
+and slanted texture is prefiltered instead of aliased. Each pixel averages
+``supersample`` x ``supersample`` such rays spread over its area (a box
+filter); the depth map is that of the ray through the pixel centre. Pixel centres are at integer coordinates
 (OpenCV's convention). Optional Gaussian noise of ``noise_sigma`` grey levels
 is added before rounding to 8 bits.
 
@@ -143,6 +145,14 @@ class TexturedPlane:
         tex = tex.copy()
         tex.setflags(write=False)
         object.__setattr__(self, "texture", tex)
+        # mip pyramid: level l averages 2^l x 2^l texels (a periodic box filter while the sides are even)
+        levels = [tex]
+        while min(levels[-1].shape) >= 8 and levels[-1].shape[0] % 2 == 0 and levels[-1].shape[1] % 2 == 0:
+            t = levels[-1]
+            t = 0.25 * (t[0::2, 0::2] + t[1::2, 0::2] + t[0::2, 1::2] + t[1::2, 1::2])
+            t.setflags(write=False)
+            levels.append(t)
+        object.__setattr__(self, "_mips", tuple(levels))
         object.__setattr__(self, "texel", float(self.texel))
         if self.extent is not None:
             object.__setattr__(self, "extent", (float(self.extent[0]), float(self.extent[1])))
@@ -247,6 +257,44 @@ def _sample(texture: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
     return top * (1 - b) + bottom * b
 
 
+def _hits(scene: SyntheticScene, c: np.ndarray, dw: np.ndarray):
+    """Nearest plane hit along rays c + lambda dw (dw with unit camera z): (lambda (M,), plane index or -1)."""
+    best = np.full(dw.shape[1], np.inf)
+    which = np.full(dw.shape[1], -1)
+    for k, pl in enumerate(scene.planes):
+        n = pl.normal
+        den = n @ dw
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = (n @ (pl.origin - c)) / den                  # ray-plane intersection
+        ok = np.isfinite(lam) & (lam > 1e-6)
+        if pl.extent is not None:
+            p = c[:, None] + lam * dw - pl.origin[:, None]
+            ok &= (np.abs(pl.u_axis @ p) <= pl.extent[0]) & (np.abs(pl.v_axis @ p) <= pl.extent[1])
+        closer = ok & (lam < best)
+        best[closer] = lam[closer]
+        which[closer] = k
+    return best, which
+
+
+def _sample_mip(mips, s, t, level) -> np.ndarray:
+    """Trilinear lookup: bilinear in the two mip levels around ``level`` (log2 footprint), blended."""
+    level = np.clip(level, 0.0, len(mips) - 1.0)
+    lo = np.floor(level).astype(np.int64)
+    frac = (level - lo).astype(np.float32)
+    out = np.empty(s.shape, dtype=np.float32)
+    for l in np.unique(lo):
+        m = lo == l
+        sc = 0.5 ** l                          # texel coordinates of level l: s / 2^l (box centres shift by
+        a = _sample(mips[l], s[m] * sc - 0.5 * (1 - sc), t[m] * sc - 0.5 * (1 - sc))   # (2^l - 1) / 2)
+        if l + 1 < len(mips):
+            sc2 = 0.5 * sc
+            b = _sample(mips[l + 1], s[m] * sc2 - 0.5 * (1 - sc2), t[m] * sc2 - 0.5 * (1 - sc2))
+            out[m] = a + frac[m] * (b - a)
+        else:
+            out[m] = a
+    return out
+
+
 def render_view(scene: SyntheticScene, K, pose, image_size, *, supersample: int = 2):
     """Render one camera: intensities in [0, 1] and depths.
 
@@ -282,34 +330,30 @@ def render_view(scene: SyntheticScene, K, pose, image_size, *, supersample: int 
     dc = np.stack([X.ravel(), Y.ravel(), np.ones(X.size)])     # homogeneous pixels (3, M)
     dc = Kinv @ dc                                             # unit z: lambda is the depth
     dw = R @ dc                                                # world ray directions
-    best = np.full(X.size, np.inf)
-    which = np.full(X.size, -1)
-    for k, pl in enumerate(scene.planes):
-        n = pl.normal
-        den = n @ dw
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lam = (n @ (pl.origin - c)) / den                  # ray-plane intersection
-        ok = np.isfinite(lam) & (lam > 1e-6)
-        if pl.extent is not None:
-            p = c[:, None] + lam * dw - pl.origin[:, None]
-            ok &= (np.abs(pl.u_axis @ p) <= pl.extent[0]) & (np.abs(pl.v_axis @ p) <= pl.extent[1])
-        closer = ok & (lam < best)
-        best[closer] = lam[closer]
-        which[closer] = k
+    best, which = _hits(scene, c, dw)
     img = np.full(X.size, scene.background, dtype=np.float32)
+    f = float(np.sqrt(K[0, 0] * K[1, 1]))
     for k, pl in enumerate(scene.planes):
         m = which == k
         if not m.any():
             continue
-        p = c[:, None] + best[m] * dw[:, m] - pl.origin[:, None]
-        img[m] = _sample(pl.texture, (pl.u_axis @ p) / pl.texel, (pl.v_axis @ p) / pl.texel)
+        d = dw[:, m]
+        p = c[:, None] + best[m] * d - pl.origin[:, None]
+        s, t = (pl.u_axis @ p) / pl.texel, (pl.v_axis @ p) / pl.texel
+        # a pixel's footprint on the plane, texels: depth / f stretched by the slant, 1/sqrt(cos)
+        # (between the short and the long axis of the footprint); the mip level of that footprint
+        # keeps the shortest wavelength (4 texels of the level) at >= 4 pixels, well below Nyquist
+        cos = np.abs(pl.normal @ d) / np.linalg.norm(d, axis=0)
+        foot = best[m] / (f * np.sqrt(np.maximum(cos, 1e-2))) / pl.texel
+        img[m] = _sample_mip(pl._mips, s, t, np.log2(np.maximum(foot, 1e-12)))
     img = img.reshape(h, ss, w, ss).mean(axis=(1, 3))           # box filter over each pixel
     if ss % 2 == 1:
         mid = ss // 2
         depth = best.reshape(h, ss, w, ss)[:, mid, :, mid]
-    else:  # no ray through the centre: the nearest of the central 2 x 2 rays
-        d = best.reshape(h, ss, w, ss)[:, ss // 2 - 1: ss // 2 + 1, :, ss // 2 - 1: ss // 2 + 1]
-        depth = d.min(axis=(1, 3))
+    else:  # no sample ray through the pixel centre: intersect the centre rays
+        Xc, Yc = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        depth = _hits(scene, c, R @ (Kinv @ np.stack([Xc.ravel(), Yc.ravel(), np.ones(Xc.size)])))[0]
+        depth = depth.reshape(h, w)
     return img.astype(np.float32), depth.astype(np.float32)
 
 
