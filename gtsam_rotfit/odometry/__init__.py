@@ -18,8 +18,9 @@ Input and evaluation (numpy and OpenCV; no GTSAM):
   poses, written in the KITTI layout: :func:`render_sequence`,
   :func:`write_kitti_sequence`, :func:`street_scene`.
 
-The engine: :func:`run_odometry` (:mod:`.pipeline`, with :mod:`.frontend`
-and :mod:`.backend`) turns the frames and the rig into an
+The engine: :func:`run_odometry` (:mod:`.pipeline`; front-end in
+:mod:`.frontend`, frame-to-frame motion in :mod:`.motion`, sliding-window
+back-end in :mod:`.backend`) turns the frames and the rig into an
 :class:`OdometryResult`.
 
 Names are imported on first use (PEP 562), so that importing this package
