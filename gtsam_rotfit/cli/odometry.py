@@ -60,6 +60,14 @@ def add_parser(sub) -> argparse.ArgumentParser:
     o.add_argument("-o", "--output", default="odometry", metavar="OUTPUT", help="output folder (default: odometry)")
     o.add_argument("-n", "--frames", type=_positive_int, default=None, metavar="N",
                    help="use only the first N frames")
+    g = o.add_argument_group("engine (gtsam_rotfit.odometry.OdometryConfig)")
+    g.add_argument("--window", type=_non_negative_int, default=None, metavar="K",
+                   help="frames in the sliding-window back-end (0 or 1: frame-to-frame only; default 5)")
+    g.add_argument("--sigma", type=_positive_float, default=None, metavar="PX",
+                   help="pixel noise of the features (default: estimated per frame from the stereo residuals)")
+    g.add_argument("--max-features", type=_positive_int, default=None, metavar="N",
+                   help="landmarks kept per frame (default 1500)")
+    g.add_argument("--seed", type=int, default=None, help="seed of the RANSAC generator (default 0)")
     o.add_argument("--no-plot", action="store_true", help="do not draw trajectory.png")
     o.add_argument("--progress", dest="progress", action="store_true", default=None,
                    help="show a progress bar (default: when stderr is a terminal)")
@@ -77,7 +85,38 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _non_negative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (v > 0 and v != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text}")
+    return v
+
+
 # ------------------------------------------------------------------- run
+def _config(args):
+    """The OdometryConfig of the command-line options (None: all defaults)."""
+    kw = {name: getattr(args, name) for name in ("window", "sigma", "max_features", "seed")
+          if getattr(args, name, None) is not None}
+    if not kw:
+        return None
+    from ..odometry.pipeline import OdometryConfig
+
+    return OdometryConfig(**kw)
+
+
 def _load(args):
     """Sequence, frame count and ground truth, or CommandError(status 2)."""
     from ..odometry.sequence import open_sequence
@@ -100,19 +139,14 @@ def _load(args):
     return seq, n, gt, gt_path, stamps
 
 
-def _frames(seq, n):
-    it = iter(seq)
-    for _ in range(n):
-        yield next(it)
-
-
 def run(args) -> int:
     """Run ``gtsam-rotfit odometry``; returns the exit status (raises CommandError on failure)."""
     import json
     import sys
+    import warnings
     from pathlib import Path
 
-    from ..exceptions import RotfitError
+    from ..exceptions import ConvergenceWarning, RotfitError
     from ..odometry.sequence import SequenceError
     from ._errors import CommandError
     from .progress import ProgressBar
@@ -130,7 +164,7 @@ def run(args) -> int:
     print(
         f"sequence {src}: {n} of {len(seq)} frames, {w} x {h} px, f = {c1.K[0, 0]:.6g} px, "
         f"baseline {seq.rig.baseline:.4g} m (calibration {seq.calib_path})",
-        file=sys.stderr,
+        flush=True,
     )
 
     from ..odometry.pipeline import run_odometry
@@ -138,8 +172,11 @@ def run(args) -> int:
     show = sys.stderr.isatty() if args.progress is None else args.progress
     progress = ProgressBar("odometry") if show else None
     try:
-        result = run_odometry(_frames(seq, n), seq.rig, None, progress=progress)
-    except SequenceError as exc:  # an image found unreadable when loaded
+        with warnings.catch_warnings():
+            # lost / non-converged frames are counted and reported below, per frame in frames.csv
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            result = run_odometry(seq.head(n), seq.rig, _config(args), progress=progress)
+    except ValueError as exc:  # SequenceError: an image found unreadable when loaded; bad images
         raise CommandError(str(exc)) from None
     except RotfitError as exc:
         raise CommandError(f"the odometry failed: {exc}", status=1) from None

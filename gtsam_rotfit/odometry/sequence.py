@@ -69,8 +69,8 @@ def check_rectified(rig: StereoRig, where="the calibration") -> None:
     """Raise a :class:`SequenceError` unless ``rig`` is a rectified left-right rig.
 
     Rectified: no distortion, both cameras with R = I (the world frame is the
-    left camera's), the right camera at +x (a horizontal baseline, off-axis
-    components below 5 %), same fx, fy, cy.
+    left camera's), the right camera at (b, 0, 0) with b > 0 (to 1e-9 b), the
+    same fx, skew, fy and cy.
     """
     c1, c2 = rig.camera1, rig.camera2
     problems = []
@@ -81,8 +81,9 @@ def check_rectified(rig: StereoRig, where="the calibration") -> None:
     if np.abs(c1.t).max() > _RECTIFIED_TOL * max(1.0, rig.baseline):
         problems.append("the left camera away from the origin")
     d = c2.t - c1.t
-    if not (d[0] > 0 and np.linalg.norm(d[1:]) <= 0.05 * d[0]):
-        problems.append(f"the right camera at {d.tolist()} (expected +x)")
+    # the odometry matches along image rows: the baseline exactly along x (to round-off)
+    if not (d[0] > 0 and np.linalg.norm(d[1:]) <= _RECTIFIED_TOL * d[0]):
+        problems.append(f"the right camera at {d.tolist()} (expected (b, 0, 0), b > 0)")
     if not np.allclose(c1.K[[0, 0, 1, 1], [0, 1, 1, 2]], c2.K[[0, 0, 1, 1], [0, 1, 1, 2]], rtol=1e-6):
         problems.append("different fx, skew, fy or cy (rows not aligned)")
     if problems:
@@ -188,6 +189,14 @@ class StereoSequence:
                     f"got {left.shape[1]} x {left.shape[0]}"
                 )
             yield left, right
+
+    def head(self, n: int) -> "StereoSequence":
+        """The same sequence cut to its first ``n`` frames (all of them if it has fewer)."""
+        from dataclasses import replace
+
+        if int(n) != n or n < 1:
+            raise ValueError(f"Expected a positive number of frames, got {n!r}")
+        return replace(self, left=self.left[: int(n)], right=self.right[: int(n)])
 
     @property
     def image_size(self) -> tuple[int, int]:
