@@ -259,17 +259,19 @@ def _sample(texture: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 def _hits(scene: SyntheticScene, c: np.ndarray, dw: np.ndarray):
     """Nearest plane hit along rays c + lambda dw (dw with unit camera z): (lambda (M,), plane index or -1)."""
-    best = np.full(dw.shape[1], np.inf)
+    best = np.full(dw.shape[1], np.inf, dtype=np.float32)
     which = np.full(dw.shape[1], -1)
     for k, pl in enumerate(scene.planes):
-        n = pl.normal
+        n = pl.normal.astype(np.float32)
         den = n @ dw
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lam = (n @ (pl.origin - c)) / den                  # ray-plane intersection
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            lam = np.float32(pl.normal @ (pl.origin - c)) / den    # ray-plane intersection
         ok = np.isfinite(lam) & (lam > 1e-6)
         if pl.extent is not None:
-            p = c[:, None] + lam * dw - pl.origin[:, None]
-            ok &= (np.abs(pl.u_axis @ p) <= pl.extent[0]) & (np.abs(pl.v_axis @ p) <= pl.extent[1])
+            # plane coordinates of the hit: u . (c - o) + lambda u . d
+            cu, cv = np.float32(pl.u_axis @ (c - pl.origin)), np.float32(pl.v_axis @ (c - pl.origin))
+            ok &= (np.abs(cu + lam * (pl.u_axis.astype(np.float32) @ dw)) <= pl.extent[0])
+            ok &= (np.abs(cv + lam * (pl.v_axis.astype(np.float32) @ dw)) <= pl.extent[1])
         closer = ok & (lam < best)
         best[closer] = lam[closer]
         which[closer] = k
@@ -327,9 +329,9 @@ def render_view(scene: SyntheticScene, K, pose, image_size, *, supersample: int 
     ys = (np.arange(h)[:, None] + offs[None, :]).ravel()
     X, Y = np.meshgrid(xs, ys)                                 # (h*ss, w*ss)
     Kinv = np.linalg.inv(K)
-    dc = np.stack([X.ravel(), Y.ravel(), np.ones(X.size)])     # homogeneous pixels (3, M)
-    dc = Kinv @ dc                                             # unit z: lambda is the depth
-    dw = R @ dc                                                # world ray directions
+    # world ray directions R K^-1 (x, y, 1) (unit camera z: lambda is the depth), float32:
+    # 1e-7 relative is 3 um at 30 m, 1e-4 texel -- far below what the images resolve
+    dw = ((R @ Kinv) @ np.stack([X.ravel(), Y.ravel(), np.ones(X.size)])).astype(np.float32)
     best, which = _hits(scene, c, dw)
     img = np.full(X.size, scene.background, dtype=np.float32)
     f = float(np.sqrt(K[0, 0] * K[1, 1]))
@@ -337,14 +339,16 @@ def render_view(scene: SyntheticScene, K, pose, image_size, *, supersample: int 
         m = which == k
         if not m.any():
             continue
-        d = dw[:, m]
-        p = c[:, None] + best[m] * d - pl.origin[:, None]
-        s, t = (pl.u_axis @ p) / pl.texel, (pl.v_axis @ p) / pl.texel
+        d = dw[:, m].astype(np.float64)
+        lam = best[m].astype(np.float64)
+        co = c - pl.origin
+        s = ((pl.u_axis @ co) + lam * (pl.u_axis @ d)) / pl.texel    # plane coordinates, texels
+        t = ((pl.v_axis @ co) + lam * (pl.v_axis @ d)) / pl.texel
         # a pixel's footprint on the plane, texels: depth / f stretched by the slant, 1/sqrt(cos)
         # (between the short and the long axis of the footprint); the mip level of that footprint
         # keeps the shortest wavelength (4 texels of the level) at >= 4 pixels, well below Nyquist
         cos = np.abs(pl.normal @ d) / np.linalg.norm(d, axis=0)
-        foot = best[m] / (f * np.sqrt(np.maximum(cos, 1e-2))) / pl.texel
+        foot = lam / (f * np.sqrt(np.maximum(cos, 1e-2))) / pl.texel
         img[m] = _sample_mip(pl._mips, s, t, np.log2(np.maximum(foot, 1e-12)))
     img = img.reshape(h, ss, w, ss).mean(axis=(1, 3))           # box filter over each pixel
     if ss % 2 == 1:
@@ -352,7 +356,7 @@ def render_view(scene: SyntheticScene, K, pose, image_size, *, supersample: int 
         depth = best.reshape(h, ss, w, ss)[:, mid, :, mid]
     else:  # no sample ray through the pixel centre: intersect the centre rays
         Xc, Yc = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        depth = _hits(scene, c, R @ (Kinv @ np.stack([Xc.ravel(), Yc.ravel(), np.ones(Xc.size)])))[0]
+        depth = _hits(scene, c, ((R @ Kinv) @ np.stack([Xc.ravel(), Yc.ravel(), np.ones(Xc.size)])).astype(np.float32))[0]
         depth = depth.reshape(h, w)
     return img.astype(np.float32), depth.astype(np.float32)
 
