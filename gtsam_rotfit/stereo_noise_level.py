@@ -34,9 +34,10 @@ fixed point of
 
 started from s^2 = mean of the smaller half of e_a divided by the matching
 kappa (a start robust to up to ~50% outliers). Without outliers (3) is
-consistent; outliers beyond c s^2 have no influence; about 1% of the
-inliers (the tail beyond c) are traded for that robustness, so the relative
-standard deviation of s^2 is about sqrt(2.2 / n) instead of sqrt(2 / n).
+consistent; outliers beyond c s^2 have no influence. The price is
+efficiency: the relative standard deviation of s is about sqrt(0.8 / n)
+(Monte Carlo, 300 x n = 2000: 0.020), against sqrt(0.5 / n) for the plain
+second moment of Gaussian data.
 
 Quantized keypoints
 -------------------
@@ -49,8 +50,10 @@ variance
     sigma_eff^2 = sigma^2 + 1/12                                          (4)
 
 and (1) holds approximately with sigma_eff (the sum of a Gaussian and a
-uniform is close to Gaussian once sigma >~ 0.3 px; for smaller sigma the
-second moment (3) is still right, the tail shape is not). Chosen here: the
+uniform is close to Gaussian once sigma >~ 0.3 px; the trimming in (3)
+assumes the Gaussian tail, which leaves a bias of +2% at sigma = 0.3 px and
++1.3% at 0.6 px (Monte Carlo); below ~0.2 px the rounding dominates and the
+floor below applies). Chosen here: the
 returned ``sigma`` is sigma_eff, the noise of the pixels as given -- the one
 to pass to :func:`~gtsam_rotfit.stereo.triangulate` for those pixels -- and
 ``sigma_continuous`` = sqrt(max(sigma_eff^2 - 1/12, 0)) is the noise before
