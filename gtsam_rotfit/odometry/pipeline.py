@@ -161,7 +161,8 @@ class FrameCorrespondences:
     ``r_ref``/``cov_ref``: landmarks in the reference frame ``ref_index``;
     ``r``/``cov``: in this frame; ``x_left``: their left pixels in this frame;
     ``inliers``: of the frame-to-frame fit; ``T``: the fitted motion (pose of
-    this frame in the reference frame).
+    this frame in the reference frame); ``sigma``, ``sigma_ref``: the pixel
+    noise of the covariances of this frame and of the reference.
     """
 
     index: int
@@ -174,6 +175,8 @@ class FrameCorrespondences:
     inliers: np.ndarray
     T: np.ndarray
     cost: float
+    sigma: float = float("nan")
+    sigma_ref: float = float("nan")
 
 
 @dataclass(frozen=True, eq=False)
@@ -223,6 +226,7 @@ class _Ref:
     ids: np.ndarray      # (M,)
     points: np.ndarray   # (M, 3)
     cov: np.ndarray      # (M, 3, 3)
+    sigma: float = float("nan")
 
 
 def _invert(T):
@@ -267,7 +271,7 @@ class _Engine:
         m, _ = self.stereo(left, right, x) if len(x) else (fe.triangulate_matches(self.rig, x, x), None)
         ids = np.arange(self.next_id, self.next_id + len(m))
         self.next_id += len(m)
-        return _Ref(index, left, m.x_left, ids, m.points, m.covariances), m.sigma
+        return _Ref(index, left, m.x_left, ids, m.points, m.covariances, m.sigma), m.sigma
 
     def project(self, points):
         p = points @ self.K.T
@@ -425,7 +429,8 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         if cfg.keep_correspondences:
             corr.append(FrameCorrespondences(i, ref.index, ref.points[ref_rows], ref.cov[ref_rows],
                                              m.points[is_tracked], m.covariances[is_tracked],
-                                             m.x_left[is_tracked], mot.inliers, T_rel, mot.cost))
+                                             m.x_left[is_tracked], mot.inliers, T_rel, mot.cost, m.sigma,
+                                             ref.sigma))
         # landmarks of the new reference: inlier tracks (ids kept) + new ones
         keep = np.zeros(len(m), bool)
         keep[np.flatnonzero(is_tracked)[mot.inliers]] = True
@@ -435,7 +440,7 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         ids[new] = np.arange(eng.next_id, eng.next_id + int(new.sum()))
         eng.next_id += int(new.sum())
         keep |= new
-        ref = _Ref(i, left, m.x_left[keep], ids[keep], m.points[keep], m.covariances[keep])
+        ref = _Ref(i, left, m.x_left[keep], ids[keep], m.points[keep], m.covariances[keep], m.sigma)
         if window is not None:
             t0 = clock()
             window.add(i, pose, ref.ids, ref.points, ref.cov)
