@@ -8,7 +8,8 @@ Usage::
 A SEQUENCE is a directory with ``image_l/`` (or ``image_0/``), ``image_r/``
 (or ``image_1/``), ``calib.txt`` (two 3x4 projection matrices, labelled
 ``P0:``/``P1:`` or not) and ``poses.txt`` (KITTI ground truth, 12 numbers a
-line, camera-to-world of the left camera).
+line, camera-to-world of the left camera), read by
+:func:`gtsam_rotfit.odometry.sequence.open_sequence`.
 
 One run of :func:`gtsam_rotfit.odometry.pipeline.run_odometry` produces the
 features: for every frame, the landmarks tracked from the previous frame with
@@ -43,7 +44,6 @@ explains the frame-to-frame residuals, for the ML fit). The machine load
 from __future__ import annotations
 
 import argparse
-import glob
 import os
 import sys
 import time
@@ -53,38 +53,30 @@ import cv2
 import numpy as np
 
 from gtsam_rotfit.exceptions import ConvergenceWarning
+from gtsam_rotfit.odometry.metrics import absolute_trajectory_error, relative_pose_error
 from gtsam_rotfit.odometry.motion import kabsch, mahalanobis2, ransac_motion
 from gtsam_rotfit.odometry.pipeline import OdometryConfig, run_odometry
+from gtsam_rotfit.odometry.sequence import open_sequence
 from gtsam_rotfit.stereo import StereoRig
 
 
-def load_sequence(d):
-    def imgs(*names):
-        for n in names:
-            f = sorted(glob.glob(os.path.join(d, n, "*.png")))
-            if f:
-                return f
-        sys.exit(f"error: no images in {d}/{'|'.join(names)}")
-
-    left, right = imgs("image_l", "image_0"), imgs("image_r", "image_1")
-    if len(left) != len(right):
-        sys.exit(f"error: {len(left)} left and {len(right)} right images in {d}")
-    rows = []
-    with open(os.path.join(d, "calib.txt")) as fh:
-        for line in fh:
-            parts = line.split()
-            if parts and parts[0].endswith(":"):
-                parts = parts[1:]
-            if len(parts) == 12:
-                rows.append(np.array(parts, float).reshape(3, 4))
-    P1, P2 = rows[0], rows[1]
-    K = P1[:, :3]
-    b = -(P2[0, 3] - P1[0, 3]) / P2[0, 0]
-    rig = StereoRig.from_opencv(K, P2[:, :3], np.eye(3), [-b, 0.0, 0.0])
-    gt = np.loadtxt(os.path.join(d, "poses.txt")).reshape(-1, 3, 4)
-    G = np.tile(np.eye(4), (len(gt), 1, 1))
-    G[:, :3] = gt
-    frames = [(cv2.imread(a, cv2.IMREAD_GRAYSCALE), cv2.imread(c, cv2.IMREAD_GRAYSCALE)) for a, c in zip(left, right)]
+def load_sequence(d, disparity_offset=0.0):
+    """Frames (read once, outside the timings), rig and ground truth of a sequence
+    folder, by the package's reader (:func:`gtsam_rotfit.odometry.open_sequence`).
+    ``disparity_offset`` (px) is added to the right camera's principal point x (see
+    ``--disparity-offset``)."""
+    seq = open_sequence(d)
+    frames = list(seq)
+    G = seq.ground_truth()
+    if G is None:
+        sys.exit(f"error: {d}: no poses.txt (ground truth) in the sequence folder")
+    rig = seq.rig
+    if disparity_offset:
+        c1, c2 = rig.camera1, rig.camera2
+        K2 = np.array(c2.K)
+        K2[0, 2] -= disparity_offset
+        rig = StereoRig.from_opencv(np.array(c1.K), K2, np.eye(3), -(c2.t - c1.t), image_size=c1.image_size,
+                                    f0=rig.f0)
     return frames, rig, G
 
 
@@ -97,15 +89,13 @@ def inv(T):
 
 def rpe(P, G):
     """RMS rotation (deg) and translation (m) of the per-frame relative pose error."""
-    E = np.array([inv(inv(G[k]) @ G[k + 1]) @ (inv(P[k]) @ P[k + 1]) for k in range(len(P) - 1)])
-    ang = np.degrees(np.arccos(np.clip((np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
-    return float(np.sqrt(np.mean(ang**2))), float(np.sqrt(np.mean(np.sum(E[:, :3, 3] ** 2, axis=1))))
+    e = relative_pose_error(P, G)
+    return e.rotation_rms_deg, e.translation_rms
 
 
 def ate(P, G):
-    """RMS position error after the least-squares rigid alignment (no scale)."""
-    R, t = kabsch(P[:, :3, 3], G[:, :3, 3])
-    return float(np.sqrt(np.mean(np.sum((P[:, :3, 3] @ R.T + t - G[:, :3, 3]) ** 2, axis=1))))
+    """RMS position error after the least-squares rigid alignment (no scale), evo_ape --align."""
+    return absolute_trajectory_error(P, G).rms
 
 
 def chain(n, rels):
@@ -152,10 +142,15 @@ def main(argv=None):
     ap.add_argument("--pnp-threshold", type=float, default=1.0, help="solvePnPRansac reprojection error, px")
     ap.add_argument("--svd-threshold", type=float, default=0.2, help="SVD-RANSAC inlier distance, m")
     ap.add_argument("--window", type=int, default=OdometryConfig().window)
+    ap.add_argument("--trend-degree", type=int, default=OdometryConfig().trend_degree,
+                    help="polynomial trend removed from the vertical disparities before sigma (-1: none)")
+    ap.add_argument("--robust", default=OdometryConfig().robust, choices=("ransac", "gnc-tls"))
+    ap.add_argument("--disparity-offset", type=float, default=0.0,
+                    help="px added to the right principal point x (a calibration correction; 0: as given)")
     a = ap.parse_args(argv)
     print(f"cv2 {cv2.__version__}, threads {cv2.getNumThreads()}, CPUs {os.cpu_count()}")
     for d in a.sequences:
-        frames, rig, G = load_sequence(d)
+        frames, rig, G = load_sequence(d, a.disparity_offset)
         n = len(frames)
         if len(G) != n:
             sys.exit(f"error: {len(G)} ground-truth poses for {n} frames in {d}")
@@ -163,7 +158,8 @@ def main(argv=None):
         cpu0 = time.process_time()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            res = run_odometry(frames, rig, OdometryConfig(window=a.window, keep_correspondences=True))
+            res = run_odometry(frames, rig, OdometryConfig(window=a.window, keep_correspondences=True,
+                                                           trend_degree=a.trend_degree, robust=a.robust))
         load1 = os.getloadavg()[0]
         cpu = time.process_time() - cpu0
         K = np.array(rig.camera1.K)
@@ -179,6 +175,8 @@ def main(argv=None):
             dt = time.perf_counter() - t0
             cons = [consistency(c, rels[c.index][1], masks[c.index]) for c in res.correspondences]
             P = chain(n, rels)
+            if name == "pnp":
+                pnp_rels = rels
             rows[name] = (*rpe(P, G), ate(P, G), dt, float(np.mean(cons)))
         cons = [float(2 * c.cost / (3 * c.inliers.sum() - 6)) for c in res.correspondences]
         tm = res.timings
@@ -191,6 +189,16 @@ def main(argv=None):
               f"{np.mean([f.matches for f in res.frames[1:]]):.0f} matches; "
               f"engine {res.time:.2f} s (front-end {tm['frontend']:.2f}, motion {tm['motion']:.2f}, "
               f"back-end {tm['backend']:.2f}), CPU time {cpu:.2f} s, load {load0:.1f} -> {load1:.1f}")
+        # diagnostics: what the ML covariance predicts for our frame-to-frame RPE, and how
+        # far our motions and PnP's are from each other (an error both share -- the
+        # ground truth's own, or the features' -- is below neither)
+        C = [c.covariance for c in res.correspondences if c.covariance is not None]
+        pred_rot = np.degrees(np.sqrt(np.mean([np.trace(x[:3, :3]) for x in C])))
+        pred_tr = np.sqrt(np.mean([np.trace(x[3:, 3:]) for x in C]))
+        P_pnp = chain(n, pnp_rels)
+        d_rot, d_tr = rpe(res.frame_to_frame, P_pnp)
+        print(f"f2f predicted by its ML covariance: {pred_rot:.4f} deg/frame, {pred_tr:.4f} m/frame; "
+              f"f2f vs pnp: {d_rot:.4f} deg/frame, {d_tr:.4f} m/frame")
         p_rot, p_tr = rows["pnp"][0], rows["pnp"][1]
         print(f"{'method':<8} {'RPE rot':>9} {'RPE trans':>10} {'ATE':>7} {'time':>7} {'PnP/rot':>8} {'PnP/trans':>9}"
               f" {'2J/(3N-6)':>9}")

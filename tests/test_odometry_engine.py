@@ -116,7 +116,8 @@ def test_bad_images():
 
 
 # ------------------------------------------------------------ the motion
-def test_motion_estimate_against_an_independent_solve():
+@pytest.mark.parametrize("robust", ["ransac", "gnc-tls"])
+def test_motion_estimate_against_an_independent_solve(robust):
     """estimate_motion on stereo points with 25% gross outliers: the inliers found, and
     the motion equal to the ML motion of the true inliers by scipy least squares."""
     from scipy.optimize import least_squares
@@ -138,7 +139,8 @@ def test_motion_estimate_against_an_independent_solve():
     r, rp = np.array(a.points), np.array(b.points)
     out = rng.random(400) < 0.25
     rp[out] += rng.normal(0, 2.0, (out.sum(), 3))
-    est = estimate_motion(r, rp, np.array(a.covariances), np.array(b.covariances), rng=np.random.default_rng(0))
+    est = estimate_motion(r, rp, np.array(a.covariances), np.array(b.covariances), rng=np.random.default_rng(0),
+                          robust=robust)
     assert est.converged
     # a gross outlier (2 m) is never kept; an inlier rejected with probability ~1%
     assert not (est.inliers & out).any() and (est.inliers[~out]).mean() > 0.97

@@ -24,6 +24,21 @@ the frame-to-frame fits enter (an outlier track is ended by the
 front-end); after the solve, landmarks with a pairwise d^2 beyond the
 ``inlier_probability`` quantile of chi-square(3) are dropped and the window
 is solved once more.
+
+What the window can add to the frame-to-frame chain
+---------------------------------------------------
+Little, when (as here) every landmark is a free 3-D point observed by
+stereo in each frame. In the linear analogue y_m = x_m + L + n_m (pose x_m,
+landmark L, noise n_m), the landmark cancels from every difference, and the
+best estimate of x_{k+1} - x_k from all observations is y_{k+1} - y_k: the
+other frames' observations of L carry no information on that step unless the
+poses are tied otherwise. With many landmarks seen in all frames of the
+window the windowed estimate is the frame-to-frame chain; it gains only from
+landmarks with different track lengths (entering, leaving), from the
+rotation coupling of the anisotropic covariances, and from the
+re-classification of outliers with more observations. Measured on the KITTI
+snippets: the windowed poses differ from the chain by ~0.002 degrees and ~1 mm
+per frame (see ``benchmarks/bench_odometry.py``).
 """
 
 from __future__ import annotations

@@ -72,7 +72,9 @@ class OdometryConfig:
         robust="gnc-tls")`` from the RANSAC motion), see
         :func:`~gtsam_rotfit.odometry.motion.estimate_motion`.
     Back-end
-        ``window`` (5 frames; 0 or 1 disables it: poses = frame-to-frame);
+        ``window`` (3 frames; 0 or 1 disables it: poses = frame-to-frame;
+        longer windows cost more and gain nothing measurable, see
+        :mod:`~gtsam_rotfit.odometry.backend`);
         ``backend_iterations`` (30) LM iterations per solve.
     Lost frames
         ``max_gap`` (2): lost frames in a row before tracking restarts.
@@ -99,7 +101,7 @@ class OdometryConfig:
     min_inliers: int = 12
     robust: str = "ransac"
     seed: int = 0
-    window: int = 5
+    window: int = 3
     backend_iterations: int = 30
     max_gap: int = 2
     keep_correspondences: bool = False
@@ -115,6 +117,8 @@ class OdometryConfig:
         for name in ("min_distance", "fb_tol", "max_dy"):
             if not (getattr(self, name) > 0):
                 raise ValueError(f"Expected a positive `{name}`, got {getattr(self, name)!r}")
+        if int(self.trend_degree) != self.trend_degree or self.trend_degree < -1:
+            raise ValueError(f"Expected `trend_degree` to be an integer >= -1, got {self.trend_degree!r}")
         if self.robust not in ("ransac", "gnc-tls"):
             raise ValueError(f"Expected `robust` to be 'ransac' or 'gnc-tls', got {self.robust!r}")
         if self.sigma is not None and not (np.isfinite(self.sigma) and self.sigma > 0):
@@ -162,7 +166,8 @@ class FrameCorrespondences:
     ``r``/``cov``: in this frame; ``x_left``: their left pixels in this frame;
     ``inliers``: of the frame-to-frame fit; ``T``: the fitted motion (pose of
     this frame in the reference frame); ``sigma``, ``sigma_ref``: the pixel
-    noise of the covariances of this frame and of the reference.
+    noise of the covariances of this frame and of the reference;
+    ``covariance``: the 6x6 ML covariance of ``T`` (GTSAM Pose3 tangent).
     """
 
     index: int
@@ -177,6 +182,7 @@ class FrameCorrespondences:
     cost: float
     sigma: float = float("nan")
     sigma_ref: float = float("nan")
+    covariance: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -430,7 +436,7 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
             corr.append(FrameCorrespondences(i, ref.index, ref.points[ref_rows], ref.cov[ref_rows],
                                              m.points[is_tracked], m.covariances[is_tracked],
                                              m.x_left[is_tracked], mot.inliers, T_rel, mot.cost, m.sigma,
-                                             ref.sigma))
+                                             ref.sigma, mot.covariance))
         # landmarks of the new reference: inlier tracks (ids kept) + new ones
         keep = np.zeros(len(m), bool)
         keep[np.flatnonzero(is_tracked)[mot.inliers]] = True
