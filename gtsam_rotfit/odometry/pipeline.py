@@ -59,7 +59,8 @@ class OdometryConfig:
         dropped; KITTI: ~380 m); ``max_depth`` (None) optional depth cut.
     Noise
         ``sigma`` (None: estimated per frame from the stereo residuals; a
-        number fixes it, px); ``flag_probability`` (0.999) chi-square(1)
+        number fixes it, px; a frame with fewer than 30 stereo matches uses the
+        last estimate, 1 px before any); ``flag_probability`` (0.999) chi-square(1)
         quantile beyond which a stereo match is a mismatch; ``trend_degree``
         (2) of the polynomial misalignment removed from the vertical
         disparities before the estimate (-1: none), see
@@ -249,6 +250,7 @@ class _Engine:
         self.K = np.array(rig.camera1.K)
         self.next_id = 0
         self.residuals = []
+        self.last_sigma = 1.0   # px, until a frame has enough matches to estimate it
 
     def stereo(self, left, right, x_left):
         """Stereo-match and triangulate left points; returns (StereoMatches, used sigma)."""
@@ -258,9 +260,10 @@ class _Engine:
         sel = np.flatnonzero(ok)
         m = fe.triangulate_matches(self.rig, x_left[sel], x_r[sel], sigma=c.sigma,
                                    flag_probability=c.flag_probability, max_depth=c.max_depth,
-                                   trend_degree=c.trend_degree)
+                                   trend_degree=c.trend_degree, fallback_sigma=self.last_sigma)
         if m.noise is not None:
             self.residuals.append(np.asarray(m.noise.chi2) * m.noise.sigma**2)
+            self.last_sigma = m.noise.sigma
         return m, sel[m.index]
 
     def detect(self, left, existing):
