@@ -37,7 +37,8 @@ back-end share), the ratios of the RPE of PnP to each method (> 1: better
 than PnP), and the sigma consistency: the mean over frames of 2J/(3N - 6) of
 the ML cost J (eq. 7 with translation) at each method's motion over its
 inliers with our stereo covariances (about 1 when the estimated sigma
-explains the frame-to-frame residuals, for the ML fit). The machine load
+explains the frame-to-frame residuals, for the ML fit; for the window, at its relative
+motions over the frame-to-frame inliers). The machine load
 (1-minute average) is printed with the times.
 """
 
@@ -63,8 +64,8 @@ from gtsam_rotfit.stereo import StereoRig
 def load_sequence(d, disparity_offset=0.0):
     """Frames (read once, outside the timings), rig and ground truth of a sequence
     folder, by the package's reader (:func:`gtsam_rotfit.odometry.open_sequence`).
-    ``disparity_offset`` (px) is added to the right camera's principal point x (see
-    ``--disparity-offset``)."""
+    ``disparity_offset`` (px) is added to the right camera's principal point x, so
+    to every disparity (see ``--disparity-offset``)."""
     seq = open_sequence(d)
     frames = list(seq)
     G = seq.ground_truth()
@@ -74,7 +75,7 @@ def load_sequence(d, disparity_offset=0.0):
     if disparity_offset:
         c1, c2 = rig.camera1, rig.camera2
         K2 = np.array(c2.K)
-        K2[0, 2] -= disparity_offset
+        K2[0, 2] += disparity_offset          # disparities (x_l - x_r) + offset
         rig = StereoRig.from_opencv(np.array(c1.K), K2, np.eye(3), -(c2.t - c1.t), image_size=c1.image_size,
                                     f0=rig.f0)
     return frames, rig, G
@@ -146,7 +147,8 @@ def main(argv=None):
                     help="polynomial trend removed from the vertical disparities before sigma (-1: none)")
     ap.add_argument("--robust", default=OdometryConfig().robust, choices=("ransac", "gnc-tls"))
     ap.add_argument("--disparity-offset", type=float, default=0.0,
-                    help="px added to the right principal point x (a calibration correction; 0: as given)")
+                    help="px added to the right principal point x, i.e. to every disparity (a calibration "
+                         "correction; 0: as given)")
     a = ap.parse_args(argv)
     print(f"cv2 {cv2.__version__}, threads {cv2.getNumThreads()}, CPUs {os.cpu_count()}")
     for d in a.sequences:
@@ -182,7 +184,10 @@ def main(argv=None):
         tm = res.timings
         rows["f2f"] = (*rpe(res.frame_to_frame, G), ate(res.frame_to_frame, G), res.time - tm["backend"],
                        float(np.mean(cons)))
-        rows["window"] = (*rpe(res.poses, G), ate(res.poses, G), res.time, float("nan"))
+        Pw = res.poses
+        cons_w = [consistency(c, inv(Pw[c.ref_index]) @ Pw[c.index], np.asarray(c.inliers, bool))
+                  for c in res.correspondences]
+        rows["window"] = (*rpe(Pw, G), ate(Pw, G), res.time, float(np.mean(cons_w)))
         lost = len(res.lost)
         print(f"\n{d}: {n} frames, sigma = {res.sigma:.3f} px (estimated), {lost} lost, "
               f"mean inliers {np.mean([f.inliers for f in res.frames[1:]]):.0f} of "

@@ -153,7 +153,8 @@ def _as_squared_error(e) -> np.ndarray:
     try:
         a = np.array(e, dtype=np.float64).reshape(-1) if np.ndim(e) <= 1 else None
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"Expected `squared_error` to be a numeric array of shape (N,), got {type(e).__name__}") from exc
+        raise ValueError(
+            f"Expected `squared_error` to be a numeric array of shape (N,), got {type(e).__name__}") from exc
     if a is None:
         raise ValueError(f"Expected `squared_error` of shape (N,), got shape {np.shape(e)}")
     if a.size < 2:

@@ -292,7 +292,8 @@ def _frames_iter(frames):
         try:
             left, right = item
         except (TypeError, ValueError):
-            raise ValueError(f"Expected frame {i} to be a (left, right) pair of images, got {type(item).__name__}") from None
+            raise ValueError(
+                f"Expected frame {i} to be a (left, right) pair of images, got {type(item).__name__}") from None
         yield i, fe.as_gray(left, f"left image {i}"), fe.as_gray(right, f"right image {i}")
 
 
