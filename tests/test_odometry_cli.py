@@ -313,3 +313,45 @@ def test_cli_bad_input_one_line_exit_2(rendered, tmp_path, capsys, make):
     import re
 
     assert re.search(match, lines[0]), lines[0]
+
+
+# ------------------------------------------------------- real KITTI (slow)
+# The KITTI snippets (CC BY-NC-SA, never committed): folders KITTI_sequence_1, _2 with
+# image_l/ image_r/ calib.txt poses.txt, under $GTSAM_ROTFIT_KITTI (default /work/data).
+def _kitti_root():
+    import os
+    from pathlib import Path
+
+    return Path(os.environ.get("GTSAM_ROTFIT_KITTI", "/work/data"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["KITTI_sequence_1", "KITTI_sequence_2"])
+def test_cli_real_kitti(name, tmp_path, capsys):
+    root = _kitti_root() / name
+    if not root.is_dir():
+        pytest.skip(f"{root} is not on this machine")
+    out = tmp_path / "out"
+    status, text, err = run(["odometry", str(root), "-o", str(out), "--no-progress"], capsys)
+    assert status == 0, err
+    m = json.loads((out / "metrics.json").read_text())
+    e = m["metrics"]["estimate"]
+    # sanity (the must-hold comparisons against the baselines are benchmarks/bench_odometry.py's):
+    # 51 frames of ~1.2 m each; measured RPE 0.06 deg and 0.016 m per frame, ATE 0.19 m (sequence 1)
+    assert e["rpe_rotation_deg_per_frame"] < 0.2 and e["rpe_translation_m_per_frame"] < 0.05
+    assert e["ate_m"] < 1.0
+    evo_metrics = pytest.importorskip("evo.core.metrics")
+    from evo.tools import file_interface
+
+    ref = file_interface.read_kitti_poses_file(str(root / "poses.txt"))
+    est = file_interface.read_kitti_poses_file(str(out / "trajectory_kitti.txt"))
+    for relation, key in ((evo_metrics.PoseRelation.translation_part, "rpe_translation_m_per_frame"),
+                          (evo_metrics.PoseRelation.rotation_angle_deg, "rpe_rotation_deg_per_frame")):
+        rpe = evo_metrics.RPE(relation, delta=1, delta_unit=evo_metrics.Unit.frames)
+        rpe.process_data((ref, est))
+        # the file holds 13 digits; evo's angle uses arccos (~1e-8 rad at small angles)
+        assert rpe.get_statistic(evo_metrics.StatisticsType.rmse) == pytest.approx(e[key], rel=1e-5)
+    est.align(ref)
+    ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    assert ape.get_statistic(evo_metrics.StatisticsType.rmse) == pytest.approx(e["ate_m"], rel=1e-6)
