@@ -143,12 +143,13 @@ def test_pipeline_within_the_bound_of_the_setup(rendered, result):
     for k in range(1, N_FRAMES):
         P[k] = P[k - 1] @ (np.linalg.inv(seq.poses[k - 1]) @ seq.poses[k]) @ drift
     ate_bound = absolute_trajectory_error(P, seq.poses).rms
-    # measured (seed 11): sigma_loc 0.055 px, bound rot 0.0049 deg/frame, trans 1.7 mm/frame;
-    # frame-to-frame RPE 0.0101 deg and 3.5 mm: about 2x the bound, since the temporal KLT
+    # measured (seed 11, engine 369c440): sigma_loc 0.055 px, bound rot 0.0047 deg/frame,
+    # trans 1.7 mm/frame; frame-to-frame RPE 0.0089 deg and 3.6 mm (windowed 0.0100 deg,
+    # 4.1 mm): about 2x the bound, since the temporal KLT
     # matches (16 % scale change at 5 m) are less accurate than the stereo ones the bound
     # is computed from. Factor 4: that 2x and the spread of an RMS over 9 frames
-    # (chi-square, 27 dof: +/- 30 % at 2 sigma). ATE 7 mm (bound 4x: ~20 mm): the
-    # translation errors are mostly a systematic +2.5 mm/frame along z (0.3 % scale)
+    # (chi-square, 27 dof: +/- 30 % at 2 sigma). ATE 7.7 mm (its bound ~20 mm): the
+    # translation errors are mostly a systematic +2.5 to +4 mm/frame along z (0.3 % scale)
     for name, P in (("frame-to-frame", res.frame_to_frame), ("windowed", res.poses)):
         rpe = relative_pose_error(P, seq.poses)
         ate = absolute_trajectory_error(P, seq.poses)
