@@ -288,3 +288,19 @@ def test_read_opencv_calib_parse_error(tmp_path):
     p.write_text("<?xml version=\"1.0\"?>\n<opencv_storage>\n<M1>1 2</M2>\n")
     with pytest.raises(CalibrationError, match=r"FileStorage"):
         read_calibration(p)
+
+
+def test_read_opencv_calib_hand_written_yaml(tmp_path):
+    """OpenCV 4's '%YAML:1.0' header, plain lists for the size, D and T."""
+    mat = "!!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ {} ]\n"
+    K = "700., 0., 320., 0., 700., 240., 0., 0., 1."
+    p = tmp_path / "stereo.yaml"
+    p.write_text("%YAML:1.0\n---\nimage_size: [ 640, 480 ]\n"
+                 f"M1: {mat.format(K)}D1: [ 0.1, 0.0, 0.0, 0.0, 0.0 ]\n"
+                 f"M2: {mat.format(K)}D2: [ 0.0, 0.0, 0.0, 0.0, 0.0 ]\n"
+                 f"R: {mat.format('1., 0., 0., 0., 1., 0., 0., 0., 1.')}T: [ -0.12, 0., 0. ]\n")
+    rig = read_calibration(p)
+    assert rig.camera1.image_size == (640.0, 480.0)
+    np.testing.assert_array_equal(rig.camera1.dist, [0.1, 0, 0, 0, 0])
+    assert rig.camera2.dist is None                     # all zeros: an ideal pinhole
+    np.testing.assert_allclose(rig.camera2.t, [0.12, 0, 0], rtol=1e-15)

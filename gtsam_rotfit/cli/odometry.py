@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 
+from .parser import _positive_float, _positive_int
+
 __all__ = ["add_parser", "run"]
 
 _DESCRIPTION = """\
@@ -75,34 +77,14 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return o
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
 def _non_negative_int(text: str) -> int:
+    """0 or a positive integer (argparse type)."""
+    if text.strip() == "0":
+        return 0
     try:
-        v = int(text)
-    except ValueError:
+        return _positive_int(text)
+    except argparse.ArgumentTypeError:
         raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (v > 0 and v != float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text}")
-    return v
 
 
 # ------------------------------------------------------------------- run
