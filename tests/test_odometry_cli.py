@@ -161,6 +161,19 @@ def test_pipeline_within_the_bound_of_the_setup(rendered, result):
 
 
 # ---------------------------------------------------------------- the CLI
+def test_odometry_help_is_light():
+    """`gtsam-rotfit odometry --help` imports neither OpenCV, GTSAM, scipy nor matplotlib."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom gtsam_rotfit.cli import main\n"
+            "try:\n    main(['odometry', '--help'])\nexcept SystemExit:\n    pass\n"
+            "print('HEAVY', sorted(m for m in ('gtsam', 'matplotlib', 'scipy', 'cv2') if m in sys.modules), file=sys.stderr)\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "HEAVY []" in res.stderr, res.stderr
+    assert "--left DIR" in res.stdout and "exit status: 0 ok, 1 frames lost" in res.stdout
+
+
 def run(argv, capsys):
     status = main(argv)
     out, err = capsys.readouterr()
