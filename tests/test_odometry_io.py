@@ -257,20 +257,27 @@ def _bilinear(img, x, y):
             + (1 - a) * b * I[y0 + 1, x0] + a * b * I[y0 + 1, x0 + 1])
 
 
-def _shift_scan(img, x, y, ref, shifts, axis):
-    """Median |img(x + dx, y) - ref| (or along y) for each shift."""
-    out = []
+def _best_shift(img, x, y, ref, direction):
+    """Sub-pixel shift along ``direction`` (2, M) of the sampling points that matches ``ref``
+    best: the vertex of a parabola through the mean squared differences of a 0.05 px scan."""
+    shifts = np.linspace(-0.3, 0.3, 13)
+    h, w = img.shape
+    mse = []
     for d in shifts:
-        xs, ys = (x + d, y) if axis == 0 else (x, y + d)
-        ok = (xs > 1) & (xs < img.shape[1] - 2) & (ys > 1) & (ys < img.shape[0] - 2)
-        out.append(np.median(np.abs(_bilinear(img, xs[ok], ys[ok]) - ref[ok])))
-    return np.array(out)
+        xs, ys = x + d * direction[0], y + d * direction[1]
+        ok = (xs > 1) & (xs < w - 2) & (ys > 1) & (ys < h - 2)
+        mse.append(np.mean((_bilinear(img, xs[ok], ys[ok]) - ref[ok]) ** 2))
+    k = int(np.argmin(mse))
+    assert 2 <= k <= len(shifts) - 3, mse                 # a minimum inside the scan
+    a, b, _ = np.polyfit(shifts[k - 2:k + 3], mse[k - 2:k + 3], 2)
+    return -b / (2 * a), mse[6]
 
 
 def test_synthetic_images_follow_the_geometry(small_sequence):
     """Left pixels moved by their true disparity (right image) and by the true motion
-    (next left image) land on the same texture: the photometric error is smallest at
-    zero extra shift, in x and in y, and far below that of unrelated pixels."""
+    (next left image) land on the same texture: the best extra shift, in x, in y and
+    radially (the direction of the forward motion's flow), is zero to 0.02 px, and the
+    photometric error there is far below that of unrelated pixels."""
     s = small_sequence
     K, b = s.rig.camera1.K, s.rig.baseline
     h, w = s.left.shape[1:]
@@ -278,25 +285,25 @@ def test_synthetic_images_follow_the_geometry(small_sequence):
     Z = s.depth[0][ys, xs].astype(float).ravel()
     I0 = s.left[0][ys, xs].astype(float).ravel()
     xs, ys = xs.ravel().astype(float), ys.ravel().astype(float)
-    shifts = np.linspace(-0.6, 0.6, 13)
-    # rectified: the same row, x - f b / Z
-    xr = xs - K[0, 0] * b / Z
+    xr = xs - K[0, 0] * b / Z                               # rectified: the same row, x - f b / Z
     # next frame: X = Z K^-1 (x, y, 1) in camera 0 -> camera 1 coordinates T1^-1 T0 X
     X = (np.linalg.inv(K) @ np.stack([xs, ys, np.ones(xs.size)])) * Z
     T = np.linalg.inv(s.poses[1]) @ s.poses[0]
     u = K @ (T[:3, :3] @ X + T[:3, 3:])
     u = u[:2] / u[2]
-    shuffled = np.median(np.abs(np.roll(I0, 7919) - I0))
-    for img, x, y in ((s.right[0], xr, ys), (s.left[1], u[0], u[1])):
-        for axis in (0, 1):
-            scan = _shift_scan(img, x, y, I0, shifts, axis)
-            # a geometric error of a tenth of a pixel (a wrong baseline, focal length, pixel
-            # centre or pose) would move the minimum off zero; the scan step is 0.1 px
-            assert abs(shifts[np.argmin(scan)]) < 0.15, (axis, scan)
-            # at zero shift: image noise (1 grey level each), 8-bit rounding and the test's
-            # own bilinear interpolation of a texture with 4-pixel wavelengths; unrelated
-            # pixels differ by ~10x more
-            assert scan[6] < shuffled / 5, (scan[6], shuffled)
+    radial = (u - K[:2, 2:3]) / np.linalg.norm(u - K[:2, 2:3], axis=0)
+    ex, ey = np.array([[1.0], [0.0]]), np.array([[0.0], [1.0]])
+    shuffled = np.mean((np.roll(I0, 7919) - I0) ** 2)
+    for label, img, x, y, dirs in (("stereo", s.right[0], xr, ys, (ex, ey)),
+                                   ("motion", s.left[1], u[0], u[1], (ex, ey, radial))):
+        for d in dirs:
+            shift, mse0 = _best_shift(img, x, y, I0, np.broadcast_to(d, (2, x.size)))
+            # a 1 % error of the baseline or of the forward step moves the best match by
+            # 0.036 px (stereo, x) and 0.027 px (motion, radial) here; measured: |shift| <= 0.005 px
+            assert abs(shift) < 0.02, (label, shift)
+            # at zero shift: image noise (1 grey level each), rounding and the bilinear
+            # interpolation of a texture with 4-pixel wavelengths; unrelated pixels ~10x more
+            assert mse0 < shuffled / 10, (label, mse0, shuffled)
 
 
 def test_write_and_open_kitti_layouts(tmp_path, small_sequence):
