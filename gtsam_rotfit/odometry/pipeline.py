@@ -72,7 +72,9 @@ class OdometryConfig:
         robust="gnc-tls")`` from the RANSAC motion), see
         :func:`~gtsam_rotfit.odometry.motion.estimate_motion`.
     Back-end
-        ``window`` (5 frames; 0 or 1 disables it: poses = frame-to-frame);
+        ``window`` (3 frames; 0 or 1 disables it: poses = frame-to-frame;
+        longer windows cost more and gain nothing measurable, see
+        :mod:`~gtsam_rotfit.odometry.backend`);
         ``backend_iterations`` (30) LM iterations per solve.
     Lost frames
         ``max_gap`` (2): lost frames in a row before tracking restarts.
@@ -99,7 +101,7 @@ class OdometryConfig:
     min_inliers: int = 12
     robust: str = "ransac"
     seed: int = 0
-    window: int = 5
+    window: int = 3
     backend_iterations: int = 30
     max_gap: int = 2
     keep_correspondences: bool = False
@@ -115,6 +117,8 @@ class OdometryConfig:
         for name in ("min_distance", "fb_tol", "max_dy"):
             if not (getattr(self, name) > 0):
                 raise ValueError(f"Expected a positive `{name}`, got {getattr(self, name)!r}")
+        if int(self.trend_degree) != self.trend_degree or self.trend_degree < -1:
+            raise ValueError(f"Expected `trend_degree` to be an integer >= -1, got {self.trend_degree!r}")
         if self.robust not in ("ransac", "gnc-tls"):
             raise ValueError(f"Expected `robust` to be 'ransac' or 'gnc-tls', got {self.robust!r}")
         if self.sigma is not None and not (np.isfinite(self.sigma) and self.sigma > 0):
@@ -161,7 +165,9 @@ class FrameCorrespondences:
     ``r_ref``/``cov_ref``: landmarks in the reference frame ``ref_index``;
     ``r``/``cov``: in this frame; ``x_left``: their left pixels in this frame;
     ``inliers``: of the frame-to-frame fit; ``T``: the fitted motion (pose of
-    this frame in the reference frame).
+    this frame in the reference frame); ``sigma``, ``sigma_ref``: the pixel
+    noise of the covariances of this frame and of the reference;
+    ``covariance``: the 6x6 ML covariance of ``T`` (GTSAM Pose3 tangent).
     """
 
     index: int
@@ -174,6 +180,9 @@ class FrameCorrespondences:
     inliers: np.ndarray
     T: np.ndarray
     cost: float
+    sigma: float = float("nan")
+    sigma_ref: float = float("nan")
+    covariance: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -223,6 +232,7 @@ class _Ref:
     ids: np.ndarray      # (M,)
     points: np.ndarray   # (M, 3)
     cov: np.ndarray      # (M, 3, 3)
+    sigma: float = float("nan")
 
 
 def _invert(T):
@@ -267,7 +277,7 @@ class _Engine:
         m, _ = self.stereo(left, right, x) if len(x) else (fe.triangulate_matches(self.rig, x, x), None)
         ids = np.arange(self.next_id, self.next_id + len(m))
         self.next_id += len(m)
-        return _Ref(index, left, m.x_left, ids, m.points, m.covariances), m.sigma
+        return _Ref(index, left, m.x_left, ids, m.points, m.covariances, m.sigma), m.sigma
 
     def project(self, points):
         p = points @ self.K.T
@@ -425,7 +435,8 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         if cfg.keep_correspondences:
             corr.append(FrameCorrespondences(i, ref.index, ref.points[ref_rows], ref.cov[ref_rows],
                                              m.points[is_tracked], m.covariances[is_tracked],
-                                             m.x_left[is_tracked], mot.inliers, T_rel, mot.cost))
+                                             m.x_left[is_tracked], mot.inliers, T_rel, mot.cost, m.sigma,
+                                             ref.sigma, mot.covariance))
         # landmarks of the new reference: inlier tracks (ids kept) + new ones
         keep = np.zeros(len(m), bool)
         keep[np.flatnonzero(is_tracked)[mot.inliers]] = True
@@ -435,7 +446,7 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         ids[new] = np.arange(eng.next_id, eng.next_id + int(new.sum()))
         eng.next_id += int(new.sum())
         keep |= new
-        ref = _Ref(i, left, m.x_left[keep], ids[keep], m.points[keep], m.covariances[keep])
+        ref = _Ref(i, left, m.x_left[keep], ids[keep], m.points[keep], m.covariances[keep], m.sigma)
         if window is not None:
             t0 = clock()
             window.add(i, pose, ref.ids, ref.points, ref.cov)
