@@ -143,12 +143,13 @@ def test_pipeline_within_the_bound_of_the_setup(rendered, result):
     for k in range(1, N_FRAMES):
         P[k] = P[k - 1] @ (np.linalg.inv(seq.poses[k - 1]) @ seq.poses[k]) @ drift
     ate_bound = absolute_trajectory_error(P, seq.poses).rms
-    # measured (seed 11): sigma_loc 0.055 px, bound rot 0.0049 deg/frame, trans 1.7 mm/frame;
-    # frame-to-frame RPE 0.0101 deg and 3.5 mm: about 2x the bound, since the temporal KLT
+    # measured (seed 11, engine 369c440): sigma_loc 0.055 px, bound rot 0.0047 deg/frame,
+    # trans 1.7 mm/frame; frame-to-frame RPE 0.0089 deg and 3.6 mm (windowed 0.0100 deg,
+    # 4.1 mm): about 2x the bound, since the temporal KLT
     # matches (16 % scale change at 5 m) are less accurate than the stereo ones the bound
     # is computed from. Factor 4: that 2x and the spread of an RMS over 9 frames
-    # (chi-square, 27 dof: +/- 30 % at 2 sigma). ATE 7 mm (bound 4x: ~20 mm): the
-    # translation errors are mostly a systematic +2.5 mm/frame along z (0.3 % scale)
+    # (chi-square, 27 dof: +/- 30 % at 2 sigma). ATE 7.7 mm (its bound ~20 mm): the
+    # translation errors are mostly a systematic +2.5 to +4 mm/frame along z (0.3 % scale)
     for name, P in (("frame-to-frame", res.frame_to_frame), ("windowed", res.poses)):
         rpe = relative_pose_error(P, seq.poses)
         ate = absolute_trajectory_error(P, seq.poses)
@@ -160,6 +161,19 @@ def test_pipeline_within_the_bound_of_the_setup(rendered, result):
 
 
 # ---------------------------------------------------------------- the CLI
+def test_odometry_help_is_light():
+    """`gtsam-rotfit odometry --help` imports neither OpenCV, GTSAM, scipy nor matplotlib."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom gtsam_rotfit.cli import main\n"
+            "try:\n    main(['odometry', '--help'])\nexcept SystemExit:\n    pass\n"
+            "print('HEAVY', sorted(m for m in ('gtsam', 'matplotlib', 'scipy', 'cv2') if m in sys.modules), file=sys.stderr)\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "HEAVY []" in res.stderr, res.stderr
+    assert "--left DIR" in res.stdout and "exit status: 0 ok, 1 frames lost" in res.stdout
+
+
 def run(argv, capsys):
     status = main(argv)
     out, err = capsys.readouterr()
@@ -313,3 +327,49 @@ def test_cli_bad_input_one_line_exit_2(rendered, tmp_path, capsys, make):
     import re
 
     assert re.search(match, lines[0]), lines[0]
+
+
+# ------------------------------------------------------- real KITTI (slow)
+# The KITTI snippets (CC BY-NC-SA, never committed): folders KITTI_sequence_1, _2 with
+# image_l/ image_r/ calib.txt poses.txt, under $GTSAM_ROTFIT_KITTI (default /work/data).
+def _kitti_root():
+    import os
+    from pathlib import Path
+
+    return Path(os.environ.get("GTSAM_ROTFIT_KITTI", "/work/data"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["KITTI_sequence_1", "KITTI_sequence_2"])
+def test_cli_real_kitti(name, tmp_path, capsys):
+    root = _kitti_root() / name
+    if not root.is_dir():
+        pytest.skip(f"{root} is not on this machine")
+    out = tmp_path / "out"
+    status, text, err = run(["odometry", str(root), "-o", str(out), "--no-progress"], capsys)
+    m = json.loads((out / "metrics.json").read_text())
+    bad = len(m["frames"]["lost"]) + len(m["frames"]["not_converged"])
+    assert status == (1 if bad else 0), err
+    assert bad <= 5, m["frames"]                       # a handful reported, not a lost sequence
+    e = m["metrics"]["estimate"]
+    # sanity of the plumbing on real data (the must-hold comparisons against the baselines are
+    # benchmarks/bench_odometry.py's): 51 frames of ~1.1 m each. Measured with engine 369c440:
+    # sequence 1 RPE 0.060 deg and 0.015 m per frame, ATE 0.19 m; sequence 2 0.044 deg,
+    # 0.158 m per frame (its path 15 % too long), ATE 2.3 m, 3 frames not converged
+    assert e["rpe_rotation_deg_per_frame"] < 0.2 and e["rpe_translation_m_per_frame"] < 0.25
+    assert e["ate_m"] < 5.0
+    evo_metrics = pytest.importorskip("evo.core.metrics")
+    from evo.tools import file_interface
+
+    ref = file_interface.read_kitti_poses_file(str(root / "poses.txt"))
+    est = file_interface.read_kitti_poses_file(str(out / "trajectory_kitti.txt"))
+    for relation, key in ((evo_metrics.PoseRelation.translation_part, "rpe_translation_m_per_frame"),
+                          (evo_metrics.PoseRelation.rotation_angle_deg, "rpe_rotation_deg_per_frame")):
+        rpe = evo_metrics.RPE(relation, delta=1, delta_unit=evo_metrics.Unit.frames)
+        rpe.process_data((ref, est))
+        # the file holds 13 digits; evo's angle uses arccos (~1e-8 rad at small angles)
+        assert rpe.get_statistic(evo_metrics.StatisticsType.rmse) == pytest.approx(e[key], rel=1e-5)
+    est.align(ref)
+    ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    assert ape.get_statistic(evo_metrics.StatisticsType.rmse) == pytest.approx(e["ate_m"], rel=1e-6)
