@@ -88,8 +88,6 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
-
 from .exceptions import ConvergenceWarning
 
 __all__ = ["NoiseLevel", "estimate_noise_level", "estimate_noise_level_rectified", "QUANTIZATION_VARIANCE"]
@@ -102,8 +100,17 @@ _MAX_ITER = 100
 _REL_TOL = 1e-9
 
 
+def _chi2():
+    # scipy is imported on first use: gtsam_rotfit.stereo (which re-exports this
+    # module) is imported by the package root, which stays light
+    from scipy.stats import chi2
+
+    return chi2
+
+
 def _kappa(c: float) -> float:
     """E[X | X <= c] for X ~ chi-square(1), eq. (2)."""
+    chi2 = _chi2()
     return float(chi2.cdf(c, 3) / chi2.cdf(c, 1))
 
 
@@ -228,6 +235,7 @@ def estimate_noise_level(
         raise ValueError(f"Expected `quantized` to be True, False or 'auto', got {quantized!r}")
     quantized = bool(quantized)
 
+    chi2 = _chi2()
     n = e.size
     # start: the smaller half; X ~ chi2(1) below its median m: E = kappa(m)
     m = float(chi2.ppf(0.5, 1))
@@ -336,6 +344,7 @@ def estimate_noise_level_rectified(
     trend = np.zeros(n)
     est = estimate_noise_level(d**2, quantized=quantized, trim=trim, flag_probability=flag_probability)
     if k:
+        chi2 = _chi2()
         scale = np.maximum(np.abs(a).max(axis=0), 1.0) / 2.0
         A = _design(a, degree, scale)
         c = float(chi2.ppf(trim, 1))
