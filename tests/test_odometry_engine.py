@@ -300,3 +300,56 @@ def test_bad_input(sequence):
         OdometryConfig(window=-1)
     with pytest.raises(ValueError, match="at least one"):
         run_odometry([], seq.rig)
+
+
+# ------------------------------------------------------------ the back-end
+def test_window_weights_give_the_eliminated_cost():
+    """The 2/k weights of the pairwise factors reproduce the exact cost of a landmark
+    seen k times with the landmark eliminated, (1/2) sum |y_m - mean|^2 / s^2, for
+    equal isotropic covariances s^2 I (backend module docstring)."""
+    import gtsam
+
+    import gtsam_rotfit as gr
+
+    rng = np.random.default_rng(8)
+    k, n, s = 4, 7, 0.3
+    Y = rng.normal(size=(k, n, 3))                 # observations, poses = identity
+    cov = np.broadcast_to(s**2 * np.eye(3), (n, 3, 3))
+    I = gtsam.Pose3()
+    total = 0.0
+    for i in range(k):
+        for j in range(i + 1, k):
+            f = gr.PointSetBetweenFactor(1, 2, Y[i], Y[j], cov, cov, weights=np.full(n, 2.0 / k))
+            v = gtsam.Values()
+            v.insert(1, I)
+            v.insert(2, I)
+            total += f.error(v)
+    exact = 0.5 * np.sum((Y - Y.mean(axis=0)) ** 2) / s**2
+    assert total == pytest.approx(exact, rel=1e-12)
+
+
+def test_sliding_window_holds_and_finalizes():
+    """SlidingWindow on noisy 3-D observations of 150 landmarks from 6 known poses: the
+    oldest pose held, poses within a few standard deviations of the truth, frames
+    finalized when they leave the window."""
+    from gtsam_rotfit.odometry.backend import SlidingWindow
+
+    rng = np.random.default_rng(9)
+    L = np.column_stack([rng.uniform(-10, 10, 150), rng.uniform(-2, 2, 150), rng.uniform(5, 30, 150)])
+    poses = syn.forward_trajectory(6, rng=rng)
+    s = 0.02                                        # m, isotropic observation noise
+    win = SlidingWindow(size=3)
+    for k, T in enumerate(poses):
+        obs = (L - T[:3, 3]) @ T[:3, :3] + rng.normal(0, s, L.shape)
+        init = T.copy()
+        init[:3, 3] += rng.normal(0, 0.05, 3) if k else 0.0     # a perturbed start
+        win.add(k, init, np.arange(150), obs, np.broadcast_to(s**2 * np.eye(3), (150, 3, 3)))
+        assert len(win.frames) == min(k + 1, 3)
+        assert set(win.final) == set(range(max(0, k - 2)))
+    est = win.poses()
+    assert sorted(est) == list(range(6))
+    np.testing.assert_allclose(est[0], poses[0], atol=1e-5)       # held (1e-6 prior)
+    # per-pose error: ~ s sqrt(2 / N) per axis from the frame before (~2.3 mm), summed
+    # over up to 5 steps; 2 cm is > 8 standard deviations of that
+    for k in range(6):
+        assert np.linalg.norm(est[k][:3, 3] - poses[k][:3, 3]) < 0.02

@@ -159,3 +159,27 @@ def test_rectified_bad_input():
         estimate_noise_level_rectified(np.zeros((5, 2)), np.zeros((4, 2)))
     with pytest.raises(ValueError, match="at least"):
         estimate_noise_level_rectified(np.zeros((5, 2)), np.zeros((5, 2)))
+
+
+def test_spread_and_bias_as_documented():
+    """Monte Carlo of the documented properties (module docstring): unbiased, relative
+    standard deviation sqrt(0.8 / n) for Gaussian residuals; with rounding, the bias of
+    the trimming's Gaussian tail (+2% at sigma = 0.3 px). 200 trials of n = 2000: the
+    sample sd has a relative spread 1 / sqrt(2 * 199) = 5% (bounds: +/- 20%), the mean
+    a spread of sd / sqrt(200)."""
+    rng = np.random.default_rng(10)
+    n, trials = 2000, 200
+    for sigma, quantized, bias in ((0.5, False, 0.0), (0.3, True, 0.021)):
+        est = []
+        for _ in range(trials):
+            y = rng.uniform(0, 100, n)
+            y1, y2 = y + rng.normal(0, sigma, n), y + rng.normal(0, sigma, n)
+            if quantized:
+                y1, y2 = np.round(y1), np.round(y2)
+            est.append(estimate_noise_level((y1 - y2) ** 2 / 2, quantized=quantized).sigma)
+        rel = np.array(est) / np.sqrt(sigma**2 + (QUANTIZATION_VARIANCE if quantized else 0.0))
+        sd = rel.std(ddof=1)
+        # + 0.003: the documented bias is itself a Monte Carlo figure (300 trials, sd 0.0009)
+        assert abs(rel.mean() - 1 - bias) < 4 * sd / np.sqrt(trials) + 0.003, (sigma, rel.mean())
+        if not quantized:
+            assert 0.8 * np.sqrt(0.8 / n) < sd < 1.2 * np.sqrt(0.8 / n), sd
