@@ -231,7 +231,10 @@ def test_run_odometry_accuracy(sequence):
     seq = sequence
     with warnings.catch_warnings():
         warnings.simplefilter("error", ConvergenceWarning)
-        res = run_odometry(seq, seq.rig, OdometryConfig(keep_correspondences=True))
+        calls = []
+        res = run_odometry(seq, seq.rig, OdometryConfig(keep_correspondences=True),
+                           progress=lambda i, n: calls.append((i, n)))
+    assert calls == [(i, N_FRAMES) for i in range(1, N_FRAMES + 1)]
     assert res.poses.shape == (N_FRAMES, 4, 4) and res.frame_to_frame.shape == (N_FRAMES, 4, 4)
     np.testing.assert_allclose(res.poses[0], np.eye(4), atol=1e-9)
     assert [f.index for f in res.frames] == list(range(N_FRAMES))
