@@ -409,9 +409,11 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
                 m.points[is_tracked], ref.points[ref_rows], m.covariances[is_tracked], ref.cov[ref_rows],
                 inlier_probability=cfg.inlier_probability, ransac_iterations=cfg.ransac_iterations, rng=eng.rng,
                 R0=T_pred[:3, :3], t0=T_pred[:3, 3], min_inliers=cfg.min_inliers, robust=cfg.robust)
-        except (DegenerateGeometryError, np.linalg.LinAlgError) as exc:
+        except (DegenerateGeometryError, np.linalg.LinAlgError, ValueError) as exc:
+            # (a ValueError: data the fit refuses, e.g. covariances not numerically
+            # positive definite; reported with its message, the run goes on)
             mot = None
-            why = str(exc)
+            why = f"{type(exc).__name__}: {exc}"
         tm["motion"] += clock() - t1
         if mot is None:
             # lost: carry the pose by constant velocity; keep the reference
