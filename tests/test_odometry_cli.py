@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from gtsam_rotfit.cli import main
-from gtsam_rotfit.exceptions import ConvergenceWarning
+from gtsam_rotfit.core.exceptions import ConvergenceWarning
 from gtsam_rotfit.odometry import synthetic as syn
 from gtsam_rotfit.odometry.metrics import absolute_trajectory_error, relative_pose_error
 from gtsam_rotfit.odometry.pipeline import OdometryConfig, run_odometry

@@ -9,12 +9,13 @@ import cv2
 import numpy as np
 import pytest
 
-from gtsam_rotfit.stereo import StereoRig, triangulate
-from gtsam_rotfit.stereo_calibration import (
+from gtsam_rotfit.stereo import (
     CalibrationError,
+    StereoRig,
     read_calibration,
     read_kitti_calib,
     read_opencv_calib,
+    triangulate,
 )
 
 # KITTI odometry sequence 00, grey cameras (calib.txt as published)

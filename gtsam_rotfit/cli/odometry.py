@@ -12,8 +12,7 @@ still written; the count is printed); 2 bad input (one line).
 from __future__ import annotations
 
 import argparse
-
-from .parser import _positive_float, _positive_int
+import math
 
 __all__ = ["add_parser", "run"]
 
@@ -77,14 +76,28 @@ def add_parser(sub) -> argparse.ArgumentParser:
     return o
 
 
-def _non_negative_int(text: str) -> int:
-    """0 or a positive integer (argparse type)."""
-    if text.strip() == "0":
-        return 0
-    try:
-        return _positive_int(text)
-    except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+def _number(kind, minimum, what):
+    """An argparse type: ``kind(text)`` finite and >= ``minimum`` (> 0 for ``minimum=None``).
+
+    (Not the parser's helpers: :mod:`.parser` imports this module, so this
+    module does not import it back.)
+    """
+
+    def convert(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            v = None
+        if v is None or not math.isfinite(v) or (v <= 0 if minimum is None else v < minimum):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return v
+
+    return convert
+
+
+_positive_int = _number(int, None, "a positive integer")
+_non_negative_int = _number(int, 0, "a non-negative integer")
+_positive_float = _number(float, None, "a positive finite number")
 
 
 # ------------------------------------------------------------------- run
@@ -128,7 +141,7 @@ def run(args) -> int:
     import warnings
     from pathlib import Path
 
-    from ..exceptions import ConvergenceWarning, RotfitError
+    from ..core.exceptions import ConvergenceWarning, RotfitError
     from ..odometry.sequence import SequenceError
     from ._errors import CommandError
     from .progress import ProgressBar

@@ -92,7 +92,7 @@ def _print_report(results) -> None:
 
 
 def _draw(results, folder: Path, fmt: str, ellipsoid_scale) -> dict:
-    from .. import plotting
+    from ..experiment import plotting
 
     folder.mkdir(parents=True, exist_ok=True)
     paths = {"rms_plot": folder / f"rms.{fmt}"}
@@ -136,11 +136,51 @@ def _locate(message: str, pairs, path) -> str:
     return f"{path}: {message}"
 
 
+def _collinear_names(message: str, file: str, csv: bool) -> str:
+    """'All points of `r` ...' -> 'All points x,y,z of FILE ...' (the
+    estimator names its arguments; the command's user knows the file)."""
+    sides = {"`r`": "x,y,z" if csv else "'r'", "`r_prime`": "xp,yp,zp" if csv else "'r_prime'"}
+    for name, cols in sides.items():
+        message = message.replace(f"All points of {name}", f"All points {cols} of {file}")
+    return message
+
+
+def _fit_options(method: str, args) -> dict:
+    """The keyword arguments of the estimator for --tol and --max-iter;
+    an option the method has no use for is a usage error, not ignored."""
+    from .parser import DEFAULT_MAX_ITER, DEFAULT_TOL, ITERATIVE_METHODS
+
+    given = [opt for opt, v in (("--tol", args.tol), ("--max-iter", args.max_iter)) if v is not None]
+    if method in ITERATIVE_METHODS:
+        return {"tol": DEFAULT_TOL if args.tol is None else args.tol,
+                "max_iter": DEFAULT_MAX_ITER if args.max_iter is None else args.max_iter}
+    if method == "svd" and given:
+        raise CommandError(f"{' and '.join(given)} do not apply to --method svd (a closed form)")
+    if method == "gtsam-lm":
+        if args.tol is not None:
+            raise CommandError(
+                "--tol does not apply to gtsam-lm (it stops at a stationary point, see "
+                "gtsam_rotfit.factors.fit.STATIONARITY_TOL); use --max-iter for its iteration limit"
+            )
+        if args.max_iter is not None:
+            from ..factors.fit import default_lm_params
+
+            lm = default_lm_params()
+            lm.setMaxIterations(args.max_iter)
+            return {"params": lm}
+    return {}
+
+
 def fit(args) -> int:
-    import gtsam_rotfit as gr
-    from ..exceptions import RotfitError
+    import warnings
+
+    from ..core.exceptions import ConvergenceWarning, RotfitError
     from ..io import FileFormatError, read_pairs
 
+    method = args.method or ("gtsam-lm" if args.pose else "fns")
+    if args.pose and method != "gtsam-lm":
+        raise CommandError(f"--pose is estimated by gtsam-lm only, got --method {method}")
+    options = _fit_options(method, args)
     try:
         pairs = read_pairs(args.file)
     except FileFormatError as exc:
@@ -149,20 +189,16 @@ def fit(args) -> int:
     rename = {"`r`": "x,y,z", "`r_prime`": "xp,yp,zp", "`cov`": "cov_*", "`cov_prime`": "covp_*"}
     if pairs.lines is None:
         rename = {"`r`": "'r'", "`r_prime`": "'r_prime'", "`cov`": "'cov'", "`cov_prime`": "'cov_prime'"}
-    method = args.method or ("gtsam-lm" if args.pose else "fns")
-    if args.pose and method != "gtsam-lm":
-        raise CommandError(f"--pose is estimated by gtsam-lm only, got --method {method}")
+    # non-convergence is reported once, by the report's "converged: NO" and
+    # note (the estimator's message) and the exit status, not also by
+    # Python's warning line with a file path and source line
     try:
-        if method == "svd":
-            est = gr.svd_rotation(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime)
-        elif method == "gtsam-lm":
-            solver = gr.fit_pose if args.pose else gr.fit_rotation
-            est = solver(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime)
-        else:
-            solver = {"fns": gr.fns, "renormalization": gr.renormalization}[method]
-            est = solver(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime, tol=args.tol, max_iter=args.max_iter)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            est = _estimator(method, args.pose)(pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime, **options)
     except RotfitError as exc:
-        raise CommandError(f"{args.file}: {exc}", status=1) from None
+        raise CommandError(f"{args.file}: {_collinear_names(str(exc), args.file, pairs.lines is not None)}",
+                           status=1) from None
     except ValueError as exc:
         msg = str(exc)
         for a, b in sorted(rename.items(), key=lambda kv: -len(kv[0])):
@@ -173,14 +209,31 @@ def fit(args) -> int:
         print(json.dumps(report, indent=2))
     else:
         print(_fit_text(report))
+    if not est.converged:
+        # exit status 1 (the help's "the estimation failed"): a script checking
+        # $? must not take a non-converged estimate for a result
+        sys.stdout.flush()
+        print(f"gtsam-rotfit fit: error: {args.file}: the estimation did not converge (see the note); "
+              "the estimate printed may be inaccurate", file=sys.stderr)
+        return 1
     return 0
+
+
+def _estimator(method: str, pose: bool):
+    from ..experiment.config import estimator
+
+    if pose:
+        from ..factors.fit import fit_pose
+
+        return fit_pose
+    return estimator(method)
 
 
 def _fit_report(est, n: int, args) -> dict:
     import numpy as np
     from scipy.stats import chi2
 
-    from .._rotation import logmap, matrix_to_quat
+    from ..core.rotation import logmap, matrix_to_quat
 
     pose = bool(args.pose)
     # 2J ~ chi-square with 3N - 3 (rotation: 3 parameters) or 3N - 6 (pose) degrees of freedom

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..result import _frozen
+from ..core.results import frozen_array as _frozen
 from .trajectory import as_poses
 
 __all__ = [

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._rotation import matrix_to_quat, quat_to_matrix
+from ..core.rotation import matrix_to_quat, quat_to_matrix
 
 __all__ = [
     "TrajectoryError",

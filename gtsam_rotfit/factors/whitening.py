@@ -1,15 +1,15 @@
 """Whitened point-pair residuals with an R-dependent covariance, and their
 exact Jacobians, in structure-of-arrays layout.
 
-Every factor of :mod:`gtsam_rotfit.factors` and
-:mod:`gtsam_rotfit.pose_factors` has an unwhitened residual e_a (3-vector)
+Every factor of :mod:`gtsam_rotfit.factors.rotation` and
+:mod:`gtsam_rotfit.factors.pose` has an unwhitened residual e_a (3-vector)
 whose covariance Sigma_a depends on the rotation(s). GTSAM wants a residual
 z_a whose squared norm is the Mahalanobis distance; we use the inverse
 Cholesky factor,
 
 ==========  ===============================================================
 Sigma_a     L_a L_a^T, covariance of e_a (eq. 14 in its rotation form,
-            V0[r'_a] + R V0[r_a] R^T, NOTES.md section 2)
+            V0[r'_a] + R V0[r_a] R^T, docs/derivations.md section 1)
 M_a         L_a^-1 (lower triangular)
 z_a         M_a e_a, so |z_a|^2 = e_a^T Sigma_a^-1 e_a (the pair's 2 J_a,
             eq. 18)
@@ -23,7 +23,7 @@ d(M) = -M dL M = -X M. Keeping the second term (the derivative of the weight)
 is what makes the Gauss-Newton fixed point the exact ML estimate.
 
 Lower-triangular 3x3 stacks are stored as (6, N) with components
-``(00, 11, 22, 10, 20, 21)``; symmetric ones as in :mod:`._linalg`
+``(00, 11, 22, 10, 20, 21)``; symmetric ones as in :mod:`gtsam_rotfit.core.linalg`
 ``(xx, yy, zz, xy, xz, yz)``.
 """
 
@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 
-from ._cost import SingularCovarianceError
+from ..estimators.cost import SingularCovarianceError
 
 # Sigma_a is treated as singular when a Cholesky pivot squared falls below
 # this fraction of trace/3: its condition number would exceed ~1e13, beyond

@@ -2,36 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from ._cost import SingularCovarianceError, cost_terms, fisher_left, right_covariance
-from ._validation import as_rotation_matrix, validate_pairs
-from .exceptions import DegenerateGeometryError
+from .cost import SingularCovarianceError, cost_terms, fisher_left, right_covariance
+from ..core.validation import as_rotation_matrix, validate_pairs
+from ..core.exceptions import DegenerateGeometryError
+from ..core.results import KCRBound
 
 __all__ = ["kcr_bound", "KCRBound"]
-
-
-@dataclass(frozen=True)
-class KCRBound:
-    """The KCR lower bound at given values.
-
-    Attributes
-    ----------
-    rms : float
-        Bound on the RMS of |Delta q| (eq. 48-50): sqrt(tr M^-).
-    covariance : ndarray, shape (3, 3)
-        Lower bound on the covariance of the rotation error delta in GTSAM's
-        Rot3 tangent (R_hat = R Exp(delta)), radians^2.
-    rms_angle : float
-        sqrt(tr(covariance)), the bound on the RMS rotation angle error (rad);
-        equal to 2 * rms to first order.
-    """
-
-    rms: float
-    covariance: np.ndarray
-    rms_angle: float
 
 
 def kcr_bound(r, r_prime, cov, cov_prime, R) -> KCRBound:
@@ -62,7 +40,7 @@ def kcr_bound(r, r_prime, cov, cov_prime, R) -> KCRBound:
     delta q_l = w / 2 for the left rotation increment w. So the information of
     w is :math:`F = \sum_a [m_a]_\times^T W_a [m_a]_\times`, m_a = (r'_a + R r_a)/2,
     and tr(M^-) = tr(F^-1) / 4. The covariance is returned in the right
-    tangent, :math:`R^T F^{-1} R`.
+    tangent, :math:`R^T F^{-1} R` (``docs/derivations.md``, section 6).
     """
     data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
     R = as_rotation_matrix(R)

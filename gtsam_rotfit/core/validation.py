@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _linalg as la
+from . import linalg as la
 from .exceptions import DegenerateGeometryError
 
 # Relative tolerances. Symmetry: a covariance computed in floating point (e.g.
@@ -28,20 +28,23 @@ PSD_RTOL = 1e-10
 SINGULAR_RTOL = 1e-13
 
 
-def _shape(a) -> str:
+def shape_of(a) -> str:
+    """The shape of ``a`` as text, e.g. "(4, 2)", for "Expected ..., got ..." messages."""
     return str(tuple(np.shape(a)))
 
 
 def as_points(x, name: str, n: int | None = None) -> np.ndarray:
     """Validate an (N, 3) array of finite points; returns a float64 copy."""
+    if x is None:
+        raise ValueError(f"Expected `{name}` to be a numeric array of shape (N, 3), got None")
     try:
         a = np.array(x, dtype=np.float64, copy=True)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"Expected `{name}` to be a numeric array of shape (N, 3), got {type(x).__name__}") from exc
     if a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"Expected `{name}` to have shape (N, 3), got {_shape(a)}")
+        raise ValueError(f"Expected `{name}` to have shape (N, 3), got {shape_of(a)}")
     if n is not None and a.shape[0] != n:
-        raise ValueError(f"Expected `{name}` to have shape ({n}, 3) to match `r`, got {_shape(a)}")
+        raise ValueError(f"Expected `{name}` to have shape ({n}, 3) to match `r`, got {shape_of(a)}")
     bad = ~np.isfinite(a).all(axis=1)
     if bad.any():
         i = int(np.argmax(bad))
@@ -56,6 +59,8 @@ def as_covariances(c, name: str, n: int) -> np.ndarray:
     validation costs a few element-wise passes even at N = 1e5; a shared
     (3, 3) matrix is validated once.
     """
+    if c is None:  # np.asarray(None, float) is a 0-d NaN: say None, not "got ()"
+        raise ValueError(f"Expected `{name}` to be a numeric array of shape ({n}, 3, 3) or (3, 3), got None")
     try:
         a = np.asarray(c, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -66,7 +71,7 @@ def as_covariances(c, name: str, n: int) -> np.ndarray:
     if shared:
         a = a[None]
     elif a.shape != (n, 3, 3):
-        raise ValueError(f"Expected `{name}` to have shape ({n}, 3, 3) or (3, 3), got {_shape(a)}")
+        raise ValueError(f"Expected `{name}` to have shape ({n}, 3, 3) or (3, 3), got {shape_of(a)}")
     C = a.reshape(-1, 9).T.copy()  # one pass to contiguous component rows
     finite = np.isfinite(C).all(axis=0)
     if not finite.all():
@@ -233,14 +238,14 @@ def as_rotation_matrix(R, name: str = "R") -> np.ndarray:
         R = R.matrix()
     a = np.array(R, dtype=np.float64)
     if a.shape == (4,):
-        from ._rotation import quat_to_matrix
+        from .rotation import quat_to_matrix
 
         nq = np.linalg.norm(a)
         if not np.isfinite(nq) or abs(nq - 1.0) > 1e-6:
             raise ValueError(f"Expected `{name}` as a unit quaternion (w, x, y, z), got norm {nq:.6g}")
         return quat_to_matrix(a)
     if a.shape != (3, 3):
-        raise ValueError(f"Expected `{name}` to be a 3x3 rotation matrix, a gtsam.Rot3 or a quaternion, got shape {_shape(a)}")
+        raise ValueError(f"Expected `{name}` to be a 3x3 rotation matrix, a gtsam.Rot3 or a quaternion, got shape {shape_of(a)}")
     if not np.isfinite(a).all():
         raise ValueError(f"Expected finite values in `{name}`, got {a.tolist()}")
     err = np.abs(a.T @ a - np.eye(3)).max()

@@ -2,7 +2,7 @@
 anisotropic noise: a rigid motion r' = T r on one key, and a landmark seen
 from two poses (for SLAM back-ends).
 
-Symbols (NOTES.md section 2, with translation; GTSAM conventions):
+Symbols (``docs/derivations.md``, section 1, with translation; GTSAM conventions):
 
 ==========  ===============================================================
 T = (R, t)  a Pose3, T r = R r + t; tangent xi = (omega, v) with
@@ -20,7 +20,7 @@ Jacobians (s = R r, w = R omega the world-frame rotation increment):
 * one key:  de/domega = [s]x R, de/dv = -R
 * two keys: de/domega_i = -[s_i]x R_i, de/dv_i = R_i,
             de/domega_j = [s_j]x R_j, de/dv_j = -R_j
-* dSigma/domega through U = R V0 R^T as in :mod:`gtsam_rotfit.factors`;
+* dSigma/domega through U = R V0 R^T as in :mod:`gtsam_rotfit.factors.rotation`;
   the translations do not move Sigma.
 
 The translation is estimated jointly with the rotation: the paper's
@@ -40,19 +40,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _linalg as la
-from ._factor_base import GuardedFactor, SetFactorMixin, check_key, pose3_at, unit_or_robust_noise
-from ._validation import PairData
-from ._rotation import skew
-from ._whitening import commutator_right, commutator_right_dense, whiten, whiten_dense
-from .factors import check_weights, flatten, pair_inputs, set_inputs
+from ..core import linalg as la
+from ._guard import (
+    GuardedFactor, SetFactorMixin, check_key, check_weights, flatten, pair_inputs, pose3_at, set_inputs,
+    unit_or_robust_noise,
+)
+from ..core.validation import PairData
+from ..core.rotation import skew
+from .whitening import commutator_right, commutator_right_dense, whiten, whiten_dense
 
 __all__ = ["PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor"]
 
 
 def _as_pose(T):
     """(R, t) of a gtsam.Pose3 (or a 4x4 matrix)."""
-    from ._validation import as_rotation_matrix
+    from ..core.validation import as_rotation_matrix
 
     if hasattr(T, "rotation") and hasattr(T, "translation"):
         return T.rotation().matrix(), np.asarray(T.translation(), dtype=float)

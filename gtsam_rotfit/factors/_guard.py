@@ -6,7 +6,8 @@ to ``H[i]`` with the wrong shape, and (through it) a wrong-sized residual.
 Everything in this module exists so that such mistakes become Python
 exceptions before GTSAM sees the arrays:
 
-* keys are checked to be integers in [0, 2^64) at construction;
+* keys (integers or ``gtsam.Symbol`` objects) are checked to be in [0, 2^64)
+  at construction;
 * the value at each key is fetched with a clear ``KeyError`` (missing) or
   ``TypeError`` (wrong type, e.g. a Pose3 where a Rot3 is expected), and
   checked finite;
@@ -16,6 +17,9 @@ exceptions before GTSAM sees the arrays:
 The error function is a closure over the residual model only (not over the
 factor object), so a factor held by a graph keeps no reference cycle through
 C++ that Python's collector cannot see.
+
+The input helpers every factor shares (:func:`pair_inputs`,
+:func:`set_inputs`, :func:`check_weights`, :func:`flatten`) live here too.
 """
 
 from __future__ import annotations
@@ -25,13 +29,25 @@ import numbers
 import gtsam
 import numpy as np
 
+from ..core.validation import PairData, validate_pairs
+
 _KEY_MAX = 2**64
 
 
+# Symbol objects GTSAM users pass as keys; their integer key is ``.key()``.
+_SYMBOL_TYPES = tuple(getattr(gtsam, n) for n in ("Symbol", "LabeledSymbol") if hasattr(gtsam, n))
+
+
 def check_key(key, name: str = "key") -> int:
-    """An integer gtsam key (e.g. ``gtsam.symbol('x', 0)``); returns int."""
+    """A gtsam key: an integer (e.g. ``gtsam.symbol('x', 0)``) or a
+    ``gtsam.Symbol`` / ``gtsam.LabeledSymbol`` object; returns the int."""
+    if isinstance(key, _SYMBOL_TYPES):
+        key = key.key()
     if isinstance(key, bool) or not isinstance(key, numbers.Integral):
-        raise TypeError(f"Expected `{name}` to be an integer gtsam key (e.g. gtsam.symbol('x', 0)), got {type(key).__name__}")
+        raise TypeError(
+            f"Expected `{name}` to be an integer gtsam key or a gtsam.Symbol (e.g. gtsam.symbol('x', 0)), "
+            f"got {type(key).__name__}"
+        )
     k = int(key)
     if not 0 <= k < _KEY_MAX:
         raise ValueError(f"Expected `{name}` in [0, 2**64), got {k}")
@@ -123,6 +139,52 @@ def unit_or_robust_noise(dim: int, loss, owner: str):
     )
 
 
+def pair_inputs(r, r_prime, cov, cov_prime, names=("r", "r_prime", "cov", "cov_prime")) -> PairData:
+    """Validate one pair: points of shape (3,), covariances (3, 3)."""
+    for x, name in zip((r, r_prime), names[:2]):
+        if np.shape(x) != (3,):
+            raise ValueError(f"Expected `{name}` to have shape (3,) (one point), got {np.shape(x)}")
+    for c, name in zip((cov, cov_prime), names[2:]):
+        if np.shape(c) != (3, 3):
+            raise ValueError(f"Expected `{name}` to have shape (3, 3) (one covariance), got {np.shape(c)}")
+    return validate_pairs(
+        np.reshape(r, (1, 3)), np.reshape(r_prime, (1, 3)), np.reshape(cov, (1, 3, 3)),
+        np.reshape(cov_prime, (1, 3, 3)), min_points=1, check_geometry=False,
+    )
+
+
+def set_inputs(r, r_prime, cov, cov_prime) -> PairData:
+    """Validate N >= 1 pairs: (N, 3) points, (N, 3, 3) or (3, 3) covariances."""
+    return validate_pairs(r, r_prime, cov, cov_prime, min_points=1, check_geometry=False)
+
+
+def check_weights(weights, n: int) -> np.ndarray | None:
+    """Per-pair weights (N,), finite and >= 0; returns their square roots."""
+    if weights is None:
+        return None
+    w = np.array(weights, dtype=np.float64, copy=True)
+    if w.shape != (n,):
+        raise ValueError(f"Expected `weights` to have shape ({n},), got {w.shape}")
+    if not (np.isfinite(w).all() and (w >= 0).all()):
+        i = int(np.argmax(~(np.isfinite(w) & (w >= 0))))
+        raise ValueError(f"Expected finite non-negative `weights`, got {w[i]!r} at index {i}")
+    return np.sqrt(w)
+
+
+def flatten(z: np.ndarray, z_D_x: np.ndarray | None, sqrt_w: np.ndarray | None):
+    """(3, N) residuals and (P, 3, N) Jacobians -> (3N,) and (3N, P), pair-major,
+    each pair scaled by its sqrt weight."""
+    if sqrt_w is not None:
+        z = z * sqrt_w
+        if z_D_x is not None:
+            z_D_x = z_D_x * sqrt_w
+    zv = z.T.ravel()
+    if z_D_x is None:
+        return zv, None
+    P = z_D_x.shape[0]
+    return zv, np.transpose(z_D_x, (2, 1, 0)).reshape(-1, P)
+
+
 class GuardedFactor(gtsam.CustomFactor):
     """A CustomFactor whose residual comes from a numpy model.
 
@@ -171,8 +233,6 @@ class SetFactorMixin:
 
     def with_weights(self, weights):
         """A copy with other per-pair weights (no re-validation of the data)."""
-        from .factors import check_weights
-
         new = type(self).__new__(type(self))
         new._init(*self._keys, self._model.data, check_weights(weights, self.n))
         return new
