@@ -19,6 +19,8 @@ nothing listed below it, and nothing imports this root):
 :mod:`~.factors`           the GTSAM side (imports gtsam): CustomFactors on
                            Rot3/Pose3, :func:`fit_rotation`, :func:`fit_pose`,
                            GNC-TLS (:class:`GncTlsParams`)
+:mod:`~.odometry`          stereo visual odometry on image sequences: readers,
+                           the engine, trajectory files and metrics [issue 11]
 :mod:`~.experiment`        the Monte Carlo experiment of section 7: config,
                            data source, runner, results files, plots
 :mod:`~.io`                point-pair files (CSV, NPZ) for ``gtsam-rotfit fit``
