@@ -11,7 +11,7 @@ import pytest
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from gtsam_rotfit._rotation import expmap
+from gtsam_rotfit.core.rotation import expmap
 from gtsam_rotfit.odometry import synthetic as syn
 from gtsam_rotfit.odometry.metrics import (
     absolute_trajectory_error,
@@ -29,7 +29,7 @@ from gtsam_rotfit.odometry.trajectory import (
     write_kitti_poses,
     write_tum,
 )
-from gtsam_rotfit.stereo_calibration import CalibrationError
+from gtsam_rotfit.stereo import CalibrationError
 
 try:  # the optional extra: pip install 'gtsam_rotfit[evo]'
     from evo.core import metrics as evo_metrics

@@ -7,8 +7,13 @@
   remaining Gauss-Newton step is below ``fit.STATIONARITY_TOL`` = 1e-6
   standard deviations, i.e. |step| <= 1e-6 sqrt(lambda_max(H^-1)) <= 1e-6 x
   the RMS uncertainty; x2 because GTSAM's information differs from the
-  reference's by O(noise) (fit.py's note), + 10 x the round-off floor + the
-  reference's last step + 4 eps.
+  reference's by O(noise) (fit.py's note). Where float64 cannot resolve
+  1e-6 standard deviations the fits stop at 10 x the RMS round-off of that
+  measure (``stationarity_floor``, derived from the covariances' condition
+  numbers and the coordinates' size over the noise), which replaces 1e-6.
+  + 10 x the RMS motion of the reference's stationary point under round-off
+  (``roundoff_floor``, ``roundoff_floor_pose``) + the reference's last step
+  + 4 eps (comparing rotation matrices, or ulps of |t|).
 - Mixed graphs: the project's factors beside GTSAM's own priors and between
   factors optimize to the optimum of an independent least-squares solve of
   the same residuals (GTSAM factors through their own ``whitenedError``, the
@@ -34,7 +39,8 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 import gtsam_rotfit as gr
-from gtsam_rotfit.fit import STATIONARITY_TOL
+from gtsam_rotfit.factors import lm as fit_lm
+from gtsam_rotfit.factors.fit import STATIONARITY_TOL
 
 from reliability_helpers import (
     EPS,
@@ -44,7 +50,9 @@ from reliability_helpers import (
     ml_points,
     ml_points_pose,
     roundoff_floor,
+    roundoff_floor_pose,
     sample,
+    stationarity_floor,
     summed_covariance,
 )
 from test_reliability_properties import _describe, _settings, hard_problems
@@ -79,11 +87,13 @@ def check_fit_rotation(params):
     floor = roundoff_floor(p["r"], p["rp"], V, Vp, R_ref)
     sd = float(np.sqrt(np.trace(C)))
     d = angle_between(est.R, R_ref)
-    assert d <= 2 * STATIONARITY_TOL * sd + 10 * (floor + last) + 4 * EPS, (d, sd, floor, est.message)
+    tol = max(STATIONARITY_TOL, 10 * stationarity_floor(p["r"], p["rp"], V, Vp, R_ref))
+    assert d <= 2 * tol * sd + 10 * (floor + last) + 4 * EPS, (d, sd, tol, floor, est.message)
 
 
-def check_fit_pose(params):
-    _describe(params)
+def check_fit_pose(params, describe=True):
+    if describe:
+        _describe(params)
     params = dict(params)
     rng = np.random.default_rng(params.pop("seed"))
     p = make_hard_problem(rng, **params)
@@ -96,13 +106,16 @@ def check_fit_pose(params):
         return
     V, Vp = full_covs(p)
     R_ref, t_ref, J_ref, C, last = ml_points_pose(p["r"], rp, V, Vp, p["R"], t)
-    floor = roundoff_floor(p["r"], p["rp"], V, Vp, R_ref)
+    floor_R, floor_t = roundoff_floor_pose(p["r"], rp, V, Vp, R_ref, t_ref)
     sd_R, sd_t = float(np.sqrt(np.trace(C[:3, :3]))), float(np.sqrt(np.trace(C[3:, 3:])))
-    assert angle_between(est.R, R_ref) <= 2 * STATIONARITY_TOL * sd_R + 10 * (floor + last) + 4 * EPS
-    # translation: the same in its own standard deviation, plus a few ulps of
-    # the coordinates (t is a difference of sums of points of that size)
-    scale_t = max(np.abs(rp).max(), np.abs(t).max())
-    assert np.linalg.norm(est.t - t_ref) <= 2 * STATIONARITY_TOL * sd_t + 10 * floor * scale_t + 1e3 * EPS * scale_t
+    d_R, d_t = angle_between(est.R, R_ref), float(np.linalg.norm(est.t - t_ref))
+    tol = max(STATIONARITY_TOL, 10 * stationarity_floor(p["r"], rp, V, Vp, R_ref, t_ref))
+    assert d_R <= 2 * tol * sd_R + 10 * (floor_R + last) + 4 * EPS, (d_R, sd_R, tol, floor_R, est.message)
+    # translation: the same in its own standard deviation and floor; the
+    # reference's last rotation step moves t by up to |last| x |r| (t = c' - R c)
+    scale_t = float(np.abs(p["r"]).max())
+    bound_t = 2 * tol * sd_t + 10 * (floor_t + last * scale_t) + 4 * EPS * float(np.linalg.norm(t_ref))
+    assert d_t <= bound_t, (d_t, bound_t, sd_t, floor_t, est.message)
 
 
 # fits are slower (GTSAM LM with Python factors): N up to 300 here
@@ -379,8 +392,68 @@ def test_missing_key_and_wrong_key_types(mixed):
     g.add(gr.PointSetFactor(gtsam.symbol("R", 0), r, r, I3, I3))
     with pytest.raises(KeyError, match="Rot3 at key R0 for PointSetFactor"):
         gtsam.LevenbergMarquardtOptimizer(g, gtsam.Values()).optimize()
-    for bad in ["R0", 1.0, gtsam.Symbol("R", 0), None, True]:
+    # (gtsam.Symbol objects are keys since issue 10: tests/test_factors_validation.py)
+    for bad in ["R0", 1.0, None, True]:
         with pytest.raises(TypeError, match="Expected `key` to be an integer gtsam key"):
             gr.PointSetFactor(bad, r, r, I3, I3)
     with pytest.raises(TypeError, match="Expected `key_j` to be an integer gtsam key"):
         gr.PointSetBetweenFactor(1, "x1", r, r, I3, I3)
+
+
+# ------------------------------------------- round-off floor of the polish (issue 9)
+_ISSUE9_POSE = {'n': 196, 'rotation': 'half_turn', 'scale': 1.0, 'rel_noise': 1.8434229924091105e-05, 'cond': 10.0,
+                'cov_factor': 1e-06, 'layout': 'box', 'noise_free_side': 'r_prime', 'shared': True, 'spread': 0.0}
+
+
+def _issue9_pose_problem():
+    rng = np.random.default_rng(1)
+    p = make_hard_problem(rng, **_ISSUE9_POSE)
+    t = rng.uniform(-2, 2, 3)
+    return p, p["rp"] + t, t
+
+
+def test_polish_stops_at_the_round_off_floor_and_says_so():
+    """The issue's example (found on an AVX-512 machine): coordinates ~5e7
+    noise standard deviations, so the stationarity measure cannot go below
+    ~eps |r| / sigma ~ 1e-7 standard deviations; the polish used to run to its
+    cap of 20 steps there. Now it stops at the derived floor, says so, and
+    the answer equals the independent solve (as check_fit_pose)."""
+    p, rp, t = _issue9_pose_problem()
+    est, cw = _run(gr.fit_pose, p["r"], rp, p["V"], p["Vp"])
+    assert est.converged and not cw
+    steps = int(est.message.split(" Gauss-Newton polish steps")[0].rsplit(" ", 1)[-1])
+    assert steps < fit_lm._MAX_POLISH, est.message
+    check_fit_pose(dict(_ISSUE9_POSE, seed=1), describe=False)
+
+
+def test_stationarity_floor_matches_the_measured_round_off():
+    """The floor of fit.roundoff_floor against the round-off it models: at a
+    fixed estimate, perturb every coordinate by its own round-off (relative
+    eps x uniform(-1, 1), what forming e_a = r'_a - R r_a - t does) and
+    measure the stationarity measure sqrt(delta^T H delta) each time. Its RMS
+    over 16 draws must agree with the floor's first-order model: at most
+    3 x floor (the estimate's own offset from the exact stationary point, of
+    the floor's size, adds in quadrature: sqrt(2); 16 draws of a chi-like
+    variable with 6 dof estimate the RMS to ~10%; the rest for the model's
+    unit constants -- the polish stops at 10 x floor, so an underestimate
+    beyond that would stall it), and at least floor / 10 (an overestimate
+    would stop the polish early)."""
+    from gtsam_rotfit.core.validation import validate_pairs
+    from gtsam_rotfit.factors.lm import roundoff_floor, stationarity
+
+    p, rp, t = _issue9_pose_problem()
+    est, _ = _run(gr.fit_pose, p["r"], rp, p["V"], p["Vp"])
+    T = gtsam.Pose3(gtsam.Rot3(est.R), est.t)
+    floor, _ = roundoff_floor(validate_pairs(p["r"], rp, p["V"], p["Vp"]), est.R, est.t)
+    rng = np.random.default_rng(5)
+    vals = gtsam.Values()
+    vals.insert(gtsam.symbol("x", 0), T)
+    s = []
+    for _ in range(16):
+        r1 = p["r"] * (1 + EPS * rng.uniform(-1, 1, p["r"].shape))
+        rp1 = rp * (1 + EPS * rng.uniform(-1, 1, rp.shape))
+        g = gtsam.NonlinearFactorGraph()
+        g.add(gr.PosePointSetFactor(gtsam.symbol("x", 0), r1, rp1, p["V"], p["Vp"]))
+        s.append(stationarity(g, vals)[0])
+    rms = float(np.sqrt(np.mean(np.square(s))))
+    assert floor / 10 <= rms <= 3 * floor, (rms, floor)

@@ -1,16 +1,21 @@
-"""The argument parser of ``gtsam-rotfit`` (argparse only: imports nothing heavy)."""
+"""The argument parser of ``gtsam-rotfit`` (argparse and the experiment's
+settings only: imports neither gtsam, scipy, OpenCV nor matplotlib)."""
 
 from __future__ import annotations
 
 import argparse
 import os
 
-__all__ = ["build_parser"]
+from ..experiment.config import METHODS
 
-# Mirrors gtsam_rotfit.experiment.METHODS, kept literal here so that --help
-# does not import the library.
-METHODS = ("svd", "renormalization", "fns", "gtsam-lm")
-FIT_METHODS = ("fns", "renormalization", "svd", "gtsam-lm")
+__all__ = ["build_parser", "FIT_METHODS", "ITERATIVE_METHODS", "DEFAULT_TOL", "DEFAULT_MAX_ITER"]
+
+#: Estimators of ``fit``: the experiment's, the default (fns) first.
+FIT_METHODS = ("fns",) + tuple(m for m in METHODS if m != "fns")
+#: The methods that take --tol and --max-iter as their own ``tol`` and ``max_iter``.
+ITERATIVE_METHODS = ("fns", "renormalization")
+DEFAULT_TOL = 1e-10
+DEFAULT_MAX_ITER = 100
 
 _EPILOG_FIT = """\
 file formats (see gtsam_rotfit.io):
@@ -21,7 +26,8 @@ file formats (see gtsam_rotfit.io):
   NPZ  numpy.savez(path, r=(N,3), r_prime=(N,3), cov=(N,3,3) or (3,3),
        cov_prime=(N,3,3) or (3,3))
 with --pose the model is r' = R r + t (same formats).
-exit status: 0 ok, 1 the estimation failed, 2 bad input or usage.
+exit status: 0 a converged estimate, 1 the estimation failed or did not converge
+  (the report is still printed), 2 bad input or usage.
 """
 
 
@@ -65,6 +71,18 @@ def _sigmas(text: str) -> list[float]:
     return vals
 
 
+class _DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends "(default: X)" only where the help does not state its default
+    already and there is a default to state (not None or False): one default
+    per option, e.g. not "(default 0.25:2:0.25) (default: None)"."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if "default" in h or action.default is None or action.default is False or action.default is argparse.SUPPRESS:
+            return h
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``gtsam-rotfit`` parser with subcommands ``experiment``, ``plot``, ``fit`` and ``odometry``."""
     p = argparse.ArgumentParser(
@@ -82,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
         "rig (800 x 500 px, f = 600 px); pixel noise sigma; 1000 trials per sigma; the SVD, "
         "renormalization, FNS and GTSAM estimates against the KCR bound. Writes results.json, "
         "summary.csv, trials.csv, rms.png (figure 4) and scene.png (figure 2) into OUTPUT.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_DefaultsFormatter,
     )
     e.add_argument("-n", "--trials", type=_positive_int, default=1000, help="trials per noise level")
     e.add_argument("-s", "--sigmas", type=_sigmas, default=None, metavar="SIGMAS",
@@ -97,11 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rotation axis through the origin (default 1 2 2)")
     e.add_argument("--angle", type=float, default=10.0, help="rotation angle, degrees")
     g = e.add_argument_group("scene (gtsam_rotfit.stereo.paper_scene)")
-    g.add_argument("--grid-points", type=_positive_int, default=None, help="grid points per side (odd)")
-    g.add_argument("--grid-size", type=_positive_float, default=None, help="grid side length")
-    g.add_argument("--distance", type=_positive_float, default=None, help="distance of the cameras from the origin")
+    g.add_argument("--grid-points", type=_positive_int, default=None, help="grid points per side (odd) (default 11, the paper's)")
+    g.add_argument("--grid-size", type=_positive_float, default=None, help="grid side length (default 10)")
+    g.add_argument("--distance", type=_positive_float, default=None, help="distance of the cameras from the origin (default 20)")
     g.add_argument("--convergence", type=_positive_float, default=None,
-                   help="angle between the lines of sight, degrees")
+                   help="angle between the lines of sight, degrees (default 10)")
     e.add_argument("--no-plot", action="store_true", help="do not draw the figures")
     e.add_argument("--progress", dest="progress", action="store_true", default=None,
                    help="show a progress bar (default: when stderr is a terminal)")
@@ -134,8 +152,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--pose", action="store_true",
                    help="estimate a rigid motion r' = R r + t (GTSAM LM, 3N - 6 degrees of freedom)")
     f.add_argument("--json", action="store_true", help="print machine-readable JSON")
-    f.add_argument("--tol", type=_positive_float, default=1e-10, help="convergence tolerance (default 1e-10)")
-    f.add_argument("--max-iter", type=_positive_int, default=100, help="iteration limit (default 100)")
+    f.add_argument("--tol", type=_positive_float, default=None,
+                   help=f"convergence tolerance of fns and renormalization (default {DEFAULT_TOL:g}); "
+                   "an error with svd and gtsam-lm")
+    f.add_argument("--max-iter", type=_positive_int, default=None,
+                   help=f"iteration limit of fns, renormalization and gtsam-lm's Levenberg-Marquardt "
+                   f"(default {DEFAULT_MAX_ITER}); an error with svd")
 
     # [issue 11] odometry: its options live in cli/odometry.py (argparse only at import)
     from .odometry import add_parser as _add_odometry

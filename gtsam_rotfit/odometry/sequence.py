@@ -7,7 +7,7 @@ Layouts found by :func:`open_sequence` in a sequence folder:
 - the variant ``image_l/``, ``image_r/``, ``calib.txt`` (unlabelled or
   labelled), ``poses.txt``;
 - or explicit ``left``, ``right`` folders and a ``calib`` file (any of
-  :func:`gtsam_rotfit.stereo_calibration.read_calibration`), each of which
+  :func:`gtsam_rotfit.stereo.read_calibration`), each of which
   also overrides the folder's.
 
 Frames are the image files (``.png .jpg .jpeg .pgm .ppm .bmp .tif .tiff``)
@@ -18,7 +18,7 @@ converted), when a frame is asked for.
 Each problem raises one :class:`SequenceError` (a :class:`ValueError`) with
 one line: a missing folder, no images, unequal numbers of left and right
 images, an unreadable image or one of another size; a calibration file with a
-missing key raises :class:`~gtsam_rotfit.stereo_calibration.CalibrationError`
+missing key raises :class:`~gtsam_rotfit.stereo.CalibrationError`
 (a :class:`ValueError` too).
 """
 
@@ -30,8 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..stereo import StereoRig
-from ..stereo_calibration import read_calibration
+from ..stereo import StereoRig, read_calibration
 from .trajectory import check_length, read_trajectory
 
 __all__ = ["SequenceError", "StereoSequence", "open_sequence", "IMAGE_EXTENSIONS", "LAYOUTS"]

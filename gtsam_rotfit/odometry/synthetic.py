@@ -38,8 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .._rotation import expmap
-from ..result import _frozen
+from ..core.results import frozen_array as _frozen
+from ..core.rotation import expmap
 from ..stereo import StereoRig
 from .trajectory import as_poses, write_kitti_poses
 

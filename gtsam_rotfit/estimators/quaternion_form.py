@@ -5,7 +5,7 @@ estimators solve for the residual rotation relative to an anchor R0: with
 s_a = R0 r_a and V0[s_a] = R0 V0[r_a] R0^T the model is r'_a = R_d s_a and
 R = R_d R0, with R_d near the identity (q0 near 1).
 
-Symbols, as in the paper (NOTES.md sections 2-3):
+Symbols, as in the paper (``docs/derivations.md``, sections 1 and 3):
 
 ===========  ================================================================
 d_a          r'_a - s_a                 (first column of X_a, eq. 16)
@@ -25,9 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _linalg as la
-from ._rotation import skew
-from ._validation import PairData
+from ..core import linalg as la
+from ..core.rotation import skew
+from ..core.validation import PairData
 
 
 @dataclass(frozen=True)

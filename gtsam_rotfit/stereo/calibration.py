@@ -1,7 +1,6 @@
 """Stereo calibration files: KITTI ``calib.txt`` and OpenCV ``cv2.FileStorage``.
 
-[issue 11] Final home: ``gtsam_rotfit/stereo/calibration.py`` (re-exported
-from :mod:`gtsam_rotfit.stereo`).
+[issue 11] Re-exported from :mod:`gtsam_rotfit.stereo`.
 
 Readers returning a :class:`~gtsam_rotfit.stereo.StereoRig`:
 
@@ -35,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .stereo import DEFAULT_F0, StereoRig
+from .camera import DEFAULT_F0, StereoRig
 
 __all__ = ["CalibrationError", "read_kitti_calib", "read_opencv_calib", "read_calibration"]
 
