@@ -53,7 +53,7 @@ import warnings
 import cv2
 import numpy as np
 
-from gtsam_rotfit.exceptions import ConvergenceWarning
+from gtsam_rotfit.core.exceptions import ConvergenceWarning
 from gtsam_rotfit.odometry.metrics import absolute_trajectory_error, relative_pose_error
 from gtsam_rotfit.odometry.motion import kabsch, mahalanobis2, ransac_motion
 from gtsam_rotfit.odometry.pipeline import OdometryConfig, run_odometry

@@ -39,6 +39,7 @@ PUBLIC = {
         "Camera", "StereoRig", "StereoPoints", "Correction", "TriangulationError", "correct_matches",
         "triangulate", "paper_scene", "PaperScene",
         "CalibrationError", "read_calibration", "read_kitti_calib", "read_opencv_calib",  # issue 11
+        "NoiseLevel", "estimate_noise_level", "estimate_noise_level_rectified", "QUANTIZATION_VARIANCE",  # issue 11
     ],
     "gtsam_rotfit.experiment": [
         "ExperimentConfig", "ExperimentResults", "StereoSource", "Truth", "Draw", "run_experiment", "METHODS",

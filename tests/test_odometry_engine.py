@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from gtsam_rotfit.exceptions import ConvergenceWarning, DegenerateGeometryError
+from gtsam_rotfit.core.exceptions import ConvergenceWarning, DegenerateGeometryError
 from gtsam_rotfit.odometry import frontend as fe
 from gtsam_rotfit.odometry import synthetic as syn
 from gtsam_rotfit.odometry.motion import estimate_motion, gauss_newton_motion, kabsch, mahalanobis2

@@ -9,7 +9,7 @@ import pytest
 from scipy.stats import chi2
 
 from gtsam_rotfit.stereo import StereoRig, correct_matches, triangulate
-from gtsam_rotfit.stereo_noise_level import (
+from gtsam_rotfit.stereo import (
     QUANTIZATION_VARIANCE,
     estimate_noise_level,
     estimate_noise_level_rectified,

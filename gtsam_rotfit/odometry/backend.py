@@ -50,7 +50,7 @@ import gtsam
 import numpy as np
 from scipy.stats import chi2
 
-from ..exceptions import ConvergenceWarning
+from ..core.exceptions import ConvergenceWarning
 
 __all__ = ["SlidingWindow", "WindowFrame"]
 
@@ -149,7 +149,7 @@ class SlidingWindow:
         return out
 
     def _graph(self, pairs):
-        from ..pose_factors import PointSetBetweenFactor
+        from ..factors.pose import PointSetBetweenFactor
 
         fr = self.frames
         g = gtsam.NonlinearFactorGraph()

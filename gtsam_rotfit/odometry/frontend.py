@@ -15,7 +15,7 @@ Pipeline per frame
    of the epipolar line (the same row) and has a positive disparity.
 3. :func:`triangulate_matches`: :func:`gtsam_rotfit.stereo.triangulate` with
    the noise level estimated from the same matches
-   (:func:`gtsam_rotfit.stereo_noise_level.estimate_noise_level`); its
+   (:func:`gtsam_rotfit.stereo.estimate_noise_level`); its
    chi-square flags drop gross stereo mismatches.
 4. :func:`track`: KLT from the previous left image to the current one
    (optionally from predicted positions), with a forward-backward check.
@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from ..stereo import StereoRig, triangulate
-from ..stereo_noise_level import NoiseLevel, estimate_noise_level_rectified
+from ..stereo.noise_level import NoiseLevel, estimate_noise_level_rectified
 
 __all__ = [
     "detect",
@@ -249,7 +249,7 @@ def triangulate_matches(rig: StereoRig, x_left, x_right, *, sigma: float | None 
     x_left, x_right : array-like (N, 2)
     sigma : float or None
         Pixel noise; None estimates it from these matches
-        (:func:`~gtsam_rotfit.stereo_noise_level.estimate_noise_level_rectified`
+        (:func:`~gtsam_rotfit.stereo.estimate_noise_level_rectified`
         with a polynomial trend of ``trend_degree``; -1: none) when there are
         at least ``min_for_sigma`` of them, else uses ``fallback_sigma``.
     flag_probability : float, default 0.999

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
-from ..exceptions import ConvergenceWarning, DegenerateGeometryError
+from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
 
 __all__ = ["MotionEstimate", "kabsch", "ransac_motion", "estimate_motion", "mahalanobis2"]
 
@@ -265,8 +265,8 @@ STATIONARITY_TOL = 1e-3
 def _stationary(R, t, r, rp, cov, covp) -> float:
     import gtsam
 
-    from ..fit import stationarity
-    from ..pose_factors import PosePointSetFactor
+    from ..factors.fit import stationarity
+    from ..factors.pose import PosePointSetFactor
 
     g = gtsam.NonlinearFactorGraph()
     key = gtsam.symbol("x", 0)
@@ -297,7 +297,7 @@ def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransa
     DegenerateGeometryError
         Fewer than ``min_inliers`` inliers (the frame is lost).
     """
-    from ..fit import fit_pose
+    from ..factors.fit import fit_pose
 
     if robust not in ("ransac", "gnc-tls"):
         raise ValueError(f"Expected `robust` to be 'ransac' or 'gnc-tls', got {robust!r}")

@@ -4,7 +4,7 @@ Per frame: KLT tracks of the reference frame's landmarks into the new left
 image (started from the constant-velocity prediction), new sub-pixel corners
 where the image has none, KLT stereo matches on the rows of the rectified
 pair, triangulation with covariances at the noise level estimated from the
-frame's own stereo residuals (:mod:`gtsam_rotfit.stereo_noise_level`), the
+frame's own stereo residuals (:mod:`gtsam_rotfit.stereo.noise_level`), the
 frame-to-frame motion by RANSAC + the exact ML fit
 (:func:`gtsam_rotfit.odometry.motion.estimate_motion`), and the sliding-window
 back-end (:class:`gtsam_rotfit.odometry.backend.SlidingWindow`) on the
@@ -32,12 +32,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..exceptions import ConvergenceWarning, DegenerateGeometryError
+from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
 from ..stereo import StereoRig
-from ..stereo_noise_level import estimate_noise_level
+from ..stereo.noise_level import estimate_noise_level
 from . import frontend as fe
 from .backend import SlidingWindow
 from .motion import MotionEstimate, estimate_motion
+from .sequence import check_rectified
 
 __all__ = ["OdometryConfig", "OdometryResult", "FrameReport", "FrameCorrespondences", "run_odometry"]
 
@@ -64,7 +65,7 @@ class OdometryConfig:
         quantile beyond which a stereo match is a mismatch; ``trend_degree``
         (2) of the polynomial misalignment removed from the vertical
         disparities before the estimate (-1: none), see
-        :func:`~gtsam_rotfit.stereo_noise_level.estimate_noise_level_rectified`.
+        :func:`~gtsam_rotfit.stereo.estimate_noise_level_rectified`.
     Motion
         ``inlier_probability`` (0.99) chi-square(3) inlier quantile;
         ``ransac_iterations`` (200); ``min_inliers`` (12); ``seed`` (0) of
@@ -306,8 +307,10 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         Grayscale uint8 images (H, W), all of one size; the rig's camera 1 is
         the left camera. A sequence (with ``len``) lets ``progress`` know the total.
     rig : StereoRig
-        Rectified: both cameras with the same orientation, the baseline along
-        camera 1's x axis (e.g. ``StereoRig.from_opencv(K, K, I, (-b, 0, 0))``).
+        Rectified, in camera 1's frame: both cameras with R = I, camera 2 at
+        (b, 0, 0), the same fx, fy, cy, no distortion (e.g.
+        ``StereoRig.from_projection_matrices(P0, P1)`` or
+        ``StereoRig.from_opencv(K, K, I, (-b, 0, 0))``).
     config : OdometryConfig or None
         Default ``OdometryConfig()``.
     progress : callable (i, n) or None
@@ -321,8 +324,9 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
     Raises
     ------
     ValueError
-        On images that are not 2-D uint8, of different sizes, or a rig that is
-        not rectified.
+        On images that are not 2-D uint8 or of different sizes;
+        :class:`~gtsam_rotfit.odometry.sequence.SequenceError` (a ValueError)
+        for a rig that is not rectified.
 
     Warns
     -----
@@ -335,7 +339,7 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         raise ValueError(f"Expected `config` to be an OdometryConfig or None, got {type(cfg).__name__}")
     if not isinstance(rig, StereoRig):
         raise ValueError(f"Expected `rig` to be a StereoRig, got {type(rig).__name__}")
-    _check_rectified(rig)
+    check_rectified(rig, "`rig`")   # camera 1 at the origin: points in its frame
     total = len(frames) if hasattr(frames, "__len__") else None
     t_start = time.perf_counter()
     eng = _Engine(rig, cfg)
@@ -493,14 +497,3 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
     return OdometryResult(poses, f2f, tuple(reports), sigma, time.perf_counter() - t_start, tm,
                           tuple(corr) if cfg.keep_correspondences else None)
 
-
-def _check_rectified(rig: StereoRig):
-    c1, c2 = rig.camera1, rig.camera2
-    b = c2.t - c1.t
-    bx = c1.R.T @ b
-    if not (np.allclose(c1.R, c2.R, atol=1e-9) and abs(bx[1]) + abs(bx[2]) <= 1e-9 * np.linalg.norm(b)
-            and bx[0] > 0 and abs(c1.K[1, 1] - c2.K[1, 1]) <= 1e-9 * c1.K[1, 1]
-            and abs(c1.K[1, 2] - c2.K[1, 2]) <= 1e-9 * max(1.0, abs(c1.K[1, 2]))
-            and c1.dist is None and c2.dist is None):
-        raise ValueError("Expected a rectified rig (same orientation and fy, cy, the right camera along +x of "
-                         "the left, no distortion), got a rig that is not")

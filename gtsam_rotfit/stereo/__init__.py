@@ -70,6 +70,12 @@ R. Hartley, P. Sturm, "Triangulation", CVIU 68(2), 1997.
 
 from .calibration import CalibrationError, read_calibration, read_kitti_calib, read_opencv_calib
 from .camera import Camera, StereoRig
+from .noise_level import (  # [issue 11] noise level
+    QUANTIZATION_VARIANCE,
+    NoiseLevel,
+    estimate_noise_level,
+    estimate_noise_level_rectified,
+)
 from .scene import PaperScene, paper_scene
 from .triangulation import Correction, StereoPoints, TriangulationError, correct_matches, triangulate
 
@@ -88,4 +94,9 @@ __all__ = [
     "read_calibration",
     "read_kitti_calib",
     "read_opencv_calib",
+    # [issue 11] noise level
+    "NoiseLevel",
+    "estimate_noise_level",
+    "estimate_noise_level_rectified",
+    "QUANTIZATION_VARIANCE",
 ]

@@ -1,7 +1,6 @@
 """The pixel noise level sigma of a stereo camera, estimated from the data.
 
-Future home: ``gtsam_rotfit/stereo/noise_level.py`` (re-exported from
-:mod:`gtsam_rotfit.stereo`).
+Its names are re-exported from :mod:`gtsam_rotfit.stereo`.
 
 Model
 -----
@@ -88,7 +87,7 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from .exceptions import ConvergenceWarning
+from ..core.exceptions import ConvergenceWarning
 
 __all__ = ["NoiseLevel", "estimate_noise_level", "estimate_noise_level_rectified", "QUANTIZATION_VARIANCE"]
 
