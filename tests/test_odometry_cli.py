@@ -143,7 +143,7 @@ def test_pipeline_within_the_bound_of_the_setup(rendered, result):
     for k in range(1, N_FRAMES):
         P[k] = P[k - 1] @ (np.linalg.inv(seq.poses[k - 1]) @ seq.poses[k]) @ drift
     ate_bound = absolute_trajectory_error(P, seq.poses).rms
-    # measured (seed 11, engine 6dfc60d): sigma_loc 0.055 px, bound rot 0.0047 deg/frame,
+    # measured (seed 11, engine 2c4812b): sigma_loc 0.055 px, bound rot 0.0047 deg/frame,
     # trans 1.7 mm/frame; frame-to-frame RPE 0.0089 deg and 3.6 mm (windowed 0.0098 deg,
     # 3.8 mm): about 2x the bound, since the temporal KLT
     # matches (16 % scale change at 5 m) are less accurate than the stereo ones the bound
@@ -353,9 +353,9 @@ def test_cli_real_kitti(name, tmp_path, capsys):
     assert bad <= 5, m["frames"]                       # a handful reported, not a lost sequence
     e = m["metrics"]["estimate"]
     # sanity of the plumbing on real data (the must-hold comparisons against the baselines are
-    # benchmarks/bench_odometry.py's): 51 frames of ~1.1 m each. Measured with engine 6dfc60d:
+    # benchmarks/bench_odometry.py's): 51 frames of ~1.1 m each. Measured with engine 2c4812b:
     # sequence 1 RPE 0.060 deg and 0.015 m per frame, ATE 0.18 m; sequence 2 0.045 deg,
-    # 0.158 m per frame (its path 15 % too long), ATE 2.3 m, 3 frames not converged
+    # 0.158 m per frame (its path 15 % too long), ATE 2.3 m
     assert e["rpe_rotation_deg_per_frame"] < 0.2 and e["rpe_translation_m_per_frame"] < 0.25
     assert e["ate_m"] < 5.0
     evo_metrics = pytest.importorskip("evo.core.metrics")
