@@ -143,16 +143,20 @@ def test_pipeline_within_the_bound_of_the_setup(rendered, result):
     for k in range(1, N_FRAMES):
         P[k] = P[k - 1] @ (np.linalg.inv(seq.poses[k - 1]) @ seq.poses[k]) @ drift
     ate_bound = absolute_trajectory_error(P, seq.poses).rms
-    # measured (seed 11, engine 2c4812b): sigma_loc 0.055 px, bound rot 0.0047 deg/frame,
-    # trans 1.7 mm/frame; frame-to-frame RPE 0.0089 deg and 3.6 mm (windowed 0.0098 deg,
-    # 3.8 mm): about 2x the bound, since the temporal KLT
-    # matches (16 % scale change at 5 m) are less accurate than the stereo ones the bound
-    # is computed from. Factor 4: that 2x and the spread of an RMS over 9 frames
-    # (chi-square, 27 dof: +/- 30 % at 2 sigma). ATE 7.7 mm (its bound ~20 mm): the
-    # translation errors are mostly a systematic +2.5 to +4 mm/frame along z (0.3 % scale)
+    # measured (seed 11, engine 2c4812b; pytest -s prints them): sigma_loc 0.042 px, bound
+    # 0.0036 deg and 1.27 mm per frame; frame-to-frame RPE 0.0089 deg and 3.56 mm (windowed
+    # 0.0098 deg, 3.79 mm): 2.4x and 2.8x the bound, since the temporal KLT matches (16 %
+    # scale change at 5 m) are less accurate than the stereo ones the bound is computed
+    # from. Factor 4: that and the spread of an RMS over 9 frames (chi-square, 27 dof:
+    # +/- 30 % at 2 sigma). ATE 7.7 mm (its bound 14.6 mm): the translation errors are
+    # mostly a systematic +2.5 to +4 mm/frame along z (0.3 % scale)
+    print(f"\nsigma_loc {sigma_loc:.4f} px; bound per frame {rot_bound:.5f} deg, {trans_bound * 1e3:.2f} mm; "
+          f"ATE bound {ate_bound * 1e3:.1f} mm; estimated sigma {res.sigma:.4f} px")
     for name, P in (("frame-to-frame", res.frame_to_frame), ("windowed", res.poses)):
         rpe = relative_pose_error(P, seq.poses)
         ate = absolute_trajectory_error(P, seq.poses)
+        print(f"{name}: RPE {rpe.rotation_rms_deg:.5f} deg, {rpe.translation_rms * 1e3:.2f} mm per frame; "
+              f"ATE {ate.rms * 1e3:.2f} mm")           # pytest -s shows the measured numbers
         assert rpe.rotation_rms_deg < 4 * rot_bound, (name, rpe.rotation_rms_deg, rot_bound)
         assert rpe.translation_rms < 4 * trans_bound, (name, rpe.translation_rms, trans_bound)
         assert ate.rms < ate_bound, (name, ate.rms, ate_bound)
