@@ -172,6 +172,12 @@ def _fit_options(method: str, args) -> dict:
 
 
 def fit(args) -> int:
+    # --- similarity (issue 13) ---
+    if getattr(args, "similarity", False):
+        from .fit_similarity import fit_similarity_command
+
+        return fit_similarity_command(args, _locate)
+    # --- end similarity ---
     import warnings
 
     from ..core.exceptions import ConvergenceWarning, RotfitError

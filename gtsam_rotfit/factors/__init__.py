@@ -11,6 +11,10 @@
 :mod:`.fit`                 :func:`fit_rotation`, :func:`fit_pose`: LM with
                             Marginals covariances
 :mod:`.robust`              GNC-TLS (:class:`GncTlsParams`)
+:mod:`.similarity`          :class:`SimilarityPointSetFactor`,
+                            :class:`SimilarityPointSetBetweenFactor` (and
+                            one-pair versions) on Similarity3 keys,
+                            :func:`fit_similarity`
 :mod:`.whitening`           whitened residuals and their exact Jacobians
 ``_guard``                  the guarded bridge to ``gtsam.CustomFactor``
 ==========================  ==================================================
@@ -20,6 +24,13 @@ from .fit import fit_pose, fit_rotation
 from .pose import PointPairBetweenFactor, PointSetBetweenFactor, PosePointPairFactor, PosePointSetFactor
 from .robust import GncTlsParams
 from .rotation import PointPairFactor, PointSetFactor
+from .similarity import (
+    SimilarityPointPairBetweenFactor,
+    SimilarityPointPairFactor,
+    SimilarityPointSetBetweenFactor,
+    SimilarityPointSetFactor,
+    fit_similarity,
+)
 
 __all__ = [
     "PointPairFactor",
@@ -31,4 +42,9 @@ __all__ = [
     "fit_rotation",
     "fit_pose",
     "GncTlsParams",
+    "SimilarityPointSetFactor",
+    "SimilarityPointPairFactor",
+    "SimilarityPointSetBetweenFactor",
+    "SimilarityPointPairBetweenFactor",
+    "fit_similarity",
 ]
