@@ -23,7 +23,7 @@ PACKAGE = Path(gr.__file__).parent
 ROOT = "gtsam_rotfit"
 # Layer order, bottom up: a subpackage may import only from those before it
 # (and itself). The package root sits above all of them.
-LAYERS = ("core", "estimators", "stereo", "factors", "experiment", "testing", "io", "cli")
+LAYERS = ("core", "estimators", "stereo", "factors", "odometry", "experiment", "testing", "io", "cli")
 MAX_LINES = 500
 
 
@@ -42,6 +42,8 @@ PUBLIC = {
     "gtsam_rotfit.stereo": [
         "Camera", "StereoRig", "StereoPoints", "Correction", "TriangulationError", "correct_matches",
         "triangulate", "paper_scene", "PaperScene",
+        "CalibrationError", "read_calibration", "read_kitti_calib", "read_opencv_calib",  # issue 11
+        "NoiseLevel", "estimate_noise_level", "estimate_noise_level_rectified", "QUANTIZATION_VARIANCE",  # issue 11
     ],
     "gtsam_rotfit.experiment": [
         "ExperimentConfig", "ExperimentResults", "StereoSource", "Truth", "Draw", "run_experiment", "METHODS", "PEERS",

@@ -91,7 +91,7 @@ def _estimator_spec(text: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``gtsam-rotfit`` parser with subcommands ``experiment``, ``plot`` and ``fit``."""
+    """The ``gtsam-rotfit`` parser with subcommands ``experiment``, ``plot``, ``fit`` and ``odometry``."""
     p = argparse.ArgumentParser(
         prog="gtsam-rotfit",
         description="Optimal 3-D rotation from point pairs with inhomogeneous, anisotropic noise "
@@ -180,4 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--max-iter", type=_positive_int, default=None,
                    help=f"iteration limit of fns, renormalization and gtsam-lm's Levenberg-Marquardt "
                    f"(default {DEFAULT_MAX_ITER}); an error with svd")
+
+    # [issue 11] odometry: its options live in cli/odometry.py (argparse only at import)
+    from .odometry import add_parser as _add_odometry
+
+    _add_odometry(sub)
     return p

@@ -52,6 +52,9 @@ The subpackage, by concept (every name below is re-exported here, so
                             :class:`Correction`, :class:`StereoPoints`,
                             :class:`TriangulationError`; the paper's symbols
 :mod:`.scene`               :func:`paper_scene`, :class:`PaperScene`
+:mod:`.calibration`         :func:`read_calibration`, :func:`read_kitti_calib`,
+                            :func:`read_opencv_calib`, :class:`CalibrationError`
+                            (KITTI ``calib.txt``, OpenCV ``FileStorage``) [issue 11]
 ``_kernels``, ``_inputs``   vectorized numerics; input checks
 ==========================  =====================================================
 
@@ -65,7 +68,14 @@ Hartley-Sturm vs. optimal correction", BMVC 2008.
 R. Hartley, P. Sturm, "Triangulation", CVIU 68(2), 1997.
 """
 
+from .calibration import CalibrationError, read_calibration, read_kitti_calib, read_opencv_calib
 from .camera import Camera, StereoRig
+from .noise_level import (  # [issue 11] noise level
+    QUANTIZATION_VARIANCE,
+    NoiseLevel,
+    estimate_noise_level,
+    estimate_noise_level_rectified,
+)
 from .scene import PaperScene, paper_scene
 from .triangulation import Correction, StereoPoints, TriangulationError, correct_matches, triangulate
 
@@ -79,4 +89,14 @@ __all__ = [
     "triangulate",
     "paper_scene",
     "PaperScene",
+    # [issue 11] calibration files
+    "CalibrationError",
+    "read_calibration",
+    "read_kitti_calib",
+    "read_opencv_calib",
+    # [issue 11] noise level
+    "NoiseLevel",
+    "estimate_noise_level",
+    "estimate_noise_level_rectified",
+    "QUANTIZATION_VARIANCE",
 ]
