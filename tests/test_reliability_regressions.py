@@ -243,6 +243,30 @@ def test_safeguard_step_is_bounded_and_stays_in_the_basin():
     assert est.cost == pytest.approx(J_ref, rel=1e-8)
 
 
+def test_safeguard_from_a_spurious_basin_takes_the_second_start():
+    """Found by the property test after the layout change (hypothesis drew
+    new examples): N = 11 on a plane, one shared covariance of condition
+    6.5e7, 1% noise. FNS's own iteration raises J, the Newton safeguard from
+    its best point converges -- to a spurious minimum 0.072 rad (14.6 KCR
+    angles) from the ML optimum, with J = 207 against 14.4 -- and that was
+    reported as converged; fit_rotation, started there, agreed. The second
+    start from renormalization now runs whenever the safeguard did, and the
+    lower J is kept. Tolerance: the property test's own for this case
+    (100 tol + 1e-12 + its round-off floors = 1.0e-8 rad)."""
+    from reliability_helpers import full_covs, make_hard_problem, ml_points
+
+    params = dict(n=11, rotation="identity", scale=1.0, rel_noise=0.01, cond=64938163.15762113, cov_factor=1.0,
+                  layout="plane", noise_free_side=None, shared=True, spread=0.0)
+    p = make_hard_problem(np.random.default_rng(91), **params)
+    V, Vp = full_covs(p)
+    R_ref, J_ref, *_ = ml_points(p["r"], p["rp"], V, Vp, p["R"])
+    for f in (gr.fns, gr.fit_rotation):
+        est = f(p["r"], p["rp"], p["V"], p["Vp"])
+        assert est.converged, est.message
+        assert angle_between(est.R, R_ref) < 1e-8, f.__name__
+        assert est.cost == pytest.approx(J_ref, rel=1e-8), f.__name__
+
+
 # -- bug 6: a CSV with a byte-order mark (Excel's "CSV UTF-8") was rejected
 def test_csv_with_byte_order_mark_is_read(tmp_path, capsys):
     """Found by the CLI fuzz cases: the BOM became part of the first column's

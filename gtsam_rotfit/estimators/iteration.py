@@ -188,8 +188,16 @@ def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, it: Iterat
             f"safeguard: Newton with line search {'converged' if converged else 'did not converge'} "
             f"in {it2} iterations"
         )
-        if not converged and restart is not None:
-            R, t, converged = _second_start(data, R0, R, t, tol, max_iter, notes, restart)
+        if restart is not None:
+            # FNS's own iteration failed, so the problem is hard, and Newton
+            # from FNS's best point may settle in another basin: a spurious
+            # minimum was seen with J = 207 against the optimum's 14.4 (N = 11
+            # on a plane, shared covariance of condition 6.5e7, 1% noise;
+            # tests/test_reliability_regressions.py). The second start is
+            # tried whenever the safeguard ran; the lower J is kept.
+            R2, t2, converged2 = _second_start(data, R0, R, t, tol, max_iter, notes, restart)
+            if converged2:
+                R, t, converged = R2, t2, True
         F, eig = information_eigh(data, t, _fisher_point(data, t))
     cov = None
     if np.isfinite(F).all():
