@@ -14,8 +14,9 @@ squared distance; the same points seen again after a motion r' = R r + t by a
 second sensor at the origin of the second frame (its own ray covariances);
 both sides noisy.
 
-Timed (median wall time over ``--repeats`` on one draw, validation and the
-covariance of the estimate included, as a user calls them):
+Timed (median wall and CPU time over ``--repeats`` on one draw, validation
+and the covariance of the estimate included, as a user calls them; GICP
+without building its PointClouds):
 
 - ``pose_ml``: the numpy exact-ML pose (gtsam_rotfit._pose_ml);
 - ``fit_pose``: GTSAM Levenberg-Marquardt on PosePointSetFactor + Marginals;
@@ -146,13 +147,17 @@ class Gicp:
 
 
 def median_time(f, repeats):
+    """(median wall time, median CPU time of the process) in seconds. The
+    CPU time (all threads) is the work done; on a shared machine the wall
+    time also includes waiting for a core."""
     f()
-    ts = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         f()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu))
 
 
 def angle(Ra, Rb):
@@ -223,15 +228,14 @@ def main(argv=None):
                 rms = np.sqrt((es**2).mean(axis=0))
                 accuracy.append((n, name, trials, rms[0], kr, rms[1], kt))
 
-    print("\nTimes (median ms; ratios against pose_ml, and fns against the einsum baseline, same run)")
-    hdr = f"{'N':>7} {'pose_ml':>9} {'fit_pose':>9} {'x':>5} {'GICP':>9} {'x':>5} {'GICP/pose_ml':>12} {'fns':>8} {'einsum':>8} {'x':>5}"
-    print(hdr)
-    for row in timing:
-        pm = 1e3 * row["pose_ml"]
-        gi = f"{1e3 * row['gicp']:9.2f} {row['gicp'] / row['pose_ml']:5.2f} {row['gicp'] / row['pose_ml']:12.2f}" \
-            if "gicp" in row else f"{'-':>9} {'-':>5} {'-':>12}"
-        print(f"{row['N']:>7} {pm:9.2f} {1e3 * row['fit_pose']:9.2f} {row['fit_pose'] / row['pose_ml']:5.2f} {gi} "
-              f"{1e3 * row['fns']:8.2f} {1e3 * row['einsum']:8.2f} {row['einsum'] / row['fns']:5.1f}")
+    for kind, k in (("wall", 0), ("CPU (all threads)", 1)):
+        print(f"\nTimes, {kind} (median ms; ratios to pose_ml, and einsum to fns, in the same run)")
+        print(f"{'N':>7} {'pose_ml':>9} {'fit_pose':>9} {'x':>5} {'GICP':>9} {'x':>5} {'fns':>8} {'einsum':>8} {'x':>5}")
+        for row in timing:
+            pm = row["pose_ml"][k]
+            gi = f"{1e3 * row['gicp'][k]:9.2f} {row['gicp'][k] / pm:5.2f}" if "gicp" in row else f"{'-':>9} {'-':>5}"
+            print(f"{row['N']:>7} {1e3 * pm:9.2f} {1e3 * row['fit_pose'][k]:9.2f} {row['fit_pose'][k] / pm:5.2f} {gi} "
+                  f"{1e3 * row['fns'][k]:8.2f} {1e3 * row['einsum'][k]:8.2f} {row['einsum'][k] / row['fns'][k]:5.1f}")
     print("\nIterations and agreement with pose_ml (rad)")
     for row in timing:
         gi = f", GICP {row['gicp_it']} (|dR| {row['dR gicp']:.1e})" if "gicp" in row else ""

@@ -135,9 +135,10 @@ class _Workspace:
 def _inverse_into(S: np.ndarray, W: np.ndarray, tmp: np.ndarray) -> None:
     """W = S^-1 for each symmetric positive definite 3x3 (sym6 layout) from
     its LDL^T factors (as _linalg.inv, accurate to ~eps cond), written into W
-    with ``tmp`` (6, N) as scratch; raises _SingularPair where S is singular
-    (pivots not positive and finite) or, by the validation's test
-    (det / (c2 tr) <= SINGULAR_RTOL), numerically singular."""
+    with ``tmp`` (6, N) as scratch; raises _SingularPair where S is not
+    positive definite (a pivot not positive). The validation's
+    condition-number test (:func:`_raise_if_singular`) is applied once, at
+    the estimate, by the caller."""
     xx, yy, zz, xy, xz, yz = S
     l21, l31, d2, t, l32, d3 = tmp
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -153,24 +154,8 @@ def _inverse_into(S: np.ndarray, W: np.ndarray, tmp: np.ndarray) -> None:
         W0, W1, W2, W3, W4, W5 = W
         np.multiply(l32, t, out=W0)
         d3 -= W0
-        # pivots: det / (c2 tr) from the same factorization (c2: principal 2x2 minors)
-        np.multiply(xx, d2, out=W0)  # the leading minor xx yy - xy^2
-        np.multiply(xx, zz, out=W1)
-        np.multiply(xz, xz, out=W2)
-        W1 -= W2
-        W0 += W1
-        np.multiply(yy, zz, out=W1)
-        np.multiply(yz, yz, out=W2)
-        W1 -= W2
-        W0 += W1  # c2
-        np.add(xx, yy, out=W1)
-        W1 += zz
-        W0 *= W1  # c2 tr
-        np.multiply(xx, d2, out=W1)
-        W1 *= d3  # det
-        W1 /= W0
-        rel_min = float(W1.min()) if W1.size else 1.0
-        if not (rel_min > SINGULAR_RTOL):  # (also catches NaN)
+        # positive definite iff all pivots are positive (NaN: a zero pivot above)
+        if not (min(xx.min(), d2.min(), d3.min()) > 0.0):
             _raise_if_singular(S)
         # L^-1 = [[1, 0, 0], [-l21, 1, 0], [a, -l32, 1]], S^-1 = sum_k m_k m_k^T / d_k
         a = l31
@@ -344,12 +329,13 @@ def _newton(data: PairData, R: np.ndarray, tol: float, max_iter: int, ws: _Works
                 np.linalg.cholesky(H)
             except np.linalg.LinAlgError:  # far from the optimum: Gauss-Newton information
                 H = _reduced(fisher(terms, ws, ws.s))
-        try:
-            w = -np.linalg.solve(H, g)
-            with np.errstate(invalid="ignore"):
-                sd = float(np.sqrt(np.trace(np.linalg.inv(H))))
-        except np.linalg.LinAlgError:
-            return R, terms, it, False, "the Hessian is singular"
+            with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+                try:
+                    H_inv = np.linalg.inv(H)
+                except np.linalg.LinAlgError:
+                    return R, terms, it, False, "the Hessian is singular"
+                sd = float(np.sqrt(np.trace(H_inv)))  # the rotation's standard deviation (rad)
+        w = -H_inv @ g
         if not (np.isfinite(w).all() and np.isfinite(sd)):
             return R, terms, it, False, "the Hessian is numerically singular"
         step = float(np.linalg.norm(w))
@@ -415,8 +401,10 @@ def _covariance(terms: PoseTerms, ws: _Workspace, R: np.ndarray, c: np.ndarray):
     F = fisher(terms, ws, m)
     if not np.isfinite(F).all():
         return None, "the information matrix is not finite; no covariance"
-    S = _reduced(F)  # information of w with the translation eliminated
-    w_S, U_S = np.linalg.eigh(S)
+    F_tt_inv = np.linalg.inv(F[3:, 3:])
+    G = F_tt_inv @ F[3:, :3]  # F_tt^-1 F_tw
+    S = F[:3, :3] - F[:3, 3:] @ G  # information of w with the translation eliminated
+    w_S, U_S = np.linalg.eigh(0.5 * (S + S.T))
     if not (w_S[0] > INFO_RTOL * w_S[-1]):
         return None, (
             f"the information matrix is numerically singular (eigenvalue ratio {max(w_S[0], 0.0) / w_S[-1]:.2g}): "
@@ -424,9 +412,8 @@ def _covariance(terms: PoseTerms, ws: _Workspace, R: np.ndarray, c: np.ndarray):
             "determined in floating point; no covariance"
         )
     C_ww = (U_S / w_S) @ U_S.T
-    G = np.linalg.solve(F[3:, 3:], F[3:, :3])  # H_tt^-1 F_tw
     C_tw = -G @ C_ww
-    C_tt = np.linalg.inv(F[3:, 3:]) + G @ C_ww @ G.T
+    C_tt = F_tt_inv + G @ C_ww @ G.T
     cov = np.block([[C_ww, C_tw.T], [C_tw, C_tt]])
     A = np.zeros((6, 6))  # (w, tau) -> (omega, v): omega = R^T w, v = R^T tau + [c]x omega
     A[:3, :3] = R.T
@@ -513,6 +500,7 @@ def _solve(centred, c, cp, R0, how, tol, max_iter) -> PoseEstimate:
             R, terms, converged = R2, terms2, True
         else:
             terms = pose_terms(centred, R, ws)  # ws back at the first result
+    _raise_if_singular(centred.Vp + la.congruence_matrix(R) @ centred.V)  # the validation's test, at the estimate
     cov, note = _covariance(terms, ws, R, c)
     if note:
         notes.append(note)
