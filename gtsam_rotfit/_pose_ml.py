@@ -319,16 +319,18 @@ def _newton(data: PairData, R: np.ndarray, tol: float, max_iter: int, ws: _Works
     ``tol``: R is returned without that last step (it changes nothing
     measurable), which saves one evaluation."""
     terms = pose_terms(data, R, ws)
-    H = None
+    reuse = False  # whether the previous Hessian serves this iterate (a chord step)
     prev = np.inf
     for it in range(1, max_iter + 1):
         g, G = gradient(ws)
-        if H is None or prev > _REUSE_STEP:
+        fresh = not reuse
+        if fresh:
             H = hessian(terms, ws, G)
             try:
                 np.linalg.cholesky(H)
+                exact = True
             except np.linalg.LinAlgError:  # far from the optimum: Gauss-Newton information
-                H = _reduced(fisher(terms, ws, ws.s))
+                H, exact = _reduced(fisher(terms, ws, ws.s)), False
             with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
                 try:
                     H_inv = np.linalg.inv(H)
@@ -342,7 +344,9 @@ def _newton(data: PairData, R: np.ndarray, tol: float, max_iter: int, ws: _Works
         if step < tol:
             return R, terms, it, True, ""
         trusted = step < _TRUST_FRACTION * sd
-        if trusted and step > 0.5 * prev and step < _FLOOR_SD * sd:
+        # An exact Newton step from this very iterate that no longer shrinks
+        # (quadratic convergence would at least halve it) is round-off.
+        if fresh and exact and trusted and step > 0.5 * prev and step < _FLOOR_SD * sd:
             return R, terms, it, True, f"at the round-off floor (remaining step {step:.2g} rad, {step / sd:.2g} sd)"
         alpha = min(1.0, _MAX_STEP / step)
         J_old = terms.J
@@ -356,8 +360,9 @@ def _newton(data: PairData, R: np.ndarray, tol: float, max_iter: int, ws: _Works
             if alpha * step < 1e-3 * tol:
                 return R, pose_terms(data, R, ws), it, False, "J does not decrease along the Newton step"
         R = R_new
-        if alpha < 1.0:
-            H = None  # the step was cut: the previous Hessian is not near
+        # the next iterate reuses H only after a small full step that
+        # contracted well (the chord iteration then keeps Newton's pace)
+        reuse = alpha == 1.0 and exact and step <= _REUSE_STEP and step <= 0.1 * prev
         prev = step if alpha == 1.0 else np.inf
     return R, terms, max_iter, False, "maximum number of iterations reached"
 

@@ -9,8 +9,9 @@ Tolerance: the estimator stops when its Newton step is below tol = 1e-10 rad,
 or at the round-off floor below 1e-6 standard deviations (_pose_ml._FLOOR_SD);
 plus 10 x (the round-off floor of the stationary point + the reference's own
 last step) + 4 eps, as the fits' property tests. The translation: the same in
-its own standard deviation, plus the round-off of t(R), a weighted mean of
-coordinates of size ``scale_t`` (1e3 eps x scale_t, as check_fit_pose).
+its own standard deviation, plus the rotation difference times the lever arm
+max|r_a| (t(R) = c'_w - R c_w), plus the round-off of t(R), a weighted mean
+of coordinates of size ``scale_t`` (1e3 eps x scale_t, as check_fit_pose).
 """
 
 from __future__ import annotations
@@ -55,9 +56,13 @@ def check_pose_ml(params):
     sd_R, sd_t = float(np.sqrt(np.trace(C[:3, :3]))), float(np.sqrt(np.trace(C[3:, 3:])))
     d = angle_between(est.R, R_ref)
     assert d <= TOL + _FLOOR_SD * sd_R + 10 * (floor + last) + 4 * EPS, (d, sd_R, floor, last, est.message)
+    # t(R) = c'_w - R c_w with c_w a weighted centroid of the r_a: a rotation
+    # difference d moves it by at most d max|r_a| (the lever arm)
+    lever = float(np.linalg.norm(p["r"], axis=1).max())
     scale_t = max(np.abs(rp).max(), np.abs(t).max())
     dt = np.linalg.norm(est.t - t_ref)
-    assert dt <= (TOL + _FLOOR_SD) * sd_t + d * scale_t + 10 * floor * scale_t + 1e3 * EPS * scale_t, (dt, sd_t, est.message)
+    assert dt <= (TOL + _FLOOR_SD) * sd_t + (d + 10 * (floor + last)) * lever + 1e3 * EPS * scale_t, \
+        (dt, sd_t, d, lever, est.message)
 
 
 @_settings(200)
