@@ -69,7 +69,6 @@ from . import _linalg as la
 from ._cost import INFO_RTOL
 from ._fns import _check_params
 from ._rotation import expmap, skew
-from ._svd import _svd_R
 from ._validation import SINGULAR_RTOL, PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
 from .exceptions import ConvergenceWarning
 from .pose_estimate import PoseEstimate
@@ -98,6 +97,41 @@ _FLOOR_SD = 1e-6
 _REUSE_STEP = 1e-3
 
 _FULL = la._FULL
+
+
+# OpenBLAS runs a matrix product on several threads once m n k exceeds
+# 65536 x 4 (and a dot product beyond 10000 elements); on a shared machine
+# waking those threads costs more than the product (measured: pose_ml at
+# N = 1e4 took 32 ms with 2 BLAS threads instead of 5 ms with one, all of it
+# in one 3N-element dot product). The products over the N pairs therefore
+# run in column blocks below that size: single-threaded, in cache, and the
+# same result to round-off.
+_BLAS_MNK = 200_000
+
+
+def _apply(K: np.ndarray, S: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """out = K S for a small K (k, m) and a stack S (m, N), blockwise."""
+    b = max(256, _BLAS_MNK // (K.shape[0] * K.shape[1]))
+    for i in range(0, S.shape[1], b):
+        np.matmul(K, S[:, i:i + b], out=out[:, i:i + b])
+    return out
+
+
+def _gram(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """sum_a A[:, a] B[:, a]^T = A B^T for stacks A (k, N), B (m, N), blockwise."""
+    n = A.shape[1]
+    b = max(256, _BLAS_MNK // (A.shape[0] * B.shape[0]))
+    if n <= b:
+        return A @ B.T
+    G = A[:, :b] @ B[:, :b].T
+    for i in range(b, n, b):
+        G += A[:, i:i + b] @ B[:, i:i + b].T
+    return G
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """sum of a * b over all entries (no threaded BLAS dot)."""
+    return float(np.einsum("i,i->", a.ravel(), b.ravel()))
 # Levi-Civita symbol: ([x]x)_ij = -eps_ijk x_k
 _EPS = np.zeros((3, 3, 3))
 for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
@@ -208,7 +242,7 @@ def _outer_sum(x: np.ndarray, S: np.ndarray, ws: _Workspace) -> np.ndarray:
     o = ws.outer
     for k, (i, j) in enumerate(_OUTER6):
         np.multiply(x[i], x[j], out=o[k])
-    G = o @ S.T  # (6, 6)
+    G = _gram(o, S)  # (6, 6)
     return G[_FULL][:, :, _FULL]
 
 
@@ -219,7 +253,7 @@ def _skew_congruence(x: np.ndarray, S: np.ndarray, ws: _Workspace) -> np.ndarray
 
 def _skew_times(x: np.ndarray, S: np.ndarray) -> np.ndarray:
     """sum_n [x_n]x S_n (3, 3), by one matrix product."""
-    T = (x @ S.T)[:, _FULL]  # T[c, k, j] = sum_n x_c S_kj
+    T = _gram(x, S)[:, _FULL]  # T[c, k, j] = sum_n x_c S_kj
     return -np.einsum("ikc,ckj->ij", _EPS, T)
 
 
@@ -235,18 +269,18 @@ class PoseTerms:
 
 def pose_terms(data: PairData, R: np.ndarray, ws: _Workspace) -> PoseTerms:
     """J_red(R) = J(R, t(R)) (centred frame), filling ws.s, U, W, e, p."""
-    np.matmul(R, data.r, out=ws.s)
-    np.matmul(la.congruence_matrix(R), data.V, out=ws.U)
+    _apply(R, data.r, ws.s)
+    _apply(la.congruence_matrix(R), data.V, ws.U)
     np.add(data.Vp, ws.U, out=ws.Sigma)
     _inverse_into(ws.Sigma, ws.W, ws.tmp)
     np.subtract(data.rp, ws.s, out=ws.d)
     W_sum = ws.W.sum(axis=1)[_FULL]
-    G = ws.W @ ws.d.T  # G[k, j] = sum_a W_k d_j
+    G = _gram(ws.W, ws.d)  # G[k, j] = sum_a W_k d_j
     b = G[_FULL, np.arange(3)].sum(axis=1)  # sum_a W_a d_a
     t = np.linalg.solve(W_sum, b)  # t(R)
     np.subtract(ws.d, t[:, None], out=ws.e)
     _matvec_into(ws.W, ws.e, ws.p, ws.tmp[0])
-    J = 0.5 * float(np.vdot(ws.p, ws.e))  # eq. (7) with t = t(R)
+    J = 0.5 * _dot(ws.p, ws.e)  # eq. (7) with t = t(R)
     return PoseTerms(J, t, W_sum)
 
 
@@ -255,7 +289,7 @@ def gradient(ws: _Workspace):
     G = sum_a p_a v_a^T, with ws.v = s + U p."""
     _matvec_into(ws.U, ws.p, ws.v, ws.tmp[0])
     ws.v += ws.s
-    G = ws.p @ ws.v.T
+    G = _gram(ws.p, ws.v)
     return np.array([G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0]]), G
 
 
@@ -281,7 +315,7 @@ def hessian(terms: PoseTerms, ws: _Workspace, G: np.ndarray) -> np.ndarray:
     C[2, 0] -= v[1]
     C[2, 1] += v[0]
     np.einsum("ikn,kjn->ijn", ws.W[_FULL], C, out=P)  # P = W C = dp/dw
-    H = C[0] @ P[0].T + C[1] @ P[1].T + C[2] @ P[2].T  # sum C^T W C
+    H = _gram(C[0], P[0]) + _gram(C[1], P[1]) + _gram(C[2], P[2])  # sum C^T W C
     H -= 0.5 * (G + G.T)  # - sym(sum p v^T)
     H += np.trace(G) * np.eye(3)  # + (sum p . v) I
     H -= _skew_congruence(p, U, ws)  # - sum [p]x^T U [p]x
@@ -375,7 +409,7 @@ def _centred(data: PairData):
 
 def _initial_rotation(centred: PairData, initial):
     if initial is None or (isinstance(initial, str) and initial == "svd"):
-        return _svd_R(centred.r, centred.rp), "svd"
+        return _svd_start(centred), "svd"
     if isinstance(initial, str):
         if initial == "fns":
             return _fns_start(centred), "fns on centred points"
@@ -385,6 +419,14 @@ def _initial_rotation(centred: PairData, initial):
     elif np.shape(initial) == (4, 4):
         initial = np.asarray(initial, dtype=float)[:3, :3]
     return as_rotation_matrix(initial, "initial"), "given"
+
+
+def _svd_start(centred: PairData) -> np.ndarray:
+    """The SVD estimate on the centred points (as _svd._svd_R, eq. 51-53, with
+    the blockwise product)."""
+    U, _, Vt = np.linalg.svd(_gram(centred.rp, centred.r))  # eq. (51)-(52)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    return U @ D @ Vt  # eq. (53)
 
 
 def _fns_start(centred: PairData) -> np.ndarray:
@@ -505,7 +547,7 @@ def _solve(centred, c, cp, R0, how, tol, max_iter) -> PoseEstimate:
             R, terms, converged = R2, terms2, True
         else:
             terms = pose_terms(centred, R, ws)  # ws back at the first result
-    _raise_if_singular(centred.Vp + la.congruence_matrix(R) @ centred.V)  # the validation's test, at the estimate
+    _raise_if_singular(centred.Vp + _apply(la.congruence_matrix(R), centred.V, np.empty(centred.V.shape)))  # at the estimate
     cov, note = _covariance(terms, ws, R, c)
     if note:
         notes.append(note)
