@@ -532,7 +532,15 @@ def pose_ml(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-10, max
         raise ValueError(str(exc)) from None
 
 
-def _solve(centred, c, cp, R0, how, tol, max_iter) -> PoseEstimate:
+def solve_centred(centred: PairData, *, tol: float = 1e-10, max_iter: int = 100):
+    """The exact ML pose of validated pairs already centred on their
+    centroids (the collinearity check done): (R, t_c, converged) with
+    r'_a - c' = R (r_a - c) + t_c. For :func:`gtsam_rotfit.fit_pose`'s start."""
+    est = _solve(centred, np.zeros(3), np.zeros(3), _svd_start(centred), "svd", tol, max_iter, covariance=False)
+    return np.array(est.R), np.array(est.t), est.converged
+
+
+def _solve(centred, c, cp, R0, how, tol, max_iter, covariance: bool = True) -> PoseEstimate:
     ws = _Workspace(centred.n)
     R, terms, iters, converged, why = _newton(centred, R0, tol, max_iter, ws)
     notes = [f"Newton from {how}: {'converged' if converged else 'did not converge'} in {iters} iterations"
@@ -548,7 +556,7 @@ def _solve(centred, c, cp, R0, how, tol, max_iter) -> PoseEstimate:
         else:
             terms = pose_terms(centred, R, ws)  # ws back at the first result
     _raise_if_singular(centred.Vp + _apply(la.congruence_matrix(R), centred.V, np.empty(centred.V.shape)))  # at the estimate
-    cov, note = _covariance(terms, ws, R, c)
+    cov, note = _covariance(terms, ws, R, c) if covariance else (None, "")
     if note:
         notes.append(note)
         converged = False

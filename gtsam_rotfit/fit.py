@@ -197,13 +197,33 @@ def _cholesky_fails(graph, value) -> bool:
 def stationarity(graph, values) -> tuple[float, gtsam.VectorValues]:
     """The Gauss-Newton step delta at ``values`` and its size in standard
     deviations, sqrt(delta^T H delta) = sqrt(-g^T delta) (no cancellation)."""
+    s, delta, _ = _stationarity(graph, values)
+    return s, delta
+
+
+def _stationarity(graph, values):
+    """:func:`stationarity` and the linearized graph it came from."""
     gfg = graph.linearize(values)
     try:
         delta = _gaussian_optimize(gfg)
     except RuntimeError:  # indeterminate system: no step, not stationary
-        return float("inf"), None
+        return float("inf"), None, gfg
     g0 = gfg.gradientAtZero()
-    return float(np.sqrt(max(-g0.dot(delta), 0.0))) + 0.0, delta  # + 0.0: no "-0"
+    return float(np.sqrt(max(-g0.dot(delta), 0.0))) + 0.0, delta, gfg  # + 0.0: no "-0"
+
+
+def _covariance_of(gfg):
+    """The marginal covariance of the one key from a linearization at the
+    estimate: H^-1 with H = A^T A (what gtsam.Marginals computes for a graph
+    of one variable, to round-off), or None where H is not safely positive
+    definite (eigenvalue ratio below _JACOBIAN_RTOL^2: Marginals' own
+    Cholesky, or the Jacobian's SVD, decides then)."""
+    H, _ = gfg.hessian()
+    w, U = np.linalg.eigh(H)
+    if not (np.isfinite(w).all() and w[0] > _JACOBIAN_RTOL**2 * w[-1]):
+        return None
+    C = (U / w) @ U.T
+    return 0.5 * (C + C.T)
 
 
 def roundoff_floor(data: PairData, R: np.ndarray, t=None, weights=None) -> tuple[float, float]:
@@ -267,50 +287,79 @@ def roundoff_floor(data: PairData, R: np.ndarray, t=None, weights=None) -> tuple
     return floor, J_slack
 
 
+def _lam_max(S: np.ndarray) -> np.ndarray:
+    """Largest eigenvalue of each symmetric 3x3 (6, N), closed form (the
+    trigonometric solution of the characteristic cubic; accurate to ~1e-15
+    relative for the largest eigenvalue, which is all the floor needs)."""
+    xx, yy, zz, xy, xz, yz = S
+    q = (xx + yy + zz) / 3.0
+    a, b, c = xx - q, yy - q, zz - q
+    p = np.sqrt((a * a + b * b + c * c + 2.0 * (xy * xy + xz * xz + yz * yz)) / 6.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        det = a * (b * c - yz * yz) - xy * (xy * c - yz * xz) + xz * (xy * yz - b * xz)
+        cos3 = np.where(p > 0, np.clip(det / (2.0 * p**3), -1.0, 1.0), 0.0)
+    return q + 2.0 * p * np.cos(np.arccos(cos3) / 3.0)
+
+
+def _information(x: np.ndarray, S: np.ndarray, pose: bool) -> np.ndarray:
+    """sum_a D_a^T S_a D_a with D_a = [[x_a]x] (rotation) or [[x_a]x, -I]
+    (pose), for a symmetric stack S (6, N)."""
+    F_ww = la.skew_congruence_sum(x, S)
+    if not pose:
+        return F_ww
+    Sf = S[la._FULL]
+    F_wt = np.stack([la.cross_sum(x, Sf[:, j]) for j in range(3)], axis=1)  # sum [x]x S
+    return np.block([[F_ww, F_wt], [F_wt.T, S.sum(axis=1)[la._FULL]]])
+
+
 def _roundoff_floor(data, R, t, weights):
+    # structure-of-arrays form of the docstring's model (as fast as one
+    # evaluation of the cost; the (N, 3, 3) form took 4x the whole pose
+    # estimate at N = 1e4)
     eps = np.finfo(float).eps
     R = np.asarray(R, dtype=float)
-    r, rp = data.r.T, data.rp.T
-    S = la.from_sym6(data.Vp) + np.einsum("ij,njk,lk->nil", R, la.from_sym6(data.V), R)
-    s = r @ R.T
-    e = rp - s if t is None else rp - s - np.asarray(t, dtype=float)
-    Si = np.linalg.inv(S)
-    p = np.einsum("nij,nj->ni", Si, e)
-    lam_max = np.linalg.eigvalsh(S)[:, -1]
-    nrm = np.linalg.norm
-    t_size = 0.0 if t is None else float(nrm(t))
-    c = eps * (nrm(r, axis=1) + nrm(rp, axis=1) + t_size + lam_max * nrm(p, axis=1))
+    Sigma = data.Vp + la.congruence_matrix(R) @ data.V
+    s = R @ data.r
+    e = data.rp - s if t is None else data.rp - s - np.asarray(t, dtype=float)[:, None]
+    W, _ = la.inv(Sigma)
+    p = la.matvec(W, e)
+    t_size = 0.0 if t is None else float(np.linalg.norm(t))
+    norm = lambda v: np.sqrt(np.einsum("in,in->n", v, v))  # noqa: E731
+    p_size = norm(p)
+    c = eps * (norm(data.r) + norm(data.rp) + t_size + _lam_max(Sigma) * p_size)
     w = np.ones(data.n) if weights is None else np.asarray(weights, dtype=float)
-    K = np.zeros((data.n, 3, 3))  # [R r_a]x = -d(R r_a)/dw for a left increment w (the sign does not matter)
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -s[:, 2], s[:, 1], -s[:, 0]
-    K -= np.swapaxes(K, 1, 2)
-    D = K if t is None else np.concatenate([K, np.broadcast_to(-np.eye(3), K.shape)], axis=2)
-    SiD = np.einsum("nij,njk->nik", Si, D)
-    H = np.einsum("n,nji,njk->ik", w, D, SiD)
-    G = np.einsum("n,nji,njk->ik", w**2 * c**2 / 3.0, SiD, SiD)
+    # D^T Sigma^-1 (c^2 / 3 I) Sigma^-1 D: the information with W^2 c^2 / 3 for W
+    Wf = W[la._FULL]
+    W2 = np.stack([np.einsum("kn,kn->n", Wf[i], Wf[:, j]) for i, j in la.SYM_INDEX])
+    W2 *= w * w * c * c / 3.0
+    H = _information(s, W * w, t is not None)
+    G = _information(s, W2, t is not None)
     floor = float(np.sqrt(max(np.trace(np.linalg.solve(H, G)), 0.0)))
-    return floor, float(np.sum(w * nrm(p, axis=1) * c))
+    return floor, float(np.sum(w * p_size * c))
 
 
 def _polish(graph, values, floor_of, trust: float = 0.0):
     """Gauss-Newton steps from the LM result while they do not raise the
     error beyond its round-off (steps below ``trust`` standard deviations are
     taken regardless), until the step is below _POLISH_TOL or the round-off
-    floor. Returns (values, s, steps, floor)."""
-    s, delta = stationarity(graph, values)
+    floor. Returns (values, s, steps, floor, gfg), gfg the linearization at
+    the returned values."""
+    s, delta, gfg = _stationarity(graph, values)
     floor, J_slack = floor_of(values)
     steps = 0
+    J0 = None
     while np.isfinite(s) and s > max(_POLISH_TOL, _FLOOR_FACTOR * floor) and steps < _MAX_POLISH:
         cand = values.retract(delta)
-        J0, J1 = graph.error(values), graph.error(cand)
+        J0 = graph.error(values) if J0 is None else J0
+        J1 = graph.error(cand)
         # accept a decrease, or a change within the round-off of J (at least
         # a few ulps of each of its positive terms), or a step below `trust`
         if not (J1 <= J0 + max(_FLOOR_FACTOR * J_slack, 1e-13 * abs(J0)) or s <= trust):
             break
-        values, steps = cand, steps + 1
-        s, delta = stationarity(graph, values)
+        values, steps, J0 = cand, steps + 1, J1
+        s, delta, gfg = _stationarity(graph, values)
         floor, J_slack = floor_of(values)
-    return values, s, steps, floor
+    return values, s, steps, floor, gfg
 
 
 # For points far from the origin the error J cannot resolve a Gauss-Newton
@@ -325,15 +374,28 @@ def _polish(graph, values, floor_of, trust: float = 0.0):
 _FAR_POLISH_TRUST = 1e-3
 
 
-def _optimize(graph, initial_value, lm, floor_of, trust: float = 0.0):
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, _values(initial_value), lm)
-    values = opt.optimize()
-    iters = int(opt.iterations())
-    if iters >= lm.getMaxIterations():  # respect the iteration budget: no polish
+def _optimize(graph, initial_value, lm, floor_of, trust: float = 0.0, at_optimum: bool = False):
+    """LM (and the polish) from ``initial_value``. Returns (values, iterations,
+    s, polish steps, floor, gfg), gfg the linearization at the returned
+    values (None when LM used its whole budget).
+
+    With ``at_optimum`` (the start is a numpy ML estimate: fns, pose_ml, or
+    an LM result of the same graph) LM only verifies: one linearization
+    there, and when its Gauss-Newton step is already below
+    STATIONARITY_TOL, or the round-off floor, the start is returned with 0
+    iterations; otherwise LM runs from it as from any start."""
+    if at_optimum:
+        values = _values(initial_value)
+        s, _, gfg = _stationarity(graph, values)
+        floor = floor_of(values)[0]
+        if s <= max(STATIONARITY_TOL, _FLOOR_FACTOR * floor):
+            return values, 0, s, 0, floor, gfg
+    values, iters = lm.run(graph, initial_value)
+    if iters >= lm.params.getMaxIterations():  # respect the iteration budget: no polish
         s, _ = stationarity(graph, values)
-        return values, iters, s, 0, floor_of(values)[0]
-    values, s, steps, floor = _polish(graph, values, floor_of, trust)
-    return values, iters, s, steps, floor
+        return values, iters, s, 0, floor_of(values)[0], None
+    values, s, steps, floor, gfg = _polish(graph, values, floor_of, trust)
+    return values, iters, s, steps, floor, gfg
 
 
 def _gtsam_failure(exc: Exception) -> str:
@@ -352,7 +414,14 @@ def _gtsam_failure(exc: Exception) -> str:
 _JACOBIAN_RTOL = 1e-13
 
 
-def _marginal(graph, values):
+def _marginal(graph, values, gfg=None):
+    """The marginal covariance of the key at ``values`` and a note; from
+    ``gfg`` (a linearization at ``values``) when given and well-conditioned,
+    else by gtsam.Marginals (one more linearization)."""
+    if gfg is not None:
+        C = _covariance_of(gfg)
+        if C is not None:
+            return C, ""
     try:
         return gtsam.Marginals(graph, values).marginalCovariance(_KEY), ""
     except RuntimeError as exc:
@@ -448,13 +517,36 @@ def _kernel_weights(kernel, problem: _Problem):
     return w
 
 
-def _solve(problem: _Problem, x0, robust, lm, min_pairs: int):
-    """Returns (x, cost, iterations, converged, covariance, message, inliers, method)."""
-    with _LinearSolver(lm, _cholesky_fails(_graph([problem.base]), x0)):
-        return _solve_with(problem, x0, robust, lm, min_pairs)
+class _LM:
+    """GTSAM's Levenberg-Marquardt for one fit: its parameters, with the
+    multifrontal QR solver for the LM runs where GTSAM's Cholesky rejects the
+    linearized system at the fit's start x0 (see _gaussian_optimize); that
+    takes a linearization, done at the first LM run (a fit that LM only
+    verifies needs none)."""
+
+    def __init__(self, params: gtsam.LevenbergMarquardtParams, problem, x0):
+        self.params = params
+        self._problem, self._x0 = problem, x0
+        self._qr = None
+
+    def run(self, graph, x):
+        if self._qr is None:
+            self._qr = _cholesky_fails(_graph([self._problem.base]), self._x0)
+        with _LinearSolver(self.params, self._qr):
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, _values(x), self.params)
+            values = opt.optimize()
+            return values, int(opt.iterations())
 
 
-def _solve_with(problem: _Problem, x0, robust, lm, min_pairs: int):
+def _solve(problem: _Problem, x0, robust, lm, min_pairs: int, at_optimum: bool = False):
+    """Returns (x, cost, iterations, converged, covariance, message, inliers, method).
+
+    ``at_optimum``: x0 is the numpy ML estimate (fns, pose_ml), so that
+    without a robust option LM only verifies it (:func:`_optimize`)."""
+    return _solve_with(problem, x0, robust, _LM(lm, problem, x0), min_pairs, at_optimum)
+
+
+def _solve_with(problem: _Problem, x0, robust, lm: _LM, min_pairs: int, at_optimum: bool = False):
     # (the pose is solved around the centroids, where the same holds at low
     # noise: e.g. 1e-5 relative noise, LM stopping 5e-6 sd short)
     trust = _FAR_POLISH_TRUST if problem.pose or far_from_origin(problem.data) else 0.0
@@ -463,23 +555,26 @@ def _solve_with(problem: _Problem, x0, robust, lm, min_pairs: int):
     inliers = None
     if mode is None:
         graph = _graph([problem.base])
-        values, iters, s, steps, floor = _optimize(graph, x0, lm, problem.floor_of(), trust)
+        values, iters, s, steps, floor, gfg = _optimize(graph, x0, lm, problem.floor_of(), trust, at_optimum)
         converged = True
         method = "gtsam-lm"
     elif isinstance(mode, GncTlsParams):
         total = [0]
 
-        def solve(w, x):
+        def solve(w, x, at_opt=False):
             g = _graph([problem.base.with_weights(w)])
-            vals, it, _, _, _ = _optimize(g, x, lm, problem.floor_of(w), trust)
+            vals, it, _, _, _, _ = _optimize(g, x, lm, problem.floor_of(w), trust, at_opt)
             total[0] += it
             return problem.get(vals)
 
-        x_ls = solve(np.ones(problem.data.n), x0)
+        x_ls = solve(np.ones(problem.data.n), x0, at_optimum)
         res = gnc_tls(solve, problem.distances, x_ls, problem.data.n, mode, min_pairs)
         w_in = res.inliers.astype(float)
         graph = _graph([problem.base.with_weights(w_in)])
-        values, iters, s, steps, floor = _optimize(graph, res.state, lm, problem.floor_of(w_in), trust)
+        # res.state is already LM's optimum for these weights (gnc_tls re-solves
+        # with them last): LM only verifies it
+        values, iters, s, steps, floor, gfg = _optimize(graph, res.state, lm, problem.floor_of(w_in), trust,
+                                                        at_optimum=res.final_solved)
         iters += total[0]
         converged = res.converged
         inliers = res.inliers
@@ -487,7 +582,8 @@ def _solve_with(problem: _Problem, x0, robust, lm, min_pairs: int):
         method = "gtsam-lm+gnc-tls"
     else:
         graph = _graph(problem.pair_factors(mode))
-        values, iters, s, steps, floor = _optimize(graph, x0, lm, problem.floor_of(_kernel_weights(mode, problem)), trust)
+        values, iters, s, steps, floor, gfg = _optimize(graph, x0, lm, problem.floor_of(_kernel_weights(mode, problem)),
+                                                        trust)
         converged = True
         method = "gtsam-lm+robust"
         x = problem.get(values)
@@ -522,7 +618,7 @@ def _solve_with(problem: _Problem, x0, robust, lm, min_pairs: int):
                 "or misstated covariances"
             )
     # (for GNC, iters sums the inner solves and says nothing about the budget)
-    hit_max = iters >= lm.getMaxIterations() and not isinstance(mode, GncTlsParams)
+    hit_max = iters >= lm.params.getMaxIterations() and not isinstance(mode, GncTlsParams)
     floor_tol = _FLOOR_FACTOR * floor
     at_floor = np.isfinite(s) and _POLISH_TOL < s <= floor_tol
     notes.insert(0, f"LM: {iters} iterations{' (the maximum)' if hit_max else ''}, "
@@ -531,17 +627,18 @@ def _solve_with(problem: _Problem, x0, robust, lm, min_pairs: int):
     # (far from the origin the dense information may be too ill-conditioned
     # for roundoff_floor: _far_rotation_floor bounds the step's round-off there)
     tol = max(STATIONARITY_TOL, floor_tol, _far_rotation_floor(problem, problem.get(values)))
-    if not (s <= tol and np.isfinite(graph.error(values))):
+    J = graph.error(values)
+    if not (s <= tol and np.isfinite(J)):
         converged = False
         why = "the linearized system is indeterminate" if not np.isfinite(s) else (
             f"the Gauss-Newton step is {s:.3g} > {tol:.3g} standard deviations"
             + (" (the round-off floor of these data)" if floor_tol > STATIONARITY_TOL else ""))
         notes.append(f"not stationary: {why}")
-    cov, note = _marginal(graph, values)
+    cov, note = _marginal(graph, values, gfg)
     message = "; ".join(notes) + note
     if not converged:
         warnings.warn(f"{message}; the result may be inaccurate", ConvergenceWarning, stacklevel=3)
-    return problem.get(values), graph.error(values), iters, converged, cov, message, inliers, method
+    return problem.get(values), J, iters, converged, cov, message, inliers, method
 
 
 def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None) -> RotationEstimate:
@@ -611,7 +708,9 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
     else:
         R0 = as_rotation_matrix(initial, "initial")
     problem = _Problem(data, pose=False)
-    rot, J, iters, conv, C, msg, inl, method = _solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3)
+    # from the FNS optimum LM only verifies (one linearization) unless a robust option is on
+    rot, J, iters, conv, C, msg, inl, method = _solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3,
+                                                      at_optimum=initial is None)
     R = rot.matrix()
     from ._fns import rotation_note
 
@@ -700,7 +799,8 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     .. math:: \frac12 \sum_a e_a^T (V_0[r'_a] + R V_0[r_a] R^T)^{-1} e_a, \qquad e_a = r'_a - R r_a - t,
 
     jointly in R and t with :class:`~gtsam_rotfit.PosePointSetFactor`, from the
-    centroid + FNS start (:func:`centroid_pose`).
+    numpy exact-ML pose (:func:`~gtsam_rotfit.pose_ml`), which LM then only
+    verifies (one linearization) unless a robust option is on.
 
     Parameters
     ----------
@@ -732,7 +832,12 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     lm = _lm_params(params)
     _robust_mode(robust)
     if initial is None:
-        R0, t0 = centroid_pose(centred.r.T, centred.rp.T, cov, cov_prime)
+        # the exact ML pose in numpy (pose_ml) on the same centred pairs
+        from ._pose_ml import solve_centred
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)  # a start only; LM decides
+            R0, t0, _ = solve_centred(centred)
     elif isinstance(initial, gtsam.Pose3):
         R0, t0 = initial.rotation().matrix(), pose_to_centred(initial.rotation().matrix(),
                                                                np.asarray(initial.translation(), float), c, cp)
@@ -744,7 +849,7 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
         t0 = pose_to_centred(R0, a[:3, 3], c, cp)
     problem = _Problem(centred, pose=True)
     T, J, iters, conv, C, msg, inl, method = _solve(problem, gtsam.Pose3(gtsam.Rot3(R0), t0), robust, lm,
-                                                    min_pairs=3)
+                                                    min_pairs=3, at_optimum=initial is None)
     R, t, C = pose_from_centred(T.rotation().matrix(), np.asarray(T.translation()), C, c, cp)
     return PoseEstimate(R=R, t=t, cost=J, iterations=iters, converged=conv, method=method, covariance=C,
                         message=msg, inliers=inl)

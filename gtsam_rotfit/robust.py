@@ -97,12 +97,16 @@ def tls_weights(d2: np.ndarray, mu: float, c2: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class GncResult:
+    """``final_solved``: ``state`` is the solution of ``solve`` with exactly
+    the binary weights of ``inliers`` (so a caller need not solve it again)."""
+
     state: object
     weights: np.ndarray
     inliers: np.ndarray
     iterations: int
     converged: bool
     message: str
+    final_solved: bool = False
 
 
 def gnc_tls(solve: Callable, distances: Callable, state, n: int, params: GncTlsParams, min_inliers: int) -> GncResult:
@@ -134,19 +138,22 @@ def gnc_tls(solve: Callable, distances: Callable, state, n: int, params: GncTlsP
     d2max = float(d2.max())
     if 2.0 * d2max <= c2:  # all pairs are inliers at the least-squares solution
         w = np.ones(n)
-        return GncResult(state, w, np.ones(n, bool), 0, True, "gnc-tls: all pairs within the threshold at the start")
+        return GncResult(state, w, np.ones(n, bool), 0, True, "gnc-tls: all pairs within the threshold at the start",
+                         final_solved=True)
     mu = c2 / (2.0 * d2max - c2)  # Yang et al., Remark 5
     w = np.ones(n)
     prev_cost = float(np.dot(w, d2))
     converged = False
     reason = f"no convergence in {params.max_iterations} iterations"
     it = 0
+    solved_with = None  # the weights of the last solve
     for it in range(1, int(params.max_iterations) + 1):
         w = tls_weights(d2, mu, c2)  # Yang et al., eq. (14)
         if int(np.count_nonzero(w > 0.0)) < min_inliers:
             reason = f"fewer than {min_inliers} pairs left with non-zero weight at iteration {it}"
             break
         state = solve(w, state)
+        solved_with = w
         d2 = distances(state)
         cost = float(np.dot(w, d2))
         if np.all(np.minimum(w, 1.0 - w) <= params.weights_tol):
@@ -158,10 +165,16 @@ def gnc_tls(solve: Callable, distances: Callable, state, n: int, params: GncTlsP
         prev_cost = cost
         mu *= params.mu_step
     inliers = w > 0.5
+    final_solved = False
     if np.count_nonzero(inliers) >= min_inliers:
-        state = solve(inliers.astype(float), state)
+        binary = inliers.astype(float)
+        # (the last solve of the loop already used exactly these weights when
+        # they came out binary: no second solve of the same problem)
+        if not (it >= 1 and solved_with is not None and np.array_equal(solved_with, binary)):
+            state = solve(binary, state)
+        final_solved = True
     else:
         converged = False
     return GncResult(state, w, inliers, it, converged,
                      f"gnc-tls: {reason}; {int(np.count_nonzero(~inliers))} of {n} pairs judged outliers "
-                     f"(threshold d^2 > {c2:.4g})")
+                     f"(threshold d^2 > {c2:.4g})", final_solved)
