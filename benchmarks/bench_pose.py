@@ -18,7 +18,7 @@ Timed (median wall and CPU time over ``--repeats`` on one draw, validation
 and the covariance of the estimate included, as a user calls them; GICP
 without building its PointClouds):
 
-- ``pose_ml``: the numpy exact-ML pose (gtsam_rotfit._pose_ml);
+- ``pose_ml``: the numpy exact-ML pose (gtsam_rotfit.estimators.pose);
 - ``fit_pose``: GTSAM Levenberg-Marquardt on PosePointSetFactor + Marginals;
 - Open3D GICP: ``TransformationEstimationForGeneralizedICP.compute_transformation``
   with the known correspondences and the same per-point covariances
@@ -52,7 +52,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 import gtsam_rotfit as gr
-from gtsam_rotfit._pose_ml import pose_ml
+from gtsam_rotfit import pose_ml
 
 sys.path.insert(0, os.path.dirname(__file__))
 from einsum_fns import einsum_fns  # noqa: E402

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import gtsam_rotfit as gr
-from gtsam_rotfit.robust import tls_weights
+from gtsam_rotfit.factors.robust import tls_weights
 
 try:
     from .test_factors_common import Scene, angle, with_outliers
@@ -172,7 +172,7 @@ def test_cauchy_kernel_clean_fit_is_not_flagged(f):
     fit is a clean success."""
     from scipy.stats import chi2
 
-    from gtsam_rotfit.fit import kept_chi_square_range
+    from gtsam_rotfit.factors.robust import kept_chi_square_range
 
     rng = np.random.default_rng(700)
     r, rp, V, Vp = Scene(rng, N, angle_deg=40.0).data(rng)

@@ -28,10 +28,10 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 import gtsam_rotfit as gr
-from gtsam_rotfit import _linalg as la
-from gtsam_rotfit import _pose_ml as pm
-from gtsam_rotfit._pose_ml import pose_ml
-from gtsam_rotfit._validation import validate_pairs
+from gtsam_rotfit.core import linalg as la
+from gtsam_rotfit.estimators import pose as pm
+from gtsam_rotfit import pose_ml
+from gtsam_rotfit.core.validation import validate_pairs
 
 from helpers import angle_between, make_problem, rotation_about
 from reliability_helpers import ml_points_pose

@@ -24,7 +24,8 @@ from hypothesis import event, given
 from hypothesis import strategies as st
 
 import gtsam_rotfit as gr
-from gtsam_rotfit._pose_ml import _FLOOR_SD, pose_ml
+from gtsam_rotfit import pose_ml
+from gtsam_rotfit.estimators.pose import _FLOOR_SD
 
 from reliability_helpers import EPS, angle_between, full_covs, make_hard_problem, ml_points_pose, roundoff_floor
 from test_reliability_properties import _describe, _settings, hard_problems

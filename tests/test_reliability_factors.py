@@ -39,7 +39,8 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 import gtsam_rotfit as gr
-from gtsam_rotfit.fit import STATIONARITY_TOL
+from gtsam_rotfit.factors import lm as fit_lm
+from gtsam_rotfit.factors.fit import STATIONARITY_TOL
 
 from reliability_helpers import (
     EPS,
@@ -391,7 +392,8 @@ def test_missing_key_and_wrong_key_types(mixed):
     g.add(gr.PointSetFactor(gtsam.symbol("R", 0), r, r, I3, I3))
     with pytest.raises(KeyError, match="Rot3 at key R0 for PointSetFactor"):
         gtsam.LevenbergMarquardtOptimizer(g, gtsam.Values()).optimize()
-    for bad in ["R0", 1.0, gtsam.Symbol("R", 0), None, True]:
+    # (gtsam.Symbol objects are keys since issue 10: tests/test_factors_validation.py)
+    for bad in ["R0", 1.0, None, True]:
         with pytest.raises(TypeError, match="Expected `key` to be an integer gtsam key"):
             gr.PointSetFactor(bad, r, r, I3, I3)
     with pytest.raises(TypeError, match="Expected `key_j` to be an integer gtsam key"):
@@ -420,7 +422,7 @@ def test_polish_stops_at_the_round_off_floor_and_says_so():
     est, cw = _run(gr.fit_pose, p["r"], rp, p["V"], p["Vp"])
     assert est.converged and not cw
     steps = int(est.message.split(" Gauss-Newton polish steps")[0].rsplit(" ", 1)[-1])
-    assert steps < gr.fit._MAX_POLISH, est.message
+    assert steps < fit_lm._MAX_POLISH, est.message
     check_fit_pose(dict(_ISSUE9_POSE, seed=1), describe=False)
 
 
@@ -436,8 +438,8 @@ def test_stationarity_floor_matches_the_measured_round_off():
     unit constants -- the polish stops at 10 x floor, so an underestimate
     beyond that would stall it), and at least floor / 10 (an overestimate
     would stop the polish early)."""
-    from gtsam_rotfit._validation import validate_pairs
-    from gtsam_rotfit.fit import roundoff_floor, stationarity
+    from gtsam_rotfit.core.validation import validate_pairs
+    from gtsam_rotfit.factors.lm import roundoff_floor, stationarity
 
     p, rp, t = _issue9_pose_problem()
     est, _ = _run(gr.fit_pose, p["r"], rp, p["V"], p["Vp"])

@@ -3,18 +3,18 @@
 Everything here works on length-N rows, one row per coordinate, in the
 f0-scaled coordinates of the paper (eq. 35): an image point is
 x = (x/f0, y/f0, 1). The public wrappers, validation and units live in
-:mod:`gtsam_rotfit.stereo`; the symbols are those of its module docstring.
+:mod:`gtsam_rotfit.stereo.triangulation`; the symbols are those of its module docstring.
 
 Per point this costs a few hundred element-wise operations on contiguous
 length-N arrays and no (N, 3, 3) ``matmul``/``inv``, which numpy runs an order
-of magnitude slower on small stacked matrices (see :mod:`._linalg`).
+of magnitude slower on small stacked matrices (see :mod:`gtsam_rotfit.core.linalg`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from . import _linalg as la
+from ..core import linalg as la
 
 def correct(F: np.ndarray, obs: np.ndarray, tol: float, max_iter: int, W: np.ndarray | None = None):
     """Optimal correction (Kanatani, Sugaya, Niitsuma, BMVC 2008), all points at once.
@@ -197,7 +197,7 @@ def _outer6(v) -> np.ndarray:
 
 def sandwich(S: np.ndarray, M: np.ndarray) -> np.ndarray:
     """S M S for symmetric stacks S, M in sym6 layout -> (6, N)."""
-    F = la._FULL
+    F = la.FULL_INDEX
     T = [[sum(S[F[i, k]] * M[F[k, j]] for k in range(3)) for j in range(3)] for i in range(3)]
     return np.stack([sum(T[i][k] * S[F[k, j]] for k in range(3)) for i, j in la.SYM_INDEX])
 

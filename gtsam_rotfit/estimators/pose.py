@@ -16,7 +16,7 @@ Everything runs on the pairs centred on their centroids (c, c'), where the
 cost is the same function of R (the translation absorbs the shift:
 t = t_c + c' - R c) and far-from-origin coordinates lose no digits.
 
-Symbols (as in :mod:`gtsam_rotfit._cost`; left perturbation R -> Exp(w) R,
+Symbols (as in :mod:`.cost`; left perturbation R -> Exp(w) R,
 t held fixed unless said otherwise):
 
 ==========  ===============================================================
@@ -40,6 +40,8 @@ Sigma = Sigma_0 + (K U - U K) + (K^2 U - 2 K U K + U K^2) / 2, and
 second order in w gives (1/2) w^T H_ww w with the terms above ((K U - U K) p
 = (U [p]x - [U p]x) w, p^T K^2 x = w^T (p x^T - (p . x) I) w).
 
+The derivation in full: ``docs/derivations.md`` (the exact-ML pose).
+
 Reduced cost: dJ/dt = -sum_a p_a vanishes at t = t(R), so by the envelope
 theorem the gradient of J_red is g evaluated at t(R); its Hessian is the
 Schur complement H_ww - H_tw^T H_tt^-1 H_tw (differentiate
@@ -47,7 +49,7 @@ g(w, t(w)) with dt/dw = -H_tt^-1 H_tw).
 
 Covariance: the Fisher information of (w, tau) (t -> t + tau) is
 sum_a D_a^T W_a D_a with D_a = ([m_a]x, -I) and m_a = (r'_a - t + R r_a) / 2,
-the midpoint estimate of the true R X_a (as :func:`gtsam_rotfit._cost.fisher_left`
+the midpoint estimate of the true R X_a (as :func:`.cost.fisher_left`
 for the rotation); it is inverted by blocks and mapped to GTSAM's Pose3
 tangent xi = (omega, v), T -> T Exp(xi), of the caller's frame:
 omega = R^T w, v = R^T tau + [c]x omega (t = t_c + c' - R c).
@@ -65,23 +67,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _linalg as la
-from ._cost import INFO_RTOL
-from ._fns import _check_params
-from ._rotation import expmap, skew
-from ._validation import SINGULAR_RTOL, PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
-from .exceptions import ConvergenceWarning
-from .pose_estimate import PoseEstimate
+from ..core import linalg as la
+from ..core.exceptions import ConvergenceWarning
+from ..core.results import PoseEstimate
+from ..core.rotation import expmap, skew
+from ..core.validation import SINGULAR_RTOL, PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
+from .cost import INFO_RTOL
+from .iteration import check_params
 
 __all__ = ["pose_ml"]
 
 # Longest rotation tried in one step (rad), well inside the injectivity
-# radius pi of Exp (see _newton._MAX_STEP for the failure this prevents).
+# radius pi of Exp (see newton._MAX_STEP for the failure this prevents).
 _MAX_STEP = np.pi / 4
 # Below this fraction of the rotation's standard deviation sqrt(tr H^-1) the
 # quadratic model is exact to ~1e-3 relative while the decrease it predicts
 # (< 1e-6 / 2) is below the round-off of J: the full step is taken without
-# asking J to decrease (as _newton._TRUST_FRACTION).
+# asking J to decrease (as newton._TRUST_FRACTION).
 _TRUST_FRACTION = 1e-3
 # At the round-off floor the Newton step stops shrinking before reaching
 # ``tol``; it then counts as converged when it is below this many standard
@@ -96,47 +98,7 @@ _FLOOR_SD = 1e-6
 # the cost of an iteration.
 _REUSE_STEP = 1e-3
 
-_FULL = la._FULL
-
-
-# OpenBLAS runs a matrix product on several threads once m n k exceeds
-# 65536 x 4 (and a dot product beyond 10000 elements); on a shared machine
-# waking those threads costs more than the product (measured: pose_ml at
-# N = 1e4 took 32 ms with 2 BLAS threads instead of 5 ms with one, all of it
-# in one 3N-element dot product). The products over the N pairs therefore
-# run in column blocks below that size: single-threaded, in cache, and the
-# same result to round-off.
-_BLAS_MNK = 200_000
-
-
-def _apply(K: np.ndarray, S: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """out = K S for a small K (k, m) and a stack S (m, N), blockwise."""
-    b = max(256, _BLAS_MNK // (K.shape[0] * K.shape[1]))
-    for i in range(0, S.shape[1], b):
-        np.matmul(K, S[:, i:i + b], out=out[:, i:i + b])
-    return out
-
-
-def _gram(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """sum_a A[:, a] B[:, a]^T = A B^T for stacks A (k, N), B (m, N), blockwise."""
-    n = A.shape[1]
-    b = max(256, _BLAS_MNK // (A.shape[0] * B.shape[0]))
-    if n <= b:
-        return A @ B.T
-    G = A[:, :b] @ B[:, :b].T
-    for i in range(b, n, b):
-        G += A[:, i:i + b] @ B[:, i:i + b].T
-    return G
-
-
-def _dot(a: np.ndarray, b: np.ndarray) -> float:
-    """sum of a * b over all entries (no threaded BLAS dot)."""
-    return float(np.einsum("i,i->", a.ravel(), b.ravel()))
-# Levi-Civita symbol: ([x]x)_ij = -eps_ijk x_k
-_EPS = np.zeros((3, 3, 3))
-for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-    _EPS[_i, _j, _k], _EPS[_j, _i, _k] = 1.0, -1.0
-_OUTER6 = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))  # sym6 order of x x^T
+_FULL = la.FULL_INDEX
 
 
 class _SingularPair(ValueError):
@@ -167,50 +129,12 @@ class _Workspace:
 
 
 def _inverse_into(S: np.ndarray, W: np.ndarray, tmp: np.ndarray) -> None:
-    """W = S^-1 for each symmetric positive definite 3x3 (sym6 layout) from
-    its LDL^T factors (as _linalg.inv, accurate to ~eps cond), written into W
-    with ``tmp`` (6, N) as scratch; raises _SingularPair where S is not
-    positive definite (a pivot not positive). The validation's
-    condition-number test (:func:`_raise_if_singular`) is applied once, at
-    the estimate, by the caller."""
-    xx, yy, zz, xy, xz, yz = S
-    l21, l31, d2, t, l32, d3 = tmp
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        np.divide(xy, xx, out=l21)
-        np.divide(xz, xx, out=l31)
-        np.multiply(l21, xy, out=d2)
-        np.subtract(yy, d2, out=d2)
-        np.multiply(l31, xy, out=t)
-        np.subtract(yz, t, out=t)  # l32 d2
-        np.divide(t, d2, out=l32)
-        np.multiply(l31, xz, out=d3)
-        np.subtract(zz, d3, out=d3)
-        W0, W1, W2, W3, W4, W5 = W
-        np.multiply(l32, t, out=W0)
-        d3 -= W0
-        # positive definite iff all pivots are positive (NaN: a zero pivot above)
-        if not (min(xx.min(), d2.min(), d3.min()) > 0.0):
-            _raise_if_singular(S)
-        # L^-1 = [[1, 0, 0], [-l21, 1, 0], [a, -l32, 1]], S^-1 = sum_k m_k m_k^T / d_k
-        a = l31
-        np.multiply(l21, l32, out=W0)
-        np.subtract(W0, l31, out=a)  # a = l21 l32 - l31
-        np.divide(1.0, xx, out=W0)  # i1
-        np.divide(1.0, d2, out=d2)  # i2
-        np.divide(1.0, d3, out=W2)  # i3 = W_zz
-        np.multiply(a, W2, out=W4)  # a i3 = W_xz
-        np.multiply(l32, W2, out=t)  # l32 i3
-        np.negative(t, out=W5)  # W_yz
-        np.multiply(l32, t, out=W1)
-        W1 += d2  # W_yy = i2 + l32^2 i3
-        np.multiply(a, W4, out=d3)
-        W0 += d3
-        np.multiply(l21, d2, out=d3)  # l21 i2
-        np.multiply(a, t, out=W3)
-        W3 += d3
-        np.negative(W3, out=W3)  # W_xy = -l21 i2 - a l32 i3
-        d3 *= l21
-        W0 += d3  # W_xx = i1 + l21^2 i2 + a^2 i3
+    """W = S^-1 per pair (:func:`..core.linalg.inv_into`); raises _SingularPair
+    where S is not positive definite (a pivot not positive). The
+    validation's condition-number test (:func:`_raise_if_singular`) is
+    applied once, at the estimate, by the caller."""
+    if not la.inv_into(S, W, tmp):
+        _raise_if_singular(S)
 
 
 def _raise_if_singular(S: np.ndarray) -> None:
@@ -225,36 +149,10 @@ def _raise_if_singular(S: np.ndarray) -> None:
         )
 
 
-def _matvec_into(S: np.ndarray, x: np.ndarray, out: np.ndarray, tmp: np.ndarray) -> None:
-    """out = S x per point (S sym6, x (3, N)); tmp one (N,) row."""
-    xx, yy, zz, xy, xz, yz = S
-    for row, (a, b, c) in zip(out, ((xx, xy, xz), (xy, yy, yz), (xz, yz, zz))):
-        np.multiply(a, x[0], out=row)
-        np.multiply(b, x[1], out=tmp)
-        row += tmp
-        np.multiply(c, x[2], out=tmp)
-        row += tmp
-
-
-def _outer_sum(x: np.ndarray, S: np.ndarray, ws: _Workspace) -> np.ndarray:
-    """T[c, d, a, b] = sum_n x_c x_d S_ab (3, 3, 3, 3) by one matrix product
-    of the six products x_c x_d with the six components of S."""
-    o = ws.outer
-    for k, (i, j) in enumerate(_OUTER6):
-        np.multiply(x[i], x[j], out=o[k])
-    G = _gram(o, S)  # (6, 6)
-    return G[_FULL][:, :, _FULL]
-
-
-def _skew_congruence(x: np.ndarray, S: np.ndarray, ws: _Workspace) -> np.ndarray:
-    """sum_n [x_n]x^T S_n [x_n]x (3, 3); ([x]x)_ai = -eps_aic x_c."""
-    return np.einsum("aic,bjd,cdab->ij", _EPS, _EPS, _outer_sum(x, S, ws))
-
-
 def _skew_times(x: np.ndarray, S: np.ndarray) -> np.ndarray:
-    """sum_n [x_n]x S_n (3, 3), by one matrix product."""
-    T = _gram(x, S)[:, _FULL]  # T[c, k, j] = sum_n x_c S_kj
-    return -np.einsum("ikc,ckj->ij", _EPS, T)
+    """sum_n [x_n]x S_n (3, 3), from the Gram matrix of x with S."""
+    T = la.gram(x, S)[:, _FULL]  # T[c, k, j] = sum_n x_c S_kj
+    return -np.einsum("ikc,ckj->ij", la.LEVI_CIVITA, T)
 
 
 @dataclass(frozen=True)
@@ -269,27 +167,27 @@ class PoseTerms:
 
 def pose_terms(data: PairData, R: np.ndarray, ws: _Workspace) -> PoseTerms:
     """J_red(R) = J(R, t(R)) (centred frame), filling ws.s, U, W, e, p."""
-    _apply(R, data.r, ws.s)
-    _apply(la.congruence_matrix(R), data.V, ws.U)
+    la.apply(R, data.r, ws.s)
+    la.apply(la.congruence_matrix(R), data.V, ws.U)
     np.add(data.Vp, ws.U, out=ws.Sigma)
     _inverse_into(ws.Sigma, ws.W, ws.tmp)
     np.subtract(data.rp, ws.s, out=ws.d)
     W_sum = ws.W.sum(axis=1)[_FULL]
-    G = _gram(ws.W, ws.d)  # G[k, j] = sum_a W_k d_j
+    G = la.gram(ws.W, ws.d)  # G[k, j] = sum_a W_k d_j
     b = G[_FULL, np.arange(3)].sum(axis=1)  # sum_a W_a d_a
     t = np.linalg.solve(W_sum, b)  # t(R)
     np.subtract(ws.d, t[:, None], out=ws.e)
-    _matvec_into(ws.W, ws.e, ws.p, ws.tmp[0])
-    J = 0.5 * _dot(ws.p, ws.e)  # eq. (7) with t = t(R)
+    la.matvec_into(ws.W, ws.e, ws.p, ws.tmp[0])
+    J = 0.5 * la.dot(ws.p, ws.e)  # eq. (7) with t = t(R)
     return PoseTerms(J, t, W_sum)
 
 
 def gradient(ws: _Workspace):
     """(g, G): the gradient sum_a p_a x v_a of J_red (left tangent) and
     G = sum_a p_a v_a^T, with ws.v = s + U p."""
-    _matvec_into(ws.U, ws.p, ws.v, ws.tmp[0])
+    la.matvec_into(ws.U, ws.p, ws.v, ws.tmp[0])
     ws.v += ws.s
-    G = _gram(ws.p, ws.v)
+    G = la.gram(ws.p, ws.v)
     return np.array([G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0]]), G
 
 
@@ -315,10 +213,10 @@ def hessian(terms: PoseTerms, ws: _Workspace, G: np.ndarray) -> np.ndarray:
     C[2, 0] -= v[1]
     C[2, 1] += v[0]
     np.einsum("ikn,kjn->ijn", ws.W[_FULL], C, out=P)  # P = W C = dp/dw
-    H = _gram(C[0], P[0]) + _gram(C[1], P[1]) + _gram(C[2], P[2])  # sum C^T W C
+    H = la.gram(C[0], P[0]) + la.gram(C[1], P[1]) + la.gram(C[2], P[2])  # sum C^T W C
     H -= 0.5 * (G + G.T)  # - sym(sum p v^T)
     H += np.trace(G) * np.eye(3)  # + (sum p . v) I
-    H -= _skew_congruence(p, U, ws)  # - sum [p]x^T U [p]x
+    H -= la.skew_congruence_sum(p, U, ws.outer)  # - sum [p]x^T U [p]x
     H_tw = -P.sum(axis=2)
     H -= H_tw.T @ np.linalg.solve(terms.W_sum, H_tw)  # Schur complement
     return 0.5 * (H + H.T)
@@ -328,7 +226,7 @@ def fisher(terms: PoseTerms, ws: _Workspace, m: np.ndarray) -> np.ndarray:
     """sum_a D_a^T W_a D_a, D_a = ([m_a]x, -I): the 6x6 information of the
     left increments (w, tau) (uses ws.outer as scratch)."""
     F = np.empty((6, 6))
-    F[:3, :3] = _skew_congruence(m, ws.W, ws)
+    F[:3, :3] = la.skew_congruence_sum(m, ws.W, ws.outer)
     F_wt = _skew_times(m, ws.W)  # -[m]x^T W = [m]x W
     F[:3, 3:] = F_wt
     F[3:, :3] = F_wt.T
@@ -344,7 +242,7 @@ def _reduced(F: np.ndarray) -> np.ndarray:
 def _newton(data: PairData, R: np.ndarray, tol: float, max_iter: int, ws: _Workspace):
     """Safeguarded Newton on J_red from R. Returns (R, terms, iterations,
     converged, note), ws holding the terms at R. Safeguards as
-    :mod:`gtsam_rotfit._newton`: line search on J, the Gauss-Newton
+    :mod:`.newton`: line search on J, the Gauss-Newton
     information where H is not positive definite, at most _MAX_STEP per
     step, trusted steps below _TRUST_FRACTION sd.
 
@@ -424,14 +322,14 @@ def _initial_rotation(centred: PairData, initial):
 def _svd_start(centred: PairData) -> np.ndarray:
     """The SVD estimate on the centred points (as _svd._svd_R, eq. 51-53, with
     the blockwise product)."""
-    U, _, Vt = np.linalg.svd(_gram(centred.rp, centred.r))  # eq. (51)-(52)
+    U, _, Vt = np.linalg.svd(la.gram(centred.rp, centred.r))  # eq. (51)-(52)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
     return U @ D @ Vt  # eq. (53)
 
 
 def _fns_start(centred: PairData) -> np.ndarray:
     """The paper's shortcut (FNS on the centred points) as a start."""
-    from ._fns import fns_from_data
+    from .fns import fns_from_data
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)  # a start only
@@ -522,7 +420,7 @@ def pose_ml(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-10, max
         If the iteration did not reach a stationary point.
     """
     data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
-    _check_params(tol, max_iter)
+    check_params(tol, max_iter)
     centred, c, cp = _centred(data)
     check_sides_not_collinear(centred.r, centred.rp, centred=True)
     R0, how = _initial_rotation(centred, initial)
@@ -555,7 +453,7 @@ def _solve(centred, c, cp, R0, how, tol, max_iter, covariance: bool = True) -> P
             R, terms, converged = R2, terms2, True
         else:
             terms = pose_terms(centred, R, ws)  # ws back at the first result
-    _raise_if_singular(centred.Vp + _apply(la.congruence_matrix(R), centred.V, np.empty(centred.V.shape)))  # at the estimate
+    _raise_if_singular(centred.Vp + la.apply(la.congruence_matrix(R), centred.V, np.empty(centred.V.shape)))  # at the estimate
     cov, note = _covariance(terms, ws, R, c) if covariance else (None, "")
     if note:
         notes.append(note)

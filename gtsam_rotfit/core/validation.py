@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _linalg as la
+from . import linalg as la
 from .exceptions import DegenerateGeometryError
 
 # Relative tolerances. Symmetry: a covariance computed in floating point (e.g.
@@ -28,7 +28,8 @@ PSD_RTOL = 1e-10
 SINGULAR_RTOL = 1e-13
 
 
-def _shape(a) -> str:
+def shape_of(a) -> str:
+    """The shape of ``a`` as text, e.g. "(4, 2)", for "Expected ..., got ..." messages."""
     return str(tuple(np.shape(a)))
 
 
@@ -41,9 +42,9 @@ def as_points(x, name: str, n: int | None = None) -> np.ndarray:
     except (TypeError, ValueError) as exc:
         raise ValueError(f"Expected `{name}` to be a numeric array of shape (N, 3), got {type(x).__name__}") from exc
     if a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"Expected `{name}` to have shape (N, 3), got {_shape(a)}")
+        raise ValueError(f"Expected `{name}` to have shape (N, 3), got {shape_of(a)}")
     if n is not None and a.shape[0] != n:
-        raise ValueError(f"Expected `{name}` to have shape ({n}, 3) to match `r`, got {_shape(a)}")
+        raise ValueError(f"Expected `{name}` to have shape ({n}, 3) to match `r`, got {shape_of(a)}")
     bad = ~np.isfinite(a).all(axis=1)
     if bad.any():
         i = int(np.argmax(bad))
@@ -70,7 +71,7 @@ def as_covariances(c, name: str, n: int) -> np.ndarray:
     if shared:
         a = a[None]
     elif a.shape != (n, 3, 3):
-        raise ValueError(f"Expected `{name}` to have shape ({n}, 3, 3) or (3, 3), got {_shape(a)}")
+        raise ValueError(f"Expected `{name}` to have shape ({n}, 3, 3) or (3, 3), got {shape_of(a)}")
     C = a.reshape(-1, 9).T.copy()  # one pass to contiguous component rows
     finite = np.isfinite(C).all(axis=0)
     if not finite.all():
@@ -237,14 +238,14 @@ def as_rotation_matrix(R, name: str = "R") -> np.ndarray:
         R = R.matrix()
     a = np.array(R, dtype=np.float64)
     if a.shape == (4,):
-        from ._rotation import quat_to_matrix
+        from .rotation import quat_to_matrix
 
         nq = np.linalg.norm(a)
         if not np.isfinite(nq) or abs(nq - 1.0) > 1e-6:
             raise ValueError(f"Expected `{name}` as a unit quaternion (w, x, y, z), got norm {nq:.6g}")
         return quat_to_matrix(a)
     if a.shape != (3, 3):
-        raise ValueError(f"Expected `{name}` to be a 3x3 rotation matrix, a gtsam.Rot3 or a quaternion, got shape {_shape(a)}")
+        raise ValueError(f"Expected `{name}` to be a 3x3 rotation matrix, a gtsam.Rot3 or a quaternion, got shape {shape_of(a)}")
     if not np.isfinite(a).all():
         raise ValueError(f"Expected finite values in `{name}`, got {a.tolist()}")
     err = np.abs(a.T @ a - np.eye(3)).max()

@@ -18,12 +18,16 @@ trusted without a line search: J cannot resolve such steps in floating point
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from ._cost import (DENSE_INFO_RTOL, FACTOR_INFO_RTOL, cost_terms, far_from_origin, gradient_left,
-                    information_factor, information_left)
-from ._rotation import expmap
-from ._validation import PairData
+from ..core.rotation import expmap
+from ..core.validation import PairData
+from .cost import (
+    DENSE_INFO_RTOL, FACTOR_INFO_RTOL, CostTerms, cost_terms, far_from_origin, gradient_left, information_factor,
+    information_left,
+)
 
 # Difference step, as a fraction of the rotation's standard deviation
 # sqrt(tr F^-1): truncation error ~(h/sd)^2, round-off ~eps / (h/sd), both
@@ -112,14 +116,25 @@ def _preconditioned_step(data: PairData, R: np.ndarray, t, g: np.ndarray):
     return w, sd
 
 
-def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int = 100):
-    """Returns (R, terms, iterations, converged); see the module docstring."""
+@dataclass(frozen=True)
+class NewtonResult:
+    """The end of :func:`minimize`: the rotation, its cost terms, the
+    iterations used and whether the full step fell below ``tol``."""
+
+    R: np.ndarray
+    terms: CostTerms
+    iterations: int
+    converged: bool
+
+
+def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int = 100) -> NewtonResult:
+    """Safeguarded Newton from ``R``; see the module docstring."""
     t = cost_terms(data, R)
     for it in range(1, max_iter + 1):
         try:
             w, sd = newton_step(data, R, t)
         except np.linalg.LinAlgError:
-            return R, t, it, False
+            return NewtonResult(R, t, it, False)
         step = float(np.linalg.norm(w))
         trusted = step < _TRUST_FRACTION * sd
         alpha = min(1.0, _MAX_STEP / step) if step > 0 else 1.0
@@ -131,8 +146,8 @@ def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int
                 break
             alpha *= 0.5
             if alpha * step < 1e-3 * tol:
-                return R, t, it, False  # J does not decrease along a step it should resolve
+                return NewtonResult(R, t, it, False)  # J does not decrease along a step it should resolve
         R, t = R_new, t_new
         if step < tol:
-            return R, t, it, True
-    return R, t, max_iter, False
+            return NewtonResult(R, t, it, True)
+    return NewtonResult(R, t, max_iter, False)

@@ -1,0 +1,396 @@
+"""GTSAM Levenberg-Marquardt as the fits of :mod:`gtsam_rotfit.factors.fit`
+use it (steps 4-6 of their pipeline): default settings, the Gauss-Newton
+polish down to the round-off floor of the data, the stationarity measure,
+GTSAM's linear solves with a QR fallback, and the marginal covariance.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from ..core import linalg as la
+from ..core.validation import PairData
+from ..estimators.cost import far_from_origin
+
+__all__ = ["default_lm_params", "roundoff_floor", "stationarity", "STATIONARITY_TOL"]
+
+
+# The estimate counts as converged when the remaining Gauss-Newton step is
+# below this many standard deviations of the estimate (sqrt(delta^T H delta)),
+# far below any statistical meaning -- or below the round-off floor of the
+# step where that is larger (:func:`roundoff_floor`: ~eps |r| / sigma, i.e.
+# 1e-7 standard deviations already for coordinates 1e8 times the noise sd).
+STATIONARITY_TOL = 1e-6
+# Polish until the step is below this (it then changes nothing measurable),
+# or below the round-off floor, whichever is larger.
+_POLISH_TOL = 1e-10
+_MAX_POLISH = 20  # plain LS needs 1-2; IRLS (robust kernels) converges only linearly
+# The floor is an RMS value; the step's round-off is a sum of many terms, so
+# nearly Gaussian: 10 RMS is never exceeded in practice (and covers the unit
+# constants of the first-order model).
+_FLOOR_FACTOR = 10.0
+_KEY = gtsam.symbol("x", 0)
+def default_lm_params() -> gtsam.LevenbergMarquardtParams:
+    """Levenberg-Marquardt settings used when ``params`` is None.
+
+    Relative error tolerance 1e-10 (GTSAM's default 1e-5 stops ~1e-3
+    standard deviations early), absolute tolerance 0 (J is in chi-square
+    units, so no absolute scale is meaningful), 100 iterations.
+    """
+    p = gtsam.LevenbergMarquardtParams()
+    p.setRelativeErrorTol(1e-10)
+    p.setAbsoluteErrorTol(0.0)
+    p.setMaxIterations(100)
+    return p
+
+
+def _lm_params(params):
+    if params is None:
+        return default_lm_params()
+    if not isinstance(params, gtsam.LevenbergMarquardtParams):
+        raise TypeError(f"Expected `params` to be None or a gtsam.LevenbergMarquardtParams, got {type(params).__name__}")
+    return params
+
+
+def _graph(factors) -> gtsam.NonlinearFactorGraph:
+    g = gtsam.NonlinearFactorGraph()
+    for f in factors:
+        g.add(f)
+    return g
+
+
+def _values(value) -> gtsam.Values:
+    v = gtsam.Values()
+    v.insert(_KEY, value)
+    return v
+
+
+def _far_rotation_floor(problem, x) -> float:
+    """The size, in standard deviations, below which the Gauss-Newton step of
+    a rotation is round-off: each residual e_a = r'_a - R r_a is computed
+    with an error <= 3 eps (|r_a| + |r'_a|) (3-term dot products), i.e. in
+    whitened units <= that / sqrt(lambda_min(Sigma_a)); the step, the
+    projection of the whitened residual onto the 3 columns of the Jacobian,
+    moves by at most the norm of that error. It exceeds ``STATIONARITY_TOL``
+    for points far from the origin with small noise (e.g. 1.7e8 from the
+    origin with 1 cm noise: ~2e-5 sd), and is applied only there (0
+    otherwise: near the origin the stopping rule is STATIONARITY_TOL's
+    alone, and the pose is solved around the centroids)."""
+    d = problem.data
+    if problem.pose or not far_from_origin(d):
+        return 0.0
+    R = x.matrix()
+    Sigma = d.Vp + la.congruence_matrix(R) @ d.V
+    lam = np.linalg.eigvalsh(la.from_sym6(Sigma))[:, 0]
+    mag = np.linalg.norm(d.r, axis=0) + np.linalg.norm(d.rp, axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        floor = 3.0 * np.finfo(float).eps * np.sqrt(np.sum(mag**2 / lam))
+    return float(floor) if np.isfinite(floor) else 0.0
+
+
+def _gaussian_optimize(gfg: gtsam.GaussianFactorGraph) -> gtsam.VectorValues:
+    """The Gauss-Newton step by GTSAM's Cholesky, or, where that reports an
+    indeterminate system, by QR on the Jacobian itself: the normal equations
+    square its condition number, which for points far from the origin (the
+    rotation about the direction of their centroid determined |c| / spread
+    times worse than about the others) exceeds what Cholesky accepts long
+    before the Jacobian loses its digits (relative error eps |c| / spread)."""
+    try:
+        return gfg.optimize()
+    except RuntimeError:
+        return gfg.optimize(gtsam.EliminateQR)
+
+
+class _LinearSolver:
+    """Use GTSAM's multifrontal QR in ``lm`` while active (restored after),
+    when ``qr`` and the caller had left the default Cholesky."""
+
+    def __init__(self, lm: gtsam.LevenbergMarquardtParams, qr: bool):
+        self.lm = lm
+        self.prev = lm.getLinearSolverType()
+        self.active = qr and self.prev == "MULTIFRONTAL_CHOLESKY"
+
+    def __enter__(self):
+        if self.active:
+            self.lm.setLinearSolverType("MULTIFRONTAL_QR")
+        return self
+
+    def __exit__(self, *exc):
+        if self.active:
+            self.lm.setLinearSolverType(self.prev)
+        return False
+
+
+def _cholesky_fails(graph, value) -> bool:
+    """Whether GTSAM's Cholesky rejects the linearized system at ``value``."""
+    try:
+        graph.linearize(_values(value)).optimize()
+    except RuntimeError:
+        return True
+    return False
+
+
+def stationarity(graph, values) -> tuple[float, gtsam.VectorValues]:
+    """The Gauss-Newton step delta at ``values`` and its size in standard
+    deviations, sqrt(delta^T H delta) = sqrt(-g^T delta) (no cancellation)."""
+    s, delta, _ = _stationarity(graph, values)
+    return s, delta
+
+
+def _stationarity(graph, values):
+    """:func:`stationarity` and the linearized graph it came from."""
+    gfg = graph.linearize(values)
+    try:
+        delta = _gaussian_optimize(gfg)
+    except RuntimeError:  # indeterminate system: no step, not stationary
+        return float("inf"), None, gfg
+    g0 = gfg.gradientAtZero()
+    return float(np.sqrt(max(-g0.dot(delta), 0.0))) + 0.0, delta, gfg  # + 0.0: no "-0"
+
+
+def _covariance_of(gfg):
+    """The marginal covariance of the one key from a linearization at the
+    estimate: H^-1 with H = A^T A (what gtsam.Marginals computes for a graph
+    of one variable, to round-off), or None where H is not safely positive
+    definite (eigenvalue ratio below _JACOBIAN_RTOL^2: Marginals' own
+    Cholesky, or the Jacobian's SVD, decides then)."""
+    H, _ = gfg.hessian()
+    w, U = np.linalg.eigh(H)
+    if not (np.isfinite(w).all() and w[0] > _JACOBIAN_RTOL**2 * w[-1]):
+        return None
+    C = (U / w) @ U.T
+    return 0.5 * (C + C.T)
+
+
+def roundoff_floor(data: PairData, R: np.ndarray, t=None, weights=None) -> tuple[float, float]:
+    """Round-off floors of the stationarity measure and of the cost.
+
+    The Gauss-Newton step is computed from the whitened residuals
+    z_a = L_a^-1 e_a, e_a = r'_a - R r_a - t (eq. 13), Sigma_a = L_a L_a^T =
+    V0[r'_a] + R V0[r_a] R^T (eq. 14). In float64, by the standard model:
+
+    - e_a carries an absolute error ~eps (|r_a| + |r'_a| + |t|) per component
+      (a difference of numbers of that size; the data are only defined to
+      that precision);
+    - a backward-stable whitening or solve is exact for Sigma_a + dSigma_a
+      with |dSigma_a| ~ eps lambda_max(Sigma_a), the same as an error
+      eps lambda_max(Sigma_a) |p_a| in e_a, p_a = Sigma_a^-1 e_a.
+
+    So e_a has an effective error of size c_a = eps (|r_a| + |r'_a| + |t| +
+    lambda_max(Sigma_a) |p_a|). Taken independent between pairs, isotropic
+    with covariance c_a^2 I / 3, it moves the gradient by
+    dg = sum_a w_a D_a^T Sigma_a^-1 de_a (D_a = de_a/dx, w_a the pair's
+    weight), and the stationarity measure sqrt(delta^T H delta) =
+    sqrt(dg^T H^-1 dg) by
+
+        floor^2 = E[dg^T H^-1 dg] = tr(H^-1 sum_a w_a^2 c_a^2 / 3 D_a^T Sigma_a^-2 D_a),
+
+    H = sum_a w_a D_a^T Sigma_a^-1 D_a; invariant to the choice of tangent
+    coordinates, so D_a = [[R r_a]x] (rotation) or [[R r_a]x, -I] (pose)
+    serves for GTSAM's right tangent too. With coordinates much larger than
+    the noise this is ~sqrt(dim / 3) eps |r| / sigma standard deviations,
+    independent of N; with covariances spanning orders of magnitude it grows
+    with their condition numbers through lambda_max |p_a|.
+
+    The cost J = 1/2 sum_a w_a e_a^T Sigma_a^-1 e_a moves by at most
+    sum_a w_a |p_a| c_a (first order; a bound, summed linearly).
+
+    Parameters
+    ----------
+    data : PairData
+    R : ndarray, shape (3, 3)
+    t : ndarray, shape (3,), optional
+        Translation (pose problems); None for a rotation.
+    weights : ndarray, shape (N,), optional
+        Per-pair weights (GNC inliers, robust-kernel weights); default 1.
+
+    Returns
+    -------
+    (float, float)
+        The RMS round-off of the stationarity measure (standard deviations)
+        and the round-off bound of J (chi-square units); (0, 0) -- no floor
+        claimed -- where they cannot be evaluated (a numerically singular
+        Sigma_a or information), so that such an estimate is never accepted
+        on the strength of an infinite floor.
+    """
+    try:
+        with np.errstate(all="ignore"):
+            floor, J_slack = _roundoff_floor(data, R, t, weights)
+    except np.linalg.LinAlgError:
+        return 0.0, 0.0
+    if not (np.isfinite(floor) and np.isfinite(J_slack)):
+        return 0.0, 0.0
+    return floor, J_slack
+
+
+def _lam_max(S: np.ndarray) -> np.ndarray:
+    """Largest eigenvalue of each symmetric 3x3 (6, N), closed form (the
+    trigonometric solution of the characteristic cubic; accurate to ~1e-15
+    relative for the largest eigenvalue, which is all the floor needs)."""
+    xx, yy, zz, xy, xz, yz = S
+    q = (xx + yy + zz) / 3.0
+    a, b, c = xx - q, yy - q, zz - q
+    p = np.sqrt((a * a + b * b + c * c + 2.0 * (xy * xy + xz * xz + yz * yz)) / 6.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        det = a * (b * c - yz * yz) - xy * (xy * c - yz * xz) + xz * (xy * yz - b * xz)
+        cos3 = np.where(p > 0, np.clip(det / (2.0 * p**3), -1.0, 1.0), 0.0)
+    return q + 2.0 * p * np.cos(np.arccos(cos3) / 3.0)
+
+
+def _information(x: np.ndarray, S: np.ndarray, pose: bool) -> np.ndarray:
+    """sum_a D_a^T S_a D_a with D_a = [[x_a]x] (rotation) or [[x_a]x, -I]
+    (pose), for a symmetric stack S (6, N)."""
+    F_ww = la.skew_congruence_sum(x, S)
+    if not pose:
+        return F_ww
+    Sf = S[la.FULL_INDEX]
+    F_wt = np.stack([la.cross_sum(x, Sf[:, j]) for j in range(3)], axis=1)  # sum [x]x S
+    return np.block([[F_ww, F_wt], [F_wt.T, S.sum(axis=1)[la.FULL_INDEX]]])
+
+
+def _roundoff_floor(data, R, t, weights):
+    # structure-of-arrays form of the docstring's model (as fast as one
+    # evaluation of the cost; the (N, 3, 3) form took 4x the whole numpy pose
+    # estimate at N = 1e4)
+    eps = np.finfo(float).eps
+    R = np.asarray(R, dtype=float)
+    Sigma = data.Vp + la.apply(la.congruence_matrix(R), data.V)
+    s = la.apply(R, data.r)
+    e = data.rp - s if t is None else data.rp - s - np.asarray(t, dtype=float)[:, None]
+    W, _ = la.inv(Sigma)
+    p = la.matvec(W, e)
+    t_size = 0.0 if t is None else float(np.linalg.norm(t))
+    norm = lambda v: np.sqrt(np.einsum("in,in->n", v, v))  # noqa: E731
+    p_size = norm(p)
+    c = eps * (norm(data.r) + norm(data.rp) + t_size + _lam_max(Sigma) * p_size)
+    w = np.ones(data.n) if weights is None else np.asarray(weights, dtype=float)
+    # sum_a w_a^2 c_a^2 / 3 D_a^T Sigma_a^-2 D_a: the information with W^2 w^2 c^2 / 3 for W
+    Wf = W[la.FULL_INDEX]
+    W2 = np.stack([np.einsum("kn,kn->n", Wf[i], Wf[:, j]) for i, j in la.SYM_INDEX])
+    W2 *= w * w * c * c / 3.0
+    H = _information(s, W * w, t is not None)
+    G = _information(s, W2, t is not None)
+    floor = float(np.sqrt(max(np.trace(np.linalg.solve(H, G)), 0.0)))
+    return floor, float(np.sum(w * p_size * c))
+
+
+def _polish(graph, values, floor_of, trust: float = 0.0):
+    """Gauss-Newton steps from the LM result while they do not raise the
+    error beyond its round-off (steps below ``trust`` standard deviations are
+    taken regardless), until the step is below _POLISH_TOL or the round-off
+    floor. Returns (values, s, steps, floor, gfg), gfg the linearization at
+    the returned values."""
+    s, delta, gfg = _stationarity(graph, values)
+    floor, J_slack = floor_of(values)
+    steps = 0
+    J0 = None
+    while np.isfinite(s) and s > max(_POLISH_TOL, _FLOOR_FACTOR * floor) and steps < _MAX_POLISH:
+        cand = values.retract(delta)
+        J0 = graph.error(values) if J0 is None else J0  # (the accepted candidate's J from the last step)
+        J1 = graph.error(cand)
+        # accept a decrease, or a change within the round-off of J (at least
+        # a few ulps of each of its positive terms), or a step below `trust`
+        if not (J1 <= J0 + max(_FLOOR_FACTOR * J_slack, 1e-13 * abs(J0)) or s <= trust):
+            break
+        values, steps, J0 = cand, steps + 1, J1
+        s, delta, gfg = _stationarity(graph, values)
+        floor, J_slack = floor_of(values)
+    return values, s, steps, floor, gfg
+
+
+# For points far from the origin the error J cannot resolve a Gauss-Newton
+# step of s standard deviations (its decrease s^2 / 2) below
+# ~sqrt(2 |z| |dz|), with |dz| the whitened round-off of the residuals
+# (_far_rotation_floor; e.g. 3e7 m from the origin with 0.6 m noise: ~1e-3 sd),
+# so the polish would stop at the LM result. Below this many standard
+# deviations the step is taken without that test: the quadratic model is
+# exact there to ~1e-3 of the relative noise, and nothing measurable can get
+# worse. Used for rotations far from the origin and for the centred pose
+# (where low noise shows the same); elsewhere the polish is unchanged.
+_FAR_POLISH_TRUST = 1e-3
+
+
+class LM:
+    """GTSAM's Levenberg-Marquardt for one fit: its parameters, with the
+    multifrontal QR solver for the LM runs where GTSAM's Cholesky rejects the
+    linearized system at the fit's start (see _gaussian_optimize). That
+    check takes a linearization; it is done at the first LM run, so a fit
+    that LM only verifies needs none."""
+
+    def __init__(self, params: gtsam.LevenbergMarquardtParams, graph, x0):
+        self.params = params
+        self._graph, self._x0 = graph, x0
+        self._qr = None
+
+    def run(self, graph, x):
+        """LM from ``x``: (values, iterations)."""
+        if self._qr is None:
+            self._qr = _cholesky_fails(self._graph, self._x0)
+        with _LinearSolver(self.params, self._qr):
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, _values(x), self.params)
+            values = opt.optimize()
+            return values, int(opt.iterations())
+
+
+def _optimize(graph, initial_value, lm: LM, floor_of, trust: float = 0.0, at_optimum: bool = False):
+    """LM (and the polish) from ``initial_value``. Returns (values,
+    iterations, s, polish steps, floor, gfg), gfg a linearization at the
+    returned values (None when LM used its whole budget).
+
+    With ``at_optimum`` (the start is an ML estimate already: fns, pose_ml,
+    or an LM result of the same graph) LM only verifies it: one
+    linearization there, and when its Gauss-Newton step is below
+    STATIONARITY_TOL or the round-off floor, the start is the result with 0
+    iterations; otherwise LM runs from it as from any start."""
+    if at_optimum:
+        values = _values(initial_value)
+        s, _, gfg = _stationarity(graph, values)
+        floor = floor_of(values)[0]
+        if s <= max(STATIONARITY_TOL, _FLOOR_FACTOR * floor):
+            return values, 0, s, 0, floor, gfg
+    values, iters = lm.run(graph, initial_value)
+    if iters >= lm.params.getMaxIterations():  # respect the iteration budget: no polish
+        s, _ = stationarity(graph, values)
+        return values, iters, s, 0, floor_of(values)[0], None
+    values, s, steps, floor, gfg = _polish(graph, values, floor_of, trust)
+    return values, iters, s, steps, floor, gfg
+
+
+def _gtsam_failure(exc: Exception) -> str:
+    """GTSAM's exception in the package's words: its text is multi-line and
+    names the variable by its raw key, which means nothing to the caller."""
+    text = str(exc)
+    if "Indeterminate" in text or "ndeterminate" in text:
+        return "the information matrix is numerically singular (GTSAM: indeterminate linear system)"
+    first = next((line.strip() for line in text.splitlines() if line.strip()), type(exc).__name__)
+    return f"GTSAM: {first[:200]}"
+
+
+# With the covariance from the SVD of the Jacobian A (one key), the system
+# is singular when sigma_min / sigma_max <= this: sigma_min then keeps fewer
+# than ~2 digits (its absolute error is ~eps sigma_max).
+_JACOBIAN_RTOL = 1e-13
+
+
+def _marginal(graph, values, gfg=None):
+    """The marginal covariance of the key at ``values`` and a note; from
+    ``gfg`` (a linearization at ``values``) when given and well-conditioned,
+    else by gtsam.Marginals (one more linearization)."""
+    if gfg is not None:
+        C = _covariance_of(gfg)
+        if C is not None:
+            return C, ""
+    try:
+        return gtsam.Marginals(graph, values).marginalCovariance(_KEY), ""
+    except RuntimeError as exc:
+        # GTSAM's Marginals factor the information (condition squared); the
+        # Jacobian of the one key keeps the digits (see _gaussian_optimize)
+        A, _ = graph.linearize(values).jacobian()
+        _, sv, Vt = np.linalg.svd(A, full_matrices=False)
+        if not (sv.size and sv[-1] > _JACOBIAN_RTOL * sv[0]):
+            return None, f"; no covariance: {_gtsam_failure(exc)}"
+        C = (Vt.T / sv**2) @ Vt
+        return 0.5 * (C + C.T), ""
+
+
