@@ -128,8 +128,11 @@ _SYM_WEIGHTS = np.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0])  # off-diagonal entries 
 
 
 def quad_sum(S: np.ndarray, v: np.ndarray) -> float:
-    """sum_a v_a^T S_a v_a (row-wise einsum: no threaded BLAS dot)."""
-    return float(_SYM_WEIGHTS @ np.einsum("kn,kn->k", S, outer6(v)))
+    """sum_a v_a^T S_a v_a (row-wise einsum: no threaded BLAS dot); where
+    v v^T overflows (v huge where S is tiny), as sum_a v_a . (S_a v_a)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        q = float(_SYM_WEIGHTS @ np.einsum("kn,kn->k", S, outer6(v)))
+    return q if np.isfinite(q) else dot_sum(v, matvec(S, v))
 
 
 def cross_sum(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -221,8 +224,34 @@ def outer6(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
 def skew_congruence_sum(p: np.ndarray, S: np.ndarray, scratch: np.ndarray | None = None) -> np.ndarray:
     """sum_a [p_a]x S_a [p_a]x^T -> (3, 3), from the Gram matrix of the six
     products p_i p_j with the six components of S (one matrix product;
-    ``scratch``: an optional (6, N) buffer for the products)."""
-    return skew_congruence_from_gram(gram(outer6(p, scratch), S))
+    ``scratch``: an optional (6, N) buffer for the products); where that
+    overflows, by dot products in the order that does not."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        F = skew_congruence_from_gram(gram(outer6(p, scratch), S))
+    return F if np.isfinite(F).all() else _skew_congruence_sum_dots(p, S)
+
+
+def _skew_congruence_sum_dots(p: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """sum_a [p_a]x S_a [p_a]x^T by dot products of [p]x S entries: the order of
+    the products that stays finite when p is huge where S is tiny (a pair of
+    covariance 1e-300 I: p ~ 1e298, p p^T overflows)."""
+    xx, yy, zz, xy, xz, yz = S
+    a, b, c = p
+    t00 = b * xz - c * xy
+    t01 = b * yz - c * yy
+    t02 = b * zz - c * yz
+    t10 = c * xx - a * xz
+    t11 = c * xy - a * yz
+    t12 = c * xz - a * zz
+    t20 = a * xy - b * xx
+    t21 = a * yy - b * xy
+    r00 = b @ t02 - c @ t01
+    r11 = c @ t10 - a @ t12
+    r22 = a @ t21 - b @ t20
+    r01 = c @ t00 - a @ t02
+    r02 = a @ t01 - b @ t00
+    r12 = a @ t11 - b @ t10
+    return np.array([[r00, r01, r02], [r01, r11, r12], [r02, r12, r22]])
 
 
 def skew_congruence_from_gram(G: np.ndarray) -> np.ndarray:
@@ -275,8 +304,8 @@ def ldl_pivots_into(S: np.ndarray, out: np.ndarray) -> None:
         np.divide(xz, xx, out=l21)  # l31
         l21 *= xz
         np.subtract(zz, l21, out=d3)
-        np.multiply(t, t, out=l21)
-        l21 /= d2
+        np.divide(t, d2, out=l21)  # l32 (before the product: t^2 overflows for entries ~1e154)
+        l21 *= t
         d3 -= l21  # d3 = zz - l31 xz - l32 t
 
 

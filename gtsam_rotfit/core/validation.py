@@ -35,27 +35,34 @@ def shape_of(a) -> str:
 
 def as_points(x, name: str, n: int | None = None) -> np.ndarray:
     """Validate an (N, 3) array of finite points; returns a float64 copy."""
+    return np.ascontiguousarray(points_rows(x, name, n).T)
+
+
+def points_rows(x, name: str, n: int | None = None) -> np.ndarray:
+    """:func:`as_points` in the internal layout: a (3, N) float64 copy (one
+    blockwise transposing copy of the input, then one finiteness pass)."""
     if x is None:
         raise ValueError(f"Expected `{name}` to be a numeric array of shape (N, 3), got None")
     try:
-        a = np.array(x, dtype=np.float64, copy=True)
+        a = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"Expected `{name}` to be a numeric array of shape (N, 3), got {type(x).__name__}") from exc
     if a.ndim != 2 or a.shape[1] != 3:
         raise ValueError(f"Expected `{name}` to have shape (N, 3), got {shape_of(a)}")
     if n is not None and a.shape[0] != n:
         raise ValueError(f"Expected `{name}` to have shape ({n}, 3) to match `r`, got {shape_of(a)}")
-    bad = ~np.isfinite(a).all(axis=1)
-    if bad.any():
-        i = int(np.argmax(bad))
+    P = la.transposed(a)
+    if not np.isfinite(P).all():
+        i = int(np.argmin(np.isfinite(P).all(axis=0)))
         raise ValueError(f"Expected finite values in `{name}`, got {a[i].tolist()} at index {i}")
-    return a
+    return P
 
 
-def as_covariances(c, name: str, n: int) -> np.ndarray:
+def as_covariances(c, name: str, n: int, scratch: np.ndarray | None = None) -> np.ndarray:
     """Validate (N, 3, 3) or (3, 3) symmetric PSD covariances; returns (6, N).
 
-    Works on the nine component rows (no (N, 3, 3) temporaries), so that
+    Works on the nine component rows (no (N, 3, 3) temporaries), in place
+    in them (``scratch``: an optional (>= 9, N) buffer for them), so that
     validation costs a few element-wise passes even at N = 1e5; a shared
     (3, 3) matrix is validated once.
     """
@@ -72,19 +79,27 @@ def as_covariances(c, name: str, n: int) -> np.ndarray:
         a = a[None]
     elif a.shape != (n, 3, 3):
         raise ValueError(f"Expected `{name}` to have shape ({n}, 3, 3) or (3, 3), got {shape_of(a)}")
-    C = a.reshape(-1, 9).T.copy()  # one pass to contiguous component rows
-    finite = np.isfinite(C).all(axis=0)
-    if not finite.all():
-        i = int(np.argmin(finite))
+    m = a.shape[0]
+    # one blockwise pass to contiguous component rows (into the caller's
+    # scratch when given: no fresh (9, N) block per side)
+    C = la.transposed(a.reshape(-1, 9), scratch[:9] if scratch is not None and m == scratch.shape[1] else None)
+    if not np.isfinite(C).all():
+        i = int(np.argmin(np.isfinite(C).all(axis=0)))
         raise ValueError(f"Expected finite values in `{name}`, got non-finite entries at index {i}")
-    upper, lower = C[[1, 2, 5]], C[[3, 6, 7]]  # (xy, xz, yz) and (yx, zx, zy)
-    S = np.empty((6, C.shape[1]))
-    S[:3] = C[[0, 4, 8]]
-    # halves first: (u + l) / 2 and u - l overflow for entries near the float maximum
-    np.multiply(upper, 0.5, out=S[3:])
-    S[3:] += 0.5 * lower
-    scale = np.abs(S).max(axis=0)
-    asym = 2.0 * np.abs(0.5 * upper - 0.5 * lower).max(axis=0)
+    S = np.empty((6, m))
+    np.copyto(S[:3], C[[0, 4, 8]])
+    half_asym = C[[1, 2, 5]]  # (xy, xz, yz); C[3], C[6], C[7] are (yx, zx, zy)
+    for k, (u, l) in enumerate(((1, 3), (2, 6), (5, 7))):
+        # halves first: (u + l) / 2 and u - l overflow for entries near the float maximum
+        C[l] *= 0.5
+        np.multiply(C[u], 0.5, out=S[3 + k])
+        S[3 + k] += C[l]
+        half_asym[k] *= 0.5
+        half_asym[k] -= C[l]
+    np.abs(half_asym, out=half_asym)
+    asym = 2.0 * half_asym.max(axis=0)
+    np.abs(S, out=C[:6])
+    scale = C[:6].max(axis=0)
     bad = asym > SYMMETRY_RTOL * np.maximum(scale, np.finfo(float).tiny)
     if bad.any():
         i = int(np.argmax(bad))
@@ -92,13 +107,22 @@ def as_covariances(c, name: str, n: int) -> np.ndarray:
             f"Expected `{name}` to hold symmetric matrices, got an asymmetric one at index {i} "
             f"(max |C - C^T| = {asym[i]:.3g}, max |C| = {scale[i]:.3g})"
         )
-    # minors of S / max|S|, which are O(1): those of S itself under- or
-    # overflow beyond entries of ~1e-100 or ~1e100 (as s^3)
-    s = np.maximum(scale, np.finfo(float).tiny)
-    d1, d2, d3 = la.min_principal_minors(S / s)
-    bad = (d1 < -PSD_RTOL) | (d2 < -PSD_RTOL) | (d3 < -PSD_RTOL)
-    if bad.any():
-        i = int(np.argmax(bad))
+    # PSD. Fast accept: all LDL^T pivots positive -- such a matrix is positive
+    # definite up to the factorization's backward error (~eps max|S|), far
+    # inside the principal-minor test below; the others (singular ones such as
+    # a noise-free side, and any not positive definite) take that exact test.
+    la.ldl_pivots_into(S, C)
+    with np.errstate(invalid="ignore"):
+        ok = np.minimum(np.minimum(C[1], C[2]), S[0]) > 0.0
+    if not ok.all():
+        rest = np.flatnonzero(~ok)
+        Sr = S[:, rest]
+        # minors of S / max|S|, which are O(1): those of S itself under- or
+        # overflow beyond entries of ~1e-100 or ~1e100 (as s^3)
+        d1, d2, d3 = la.min_principal_minors(Sr / np.maximum(scale[rest], np.finfo(float).tiny))
+        ok[rest] = (d1 >= -PSD_RTOL) & (d2 >= -PSD_RTOL) & (d3 >= -PSD_RTOL)
+    if not ok.all():
+        i = int(np.argmin(ok))
         ev = np.linalg.eigvalsh(la.from_sym6(S[:, i : i + 1])[0])
         raise ValueError(
             f"Expected `{name}` to hold positive semidefinite matrices, got one with eigenvalues "
@@ -106,7 +130,32 @@ def as_covariances(c, name: str, n: int) -> np.ndarray:
         )
     if shared:
         S = np.repeat(S, n, axis=1)
-    return np.ascontiguousarray(S)
+    return S
+
+
+def _regular(Vs: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Per pair: V0 + V0' regular, det / (c2 tr) > SINGULAR_RTOL
+    (:func:`..linalg.relative_min_eigenvalue`). Fast accept from the LDL^T
+    pivots: det / tr^3 is a lower bound of det / (c2 tr) (c2 <= tr^2),
+    computed scale-free as the product of d_k / tr; the others by the exact
+    test. ``w``: a (4, N) scratch."""
+    la.ldl_pivots_into(Vs, w)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore", under="ignore"):
+        inv_tr = w[0]
+        np.add(Vs[0], Vs[1], out=inv_tr)
+        inv_tr += Vs[2]
+        np.divide(1.0, inv_tr, out=inv_tr)
+        prod = w[3]
+        np.multiply(Vs[0], inv_tr, out=prod)
+        w[1] *= inv_tr
+        prod *= w[1]
+        w[2] *= inv_tr
+        prod *= w[2]
+        ok = prod > SINGULAR_RTOL
+    if not ok.all():
+        rest = np.flatnonzero(~ok)
+        ok[rest] = la.relative_min_eigenvalue(Vs[:, rest]) > SINGULAR_RTOL
+    return ok
 
 
 @dataclass(frozen=True)
@@ -139,27 +188,28 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
     DegenerateGeometryError
         When all points lie on one line through the origin.
     """
-    r = as_points(r, "r")
-    n = r.shape[0]
-    rp = as_points(r_prime, "r_prime", n)
+    r = points_rows(r, "r")
+    n = r.shape[1]
+    rp = points_rows(r_prime, "r_prime", n)
     if n < min_points:
         raise ValueError(f"Expected at least {min_points} point pairs, got {n}")
-    V = as_covariances(cov, "cov", n)
-    Vp = as_covariances(cov_prime, "cov_prime", n)
+    scratch = np.empty((10, n))  # one buffer for both sides' component rows and the sum's test
+    V = as_covariances(cov, "cov", n, scratch)
+    Vp = as_covariances(cov_prime, "cov_prime", n, scratch)
     # The covariance of r' - R r is V0' + R V0 R^T; it must be invertible. Its
     # determinant depends on R only through the orientation of V0, so checking
     # the two parts' combined rank here (at R = I, and by the trace-scaled
     # determinant) catches the practical cases: both sides noise-free, or both
     # singular along the same direction.
+    Vs = scratch[:6]
     with np.errstate(over="ignore"):
-        Vs = V + Vp
-    finite = np.isfinite(Vs).all(axis=0)
-    if not finite.all():
-        i = int(np.argmin(finite))
+        np.add(V, Vp, out=Vs)
+    if not np.isfinite(Vs).all():
+        i = int(np.argmin(np.isfinite(Vs).all(axis=0)))
         raise ValueError(
             f"Expected covariances whose sum cov[a] + cov_prime[a] is finite, got an overflow at index {i}"
         )
-    bad = ~(la.relative_min_eigenvalue(Vs) > SINGULAR_RTOL)
+    bad = ~_regular(Vs, scratch[6:])
     if bad.any():
         i = int(np.argmax(bad))
         ev = np.linalg.eigvalsh(la.from_sym6(Vs[:, i : i + 1])[0])
@@ -168,7 +218,7 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
             f"(condition number below ~1e13), got a singular one at index {i} (eigenvalues "
             f"{np.array2string(ev, precision=3)}); at most one side of a pair may be noise-free"
         )
-    data = PairData(np.ascontiguousarray(r.T), np.ascontiguousarray(rp.T), V, Vp)
+    data = PairData(r, rp, V, Vp)
     if check_geometry:
         check_observable(data)
     return data
@@ -189,12 +239,20 @@ def check_not_collinear(P: np.ndarray, centred: bool = False, name: str | None =
     The 3x3 scatter P P^T screens cheaply; only when it is nearly rank one
     (its eigenvalues carry errors ~eps s_max^2, so they cannot resolve ratios
     below ~1e-8 of the singular values) is the SVD of P computed."""
-    m = np.abs(P).max() if P.size else 0.0
+    m = max(float(P.max()), -float(P.min())) if P.size else 0.0
     if m > 0:
-        P = P / m  # a relative test; P P^T would overflow beyond coordinates of ~1e150
-    w, U = np.linalg.eigh(P @ P.T)
-    if w[-1] > 0 and w[1] > 1e-10 * w[-1]:
-        return
+        # a relative test: P P^T / m^2, from the scatter of P itself where that
+        # cannot over- or underflow (no scaled copy of P), else of P / m
+        if 1e-100 < m < 1e100:
+            G = la.gram(P, P) / (m * m)
+            P_scaled = None
+        else:
+            P_scaled = P / m
+            G = la.gram(P_scaled, P_scaled)
+        w, U = np.linalg.eigh(G)
+        if w[-1] > 0 and w[1] > 1e-10 * w[-1]:
+            return
+        P = P / m if P_scaled is None else P_scaled
     U, sv, _ = np.linalg.svd(P, full_matrices=False)
     if sv[0] > 0 and sv[1] > COLLINEAR_RTOL * sv[0]:
         return

@@ -44,11 +44,11 @@ class SingularCovarianceError(ValueError):
 
 
 def cost_terms(data: PairData, R: np.ndarray) -> CostTerms:
-    s = R @ data.r
-    U = la.congruence_matrix(R) @ data.V
+    s = la.apply(R, data.r)
+    U = la.apply(la.congruence_matrix(R), data.V)
     Sigma = data.Vp + U
-    W, _ = la.inv(Sigma)
-    bad = ~(la.relative_min_eigenvalue(Sigma) > SINGULAR_RTOL)
+    W, rel = la.inv_checked(Sigma)  # the weights and the singularity test from one factorization
+    bad = ~(rel > SINGULAR_RTOL)
     if bad.any():
         i = int(np.argmax(bad))
         raise SingularCovarianceError(

@@ -28,14 +28,16 @@ surfaces to data with covariances", IEEE PAMI 22(11), 2000.
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 
 from ..core import linalg as la
 from ..core.results import RotationEstimate
-from ..core.rotation import quat_to_matrix
+from ..core.rotation import quat_to_matrix, skew
 from ..core.validation import PairData, validate_pairs
 from .iteration import Iteration, IterationOutcome, check_params, initial_rotation, run
-from .quaternion_form import anchor, moment, residual, weights
+from .quaternion_form import moment
 from .renormalization import RENORMALIZATION
 
 __all__ = ["fns", "fns_from_data", "fns_iterations"]
@@ -56,22 +58,88 @@ def _L_matrix(a, W, p) -> np.ndarray:
     return L
 
 
+def _probe_L() -> np.ndarray:
+    """L of eq. (31) is quadratic in p and linear in (Vplus, Vminus): its
+    16 x (6 x 12) matrix on the Gram matrix G[(i, j), q] = sum_a p_i p_j V_q
+    (sym6 products of p; q over [Vplus; Vminus]), read off the one-point
+    formula :func:`_L_matrix` by polarization."""
+    K = np.zeros((16, 6, 12))
+
+    def L1(p, q):
+        V = np.zeros((12, 1))
+        V[q] = 1.0
+        return _L_matrix(SimpleNamespace(Vplus=V[:6], Vminus=V[6:]), None, p[:, None]).ravel()
+
+    E = np.eye(3)
+    for k, (i, j) in enumerate(la.SYM_INDEX):
+        for q in range(12):
+            K[:, k, q] = L1(E[i], q) if i == j else L1(E[i] + E[j], q) - L1(E[i], q) - L1(E[j], q)
+    return K.reshape(16, -1)
+
+
+_L_OF_GRAM = _probe_L()
+
+
+class _Frame:
+    """The anchored pairs for the fast iteration: z = (d, c) (6, N), V0[s]
+    (6, N) and the products c c^T (6, N); eq. (14) is then
+    V_a(q) = A V0' A^T + B V0[s] B^T with A = q0 I - [q_l]x, B = q0 I + [q_l]x."""
+
+    def __init__(self, data: PairData, R0: np.ndarray):
+        n = data.n
+        self.R0 = R0
+        self.z = np.empty((6, n))
+        d, c = self.z[:3], self.z[3:]
+        la.apply(R0, data.r, c)  # s = R0 r
+        np.subtract(data.rp, c, out=d)  # d = r' - s (eq. 16)
+        c += data.rp  # c = r' + s
+        self.Vs = la.apply(la.congruence_matrix(R0), data.V)
+        self.cc = la.outer6(c)
+
+
 def fns_iterations(data: PairData, R0: np.ndarray, tol: float, max_iter: int) -> IterationOutcome:
     """Plain FNS from R0: the lowest-cost point visited, its J, the
-    iterations and the status ('converged', 'max_iter' or 'cost increased')."""
-    a = anchor(data, R0)
+    iterations and the status ('converged', 'max_iter' or 'cost increased').
+
+    Per iteration one pass of small kernels over the (6, N) stacks into
+    preallocated buffers: V_a(q) by two 6x6 maps, W by the LDL^T inverse,
+    p = W X q, and M (eq. 19) and L (eq. 31) from Gram matrices of products
+    with the stacks (one matrix product each) instead of one reduction per
+    entry."""
+    n = data.n
+    buf = np.empty((24, n))
+    Vq, W, tmp, Xq, p = buf[0:6], buf[6:12], buf[12:18], buf[18:21], buf[21:24]
+    Wd = buf[0:3]  # V_a(q) is dead once W is computed
+    f = _Frame(data, R0)
     q = _IDENTITY_Q.copy()
     J_best, R_best = np.inf, R0
     for it in range(1, max_iter + 1):
-        W = weights(a, q)
-        Xq = residual(a, q)
-        p = la.matvec(W, Xq)  # eq. (25)
-        J = 0.5 * la.dot_sum(p, Xq)  # eq. (18)
+        K = skew(q[1:])
+        la.apply(la.congruence_matrix(q[0] * np.eye(3) - K), data.Vp, Vq)  # eq. (14)
+        Vq += la.apply(la.congruence_matrix(q[0] * np.eye(3) + K), f.Vs)
+        if not la.inv_into(Vq, W, tmp) and not np.isfinite(W).all():  # as weights()
+            raise FloatingPointError("V_a(q) is singular for some pair")
+        la.apply(np.hstack([q[0] * np.eye(3), -K]), f.z, Xq)  # X_a q = q0 d + c x q_l (eq. 16)
+        la.matvec_into(W, Xq, p, tmp[0])  # eq. (25)
+        J = 0.5 * la.dot(p, Xq)  # eq. (18)
         if J > J_best * (1.0 + 1e-10) + 1e-300:
             return IterationOutcome(R_best, J_best, it, "cost increased")
-        J_best, R_best = J, quat_to_matrix(q) @ a.R0
-        M = moment(a, W)  # eq. (19)
-        L = _L_matrix(a, W, p)  # eq. (31)
+        J_best, R_best = J, quat_to_matrix(q) @ f.R0
+        M = np.empty((4, 4))  # eq. (19): M_00 = sum d^T W d, M_0l = sum (W d) x c, M_ll = sum [c]x^T W [c]x
+        la.matvec_into(W, f.z[:3], Wd, tmp[0])
+        M[0, 0] = la.dot(Wd, f.z[:3])
+        G = la.gram(Wd, f.z[3:])
+        M[0, 1:] = M[1:, 0] = (G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0])
+        with np.errstate(over="ignore", invalid="ignore"):
+            M[1:, 1:] = la.skew_congruence_from_gram(la.gram(f.cc, W))
+            pp = la.outer6(p, tmp)
+            Hp, Hs = la.gram(pp, data.Vp), la.gram(pp, f.Vs)  # Gram of p p^T with V0' and V0[s]
+            L = (_L_OF_GRAM @ np.hstack([Hp + Hs, Hp - Hs]).ravel()).reshape(4, 4)  # eq. (31)
+        if not (np.isfinite(M).all() and np.isfinite(L).all()):
+            # products that overflow (p ~ 1e298 for a pair of covariance 1e-300 I):
+            # the entry-by-entry sums in the order that stays finite
+            a = SimpleNamespace(d=f.z[:3], c=f.z[3:], Vplus=data.Vp + f.Vs, Vminus=data.Vp - f.Vs)
+            M, L = moment(a, W), _L_matrix(a, W, p)
         lam, U = np.linalg.eigh(M - L)  # eq. (33)
         q_new = U[:, int(np.argmin(np.abs(lam)))]
         if q_new @ q < 0:
@@ -79,11 +147,11 @@ def fns_iterations(data: PairData, R0: np.ndarray, tol: float, max_iter: int) ->
         dq = float(np.linalg.norm(q_new - q))
         q = q_new
         if dq < tol:
-            return IterationOutcome(quat_to_matrix(q) @ a.R0, J, it, "converged")
+            return IterationOutcome(quat_to_matrix(q) @ f.R0, J, it, "converged")
         if np.linalg.norm(q[1:]) > _REANCHOR:
-            a = anchor(data, quat_to_matrix(q) @ a.R0)
+            f = _Frame(data, quat_to_matrix(q) @ f.R0)
             q = _IDENTITY_Q.copy()
-    return IterationOutcome(quat_to_matrix(q) @ a.R0, J_best, max_iter, "max_iter")
+    return IterationOutcome(quat_to_matrix(q) @ f.R0, J_best, max_iter, "max_iter")
 
 
 FNS = Iteration("fns", fns_iterations)

@@ -40,8 +40,8 @@ class Anchored:
 
 
 def anchor(data: PairData, R0: np.ndarray) -> Anchored:
-    s = R0 @ data.r
-    Vs = la.congruence_matrix(R0) @ data.V
+    s = la.apply(R0, data.r)
+    Vs = la.apply(la.congruence_matrix(R0), data.V)
     return Anchored(R0, data.rp - s, data.rp + s, data.Vp + Vs, data.Vp - Vs)
 
 
@@ -54,7 +54,9 @@ def V_of_q(a: Anchored, q: np.ndarray) -> np.ndarray:
     K = skew(q[1:])
     T_plus = q0 * q0 * np.eye(6) + la.congruence_matrix(K)
     T_minus = -2.0 * q0 * la.left_multiply_matrix(K)
-    return T_plus @ a.Vplus + T_minus @ a.Vminus
+    out = la.apply(T_plus, a.Vplus)
+    out += la.apply(T_minus, a.Vminus)
+    return out
 
 
 def weights(a: Anchored, q: np.ndarray) -> np.ndarray:

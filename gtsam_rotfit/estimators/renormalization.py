@@ -24,6 +24,8 @@ reliability evaluation", IEICE Trans. Inf. & Syst. E81-D(11), 1998.
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 
 from ..core import linalg as la
@@ -65,17 +67,67 @@ def _N_matrix(a, W) -> np.ndarray:
     return N
 
 
+_PAIRS = [(i, j) for i in range(6) for j in range(i, 6)]  # the 21 products z_i z_j of z = (d, c)
+
+
+def _probe_N() -> np.ndarray:
+    """N of eq. (55) is bilinear in (W, [Vplus; Vminus]): its 16 x (6 x 12)
+    matrix on the Gram matrix G[p, q] = sum_a W_p V_q, read off the one-point
+    formula :func:`_N_matrix` with basis vectors."""
+    K = np.zeros((16, 6, 12))
+    for p in range(6):
+        for q in range(12):
+            W = np.zeros((6, 1))
+            W[p] = 1.0
+            V = np.zeros((12, 1))
+            V[q] = 1.0
+            K[:, p, q] = _N_matrix(SimpleNamespace(Vplus=V[:6], Vminus=V[6:]), W).ravel()
+    return K.reshape(16, -1)
+
+
+def _probe_M() -> np.ndarray:
+    """M of eq. (19) is linear in W and in the products z_i z_j of
+    z = (d, c): its 16 x (21 x 6) matrix on G[(i, j), k] = sum_a z_i z_j W_k,
+    read off the one-point :func:`.quaternion_form.moment` by polarization."""
+    K = np.zeros((16, len(_PAIRS), 6))
+
+    def M1(z, k):
+        W = np.zeros((6, 1))
+        W[k] = 1.0
+        return moment(SimpleNamespace(d=z[:3, None], c=z[3:, None]), W).ravel()
+
+    E = np.eye(6)
+    for m, (i, j) in enumerate(_PAIRS):
+        for k in range(6):
+            K[:, m, k] = M1(E[i], k) if i == j else M1(E[i] + E[j], k) - M1(E[i], k) - M1(E[j], k)
+    return K.reshape(16, -1)
+
+
+_N_OF_GRAM = _probe_N()
+_M_OF_GRAM = _probe_M()
+
+
 def renormalization_iterations(data, R0: np.ndarray, tol: float, max_iter: int) -> IterationOutcome:
-    """Plain renormalization from W = I, c = 0 in the frame of R0."""
+    """Plain renormalization from W = I, c = 0 in the frame of R0.
+
+    M (eq. 19) and N (eq. 55) come from Gram matrices of the pairs' fixed
+    products (z_i z_j with z = (d, c), and [Vplus; Vminus]) with the weights,
+    one matrix product each per iteration, instead of one reduction per
+    entry (the same sums, regrouped)."""
     a = anchor(data, R0)
     n = data.n
+    z = np.concatenate([a.d, a.c])
+    Q = np.empty((len(_PAIRS), n))  # the products z_i z_j, fixed in the anchor's frame
+    for k, (i, j) in enumerate(_PAIRS):
+        np.multiply(z[i], z[j], out=Q[k])
+    VPM = np.concatenate([a.Vplus, a.Vminus])
     W = np.zeros((6, n))
     W[:3] = 1.0  # W_a = I
     c = 0.0
     q = np.array([1.0, 0.0, 0.0, 0.0])
     for it in range(1, max_iter + 1):
-        M = moment(a, W)  # eq. (19)
-        N = _N_matrix(a, W)  # eq. (55)
+        M = (_M_OF_GRAM @ la.gram(Q, W).ravel()).reshape(4, 4)  # eq. (19)
+        N = (_N_OF_GRAM @ la.gram(W, VPM).ravel()).reshape(4, 4)  # eq. (55)
         lam, U = np.linalg.eigh(M - c * N)  # eq. (56)
         q_new = U[:, 0]
         if q_new @ q < 0:
