@@ -173,7 +173,7 @@ def check_weights(weights, n: int) -> np.ndarray | None:
 
 def flatten(z: np.ndarray, z_D_x: np.ndarray | None, sqrt_w: np.ndarray | None):
     """(3, N) residuals and (P, 3, N) Jacobians -> (3N,) and (3N, P), pair-major,
-    each pair scaled by its sqrt weight."""
+    each pair scaled by its sqrt weight (the Jacobian in Fortran order)."""
     if sqrt_w is not None:
         z = z * sqrt_w
         if z_D_x is not None:
@@ -181,8 +181,10 @@ def flatten(z: np.ndarray, z_D_x: np.ndarray | None, sqrt_w: np.ndarray | None):
     zv = z.T.ravel()
     if z_D_x is None:
         return zv, None
-    P = z_D_x.shape[0]
-    return zv, np.transpose(z_D_x, (2, 1, 0)).reshape(-1, P)
+    # Fortran order (the transpose of a C-order (P, 3N) array): one copy, in
+    # the layout GTSAM takes (check_jacobian's asfortranarray) without another
+    P, _, n = z_D_x.shape
+    return zv, np.ascontiguousarray(np.swapaxes(z_D_x, 1, 2)).reshape(P, 3 * n).T
 
 
 class GuardedFactor(gtsam.CustomFactor):

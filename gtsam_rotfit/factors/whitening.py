@@ -33,6 +33,8 @@ import math
 
 import numpy as np
 
+from ..core import linalg as la
+from ..core.rotation import skew
 from ..estimators.cost import SingularCovarianceError
 
 # Sigma_a is treated as singular when a Cholesky pivot squared falls below
@@ -144,9 +146,12 @@ def commutator_left(U: np.ndarray) -> np.ndarray:
 
 def commutator_right(U: np.ndarray, R: np.ndarray) -> np.ndarray:
     """dSigma/dd_j for the right (GTSAM) increment R -> R Exp(d), where the
-    left increment is w = R d: sum_k D_k R_kj. Returns (3, 6, N)."""
-    D = commutator_left(U)
-    return np.einsum("kj,kmn->jmn", R, D)
+    left increment is w = R d: sum_k D_k R_kj = [R_j]x U - U [R_j]x with R_j
+    the j-th column of R (the commutator is linear in the skew matrix), i.e.
+    2 Sym([R_j]x U): the three 6x6 maps stacked, one (18, 6) @ (6, N)
+    product. Returns (3, 6, N)."""
+    C = np.concatenate([2.0 * la.left_multiply_matrix(skew(R[:, j])) for j in range(3)])
+    return (C @ U).reshape(3, 6, -1)
 
 
 def whiten(e: np.ndarray, Sigma: np.ndarray, e_D_x: np.ndarray | None, Sigma_D_x: np.ndarray | None):
@@ -173,11 +178,57 @@ def whiten(e: np.ndarray, Sigma: np.ndarray, e_D_x: np.ndarray | None, Sigma_D_x
     z = lower_matvec(M, e)
     if e_D_x is None:
         return z, None
-    z_D_x = lower_matvec(M, e_D_x)
+    z_D_x = _lower_matvec_into(M, e_D_x, np.empty(e_D_x.shape))
     if Sigma_D_x is not None:
-        q = Sigma_D_x.shape[0]
-        z_D_x[:q] -= phi_congruence_matvec(M, Sigma_D_x, z)
+        _subtract_phi_congruence_matvec(M, Sigma_D_x, z, z_D_x[: Sigma_D_x.shape[0]])
     return z, z_D_x
+
+
+def _lower_matvec_into(M: np.ndarray, v: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """out = M v for lower-triangular M (6, N) and v (..., 3, N), without
+    temporaries of v's size (as :func:`lower_matvec`)."""
+    m00, m11, m22, m10, m20, m21 = M
+    v0, v1, v2 = v[..., 0, :], v[..., 1, :], v[..., 2, :]
+    o0, o1, o2 = out[..., 0, :], out[..., 1, :], out[..., 2, :]
+    np.multiply(m00, v0, out=o0)
+    np.multiply(m10, v0, out=o1)
+    o1 += m11 * v1
+    np.multiply(m20, v0, out=o2)
+    o2 += m21 * v1
+    o2 += m22 * v2
+    return out
+
+
+def _subtract_phi_congruence_matvec(M: np.ndarray, S: np.ndarray, z: np.ndarray, out: np.ndarray) -> None:
+    """out -= Phi(M S M^T) z per point (as :func:`phi_congruence_matvec`, for
+    S (Q, 6, N) and out (Q, 3, N)), with one (Q, N) scratch row pair."""
+    m00, m11, m22, m10, m20, m21 = M
+    s00, s11, s22, s01, s02, s12 = (S[:, k, :] for k in range(6))
+    z0, z1, z2 = z
+    t = np.empty((2,) + s00.shape)
+    a, b = t[0], t[1]
+    # row 0: Phi_00 = y00 / 2 = a00 m00 / 2, a00 = m00 s00
+    np.multiply(s00, m00 * m00 * z0 * 0.5, out=a)
+    out[:, 0] -= a
+    # A = M S (rows of A), Y_ij = A_i . M_j for j <= i
+    a10 = m10 * s00 + m11 * s01
+    a11 = m10 * s01 + m11 * s11
+    # row 1: y10 z0 + y11 z1 / 2, y10 = a10 m00, y11 = a10 m10 + a11 m11
+    np.multiply(a10, m00 * z0 + 0.5 * m10 * z1, out=a)
+    np.multiply(a11, 0.5 * m11 * z1, out=b)
+    a += b
+    out[:, 1] -= a
+    # row 2: y20 z0 + y21 z1 + y22 z2 / 2 with y2j = A_2 . M_j
+    a20 = m20 * s00 + m21 * s01 + m22 * s02
+    a21 = m20 * s01 + m21 * s11 + m22 * s12
+    a22 = m20 * s02 + m21 * s12 + m22 * s22
+    # y20 = a20 m00, y21 = a20 m10 + a21 m11, y22 = a20 m20 + a21 m21 + a22 m22
+    np.multiply(a20, m00 * z0 + m10 * z1 + 0.5 * m20 * z2, out=a)
+    np.multiply(a21, m11 * z1 + 0.5 * m21 * z2, out=b)
+    a += b
+    np.multiply(a22, 0.5 * m22 * z2, out=b)
+    a += b
+    out[:, 2] -= a
 
 
 # --- one pair, dense 3x3 (a Python callback per pair: fewer, larger numpy calls) ---
