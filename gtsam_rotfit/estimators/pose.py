@@ -40,7 +40,7 @@ Sigma = Sigma_0 + (K U - U K) + (K^2 U - 2 K U K + U K^2) / 2, and
 second order in w gives (1/2) w^T H_ww w with the terms above ((K U - U K) p
 = (U [p]x - [U p]x) w, p^T K^2 x = w^T (p x^T - (p . x) I) w).
 
-The derivation in full: ``docs/derivations.md`` (the exact-ML pose).
+The derivation in full: ``docs/derivations.md``, section 10.
 
 Reduced cost: dJ/dt = -sum_a p_a vanishes at t = t(R), so by the envelope
 theorem the gradient of J_red is g evaluated at t(R); its Hessian is the
