@@ -279,8 +279,8 @@ def _polish(graph, values, floor_of, trust: float = 0.0):
     """Gauss-Newton steps from the LM result while they do not raise the
     error beyond its round-off (steps below ``trust`` standard deviations are
     taken regardless), until the step is below _POLISH_TOL or the round-off
-    floor. Returns (values, s, steps, floor, gfg), gfg the linearization at
-    the returned values."""
+    floor (evaluated once, at the LM result). Returns (values, s, steps,
+    floor, gfg), gfg the linearization at the returned values."""
     s, delta, gfg = _stationarity(graph, values)
     floor, J_slack = floor_of(values)
     steps = 0
@@ -295,7 +295,9 @@ def _polish(graph, values, floor_of, trust: float = 0.0):
             break
         values, steps, J0 = cand, steps + 1, J1
         s, delta, gfg = _stationarity(graph, values)
-        floor, J_slack = floor_of(values)
+        # (the floor is not re-evaluated: the polish moves LM's converged
+        # result by a tiny fraction of a standard deviation, which changes
+        # the floor by as little, relatively)
     return values, s, steps, floor, gfg
 
 
