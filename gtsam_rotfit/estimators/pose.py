@@ -111,7 +111,7 @@ class _Workspace:
     The kernels below write into these with ``out=``: one allocation per
     solve instead of a few dozen (N,)-sized temporaries per evaluation, whose
     page faults cost more than the arithmetic at N = 1e5 (measured: 3000
-    minor faults and 4 ms of system time for one ``_linalg.inv`` at 1e5).
+    minor faults and 4 ms of system time for one ``core.linalg.inv`` at 1e5).
     The Hessian's buffers alias those of the weights, which are dead by then.
     """
 
@@ -138,8 +138,8 @@ def _inverse_into(S: np.ndarray, W: np.ndarray, tmp: np.ndarray) -> None:
 
 
 def _raise_if_singular(S: np.ndarray) -> None:
-    """The validation's scaled test (the unscaled product above under- or
-    overflows beyond entries of ~1e-100 or ~1e100)."""
+    """The validation's condition-number test (det / (c2 tr) on the
+    trace-scaled matrices, :func:`..core.linalg.relative_min_eigenvalue`)."""
     ok = la.relative_min_eigenvalue(S) > SINGULAR_RTOL
     if not ok.all():
         i = int(np.argmin(ok))
