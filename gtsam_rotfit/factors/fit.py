@@ -57,7 +57,7 @@ from ..core.validation import PairData, as_rotation_matrix, check_sides_not_coll
 from ..estimators.cost import far_from_origin
 from .lm import (
     LM, _FAR_POLISH_TRUST, _FLOOR_FACTOR, _KEY, _POLISH_TOL, STATIONARITY_TOL, _far_rotation_floor,
-    _graph, _lm_params, _marginal, _optimize, default_lm_params, roundoff_floor, stationarity,
+    _graph, _lm_params, _marginal, _optimize, default_lm_params, linear_error, roundoff_floor, stationarity,
 )
 from .pose import PosePointPairFactor, PosePointSetFactor
 from .robust import _KEPT_CHI2_ALPHA, GncTlsParams, gnc_tls, kept_chi_square_range
@@ -168,6 +168,7 @@ def _solve_with(problem: _Problem, x0, robust, lm: LM, min_pairs: int, at_optimu
     # noise: e.g. 1e-5 relative noise, LM stopping 5e-6 sd short)
     trust = _FAR_POLISH_TRUST if problem.pose or far_from_origin(problem.data) else 0.0
     mode = _robust_mode(robust)
+    robust_kernel = mode is not None and not isinstance(mode, GncTlsParams)
     notes = []
     inliers = None
     if mode is None:
@@ -244,7 +245,9 @@ def _solve_with(problem: _Problem, x0, robust, lm: LM, min_pairs: int, at_optimu
     # (far from the origin the dense information may be too ill-conditioned
     # for roundoff_floor: _far_rotation_floor bounds the step's round-off there)
     tol = max(STATIONARITY_TOL, floor_tol, _far_rotation_floor(problem, problem.get(values)))
-    J = graph.error(values)
+    # (the linearization at the estimate has the error already, for the set
+    # factor's unit noise model; a robust kernel's cost is not 0.5 |b|^2)
+    J = linear_error(gfg, 6 if problem.pose else 3) if gfg is not None and not robust_kernel else graph.error(values)
     if not (s <= tol and np.isfinite(J)):
         converged = False
         why = "the linearized system is indeterminate" if not np.isfinite(s) else (

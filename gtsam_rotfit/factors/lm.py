@@ -16,6 +16,15 @@ from ..estimators.cost import far_from_origin
 __all__ = ["default_lm_params", "roundoff_floor", "stationarity", "STATIONARITY_TOL"]
 
 
+def linear_error(gfg, dim: int) -> float:
+    """The graph error at the linearization point, 0.5 |b|^2 of the linear
+    graph at zero (equal to the nonlinear error for unit noise models: the
+    residuals are whitened by the factors), without another evaluation."""
+    zero = gtsam.VectorValues()
+    zero.insert(_KEY, np.zeros(dim))
+    return float(gfg.error(zero))
+
+
 # The estimate counts as converged when the remaining Gauss-Newton step is
 # below this many standard deviations of the estimate (sqrt(delta^T H delta)),
 # far below any statistical meaning -- or below the round-off floor of the
@@ -348,7 +357,9 @@ def _optimize(graph, initial_value, lm: LM, floor_of, trust: float = 0.0, at_opt
     if at_optimum:
         values = _values(initial_value)
         s, _, gfg = _stationarity(graph, values)
-        floor = floor_of(values)[0]
+        # (the round-off floor only matters above STATIONARITY_TOL: not
+        # evaluated below it, and reported as 0 there)
+        floor = 0.0 if s <= STATIONARITY_TOL else floor_of(values)[0]
         if s <= max(STATIONARITY_TOL, _FLOOR_FACTOR * floor):
             return values, 0, s, 0, floor, gfg
     values, iters = lm.run(graph, initial_value)
