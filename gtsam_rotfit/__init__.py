@@ -18,8 +18,11 @@ nothing listed below it, and nothing imports this root):
                            correction and triangulation with per-point
                            covariances, the paper's scene
 :mod:`~.factors`           the GTSAM side (imports gtsam): CustomFactors on
-                           Rot3/Pose3, :func:`fit_rotation`, :func:`fit_pose`,
-                           GNC-TLS (:class:`GncTlsParams`)
+                           Rot3/Pose3/Similarity3, :func:`fit_rotation`,
+                           :func:`fit_pose`, :func:`fit_similarity`, GNC-TLS
+                           (:class:`GncTlsParams`)
+:mod:`~.odometry`          stereo visual odometry on image sequences: readers,
+                           the engine, trajectory files and metrics [issue 11]
 :mod:`~.experiment`        the Monte Carlo experiment of section 7: config,
                            data source, runner, results files, plots
 :mod:`~.io`                point-pair files (CSV, NPZ) for ``gtsam-rotfit fit``
@@ -50,6 +53,13 @@ a term in a larger factor graph (SLAM)       :class:`PointSetFactor`,
                                              :class:`PointSetBetweenFactor`
 pixels from a calibrated stereo rig          :func:`stereo.triangulate`, then
                                              one of the above
+a similarity r' = s R r + t (Sim3, the       :func:`similarity_ml` (exact ML;
+7-parameter Helmert: monocular SLAM loop     :func:`umeyama_similarity` is the
+closures, geodetic datum transformations)    isotropic baseline), the bound
+                                             :func:`similarity_kcr_bound`,
+                                             :func:`fit_similarity`,
+                                             :class:`SimilarityPointSetFactor`,
+                                             :class:`SimilarityPointSetBetweenFactor`
 ===========================================  ===================================
 
 The derivations behind the code (corrected equations of the paper, the
@@ -68,6 +78,10 @@ from .estimators.kcr import kcr_bound
 from .estimators.pose import pose_ml
 from .estimators.renormalization import renormalization
 from .estimators.svd import svd_rotation
+# --- similarity (issue 13) ---
+from .core.results import SimilarityBound, SimilarityEstimate
+from .estimators.similarity import similarity_kcr_bound, similarity_ml, umeyama_similarity
+# --- end similarity ---
 
 try:
     __version__ = _metadata.version("gtsam_rotfit")
@@ -87,6 +101,13 @@ _LAZY = {
     "PosePointPairFactor": ".factors",
     "PosePointSetFactor": ".factors",
     "GncTlsParams": ".factors",
+    # --- similarity (issue 13) ---
+    "SimilarityPointSetFactor": ".factors",
+    "SimilarityPointPairFactor": ".factors",
+    "SimilarityPointSetBetweenFactor": ".factors",
+    "SimilarityPointPairBetweenFactor": ".factors",
+    "fit_similarity": ".factors",
+    # --- end similarity ---
 }
 
 
@@ -128,4 +149,16 @@ __all__ = [
     "fit_pose",
     "PoseEstimate",
     "GncTlsParams",
+    # --- similarity (issue 13) ---
+    "umeyama_similarity",
+    "similarity_ml",
+    "similarity_kcr_bound",
+    "SimilarityBound",
+    "SimilarityEstimate",
+    "SimilarityPointSetFactor",
+    "SimilarityPointPairFactor",
+    "SimilarityPointSetBetweenFactor",
+    "SimilarityPointPairBetweenFactor",
+    "fit_similarity",
+    # --- end similarity ---
 ]

@@ -23,7 +23,7 @@ PACKAGE = Path(gr.__file__).parent
 ROOT = "gtsam_rotfit"
 # Layer order, bottom up: a subpackage may import only from those before it
 # (and itself). The package root sits above all of them.
-LAYERS = ("core", "estimators", "stereo", "factors", "experiment", "io", "cli")
+LAYERS = ("core", "estimators", "stereo", "factors", "odometry", "experiment", "testing", "io", "cli")
 MAX_LINES = 500
 
 
@@ -34,21 +34,31 @@ PUBLIC = {
         "DegenerateGeometryError", "ConvergenceWarning", "stereo", "PointPairFactor", "PointSetFactor",
         "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor",
         "fit_rotation", "fit_pose", "PoseEstimate", "GncTlsParams",
+        # similarity (issue 13)
+        "umeyama_similarity", "similarity_ml", "similarity_kcr_bound", "SimilarityBound", "SimilarityEstimate",
+        "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
+        "SimilarityPointPairBetweenFactor", "fit_similarity",
     ],
     "gtsam_rotfit.stereo": [
         "Camera", "StereoRig", "StereoPoints", "Correction", "TriangulationError", "correct_matches",
         "triangulate", "paper_scene", "PaperScene",
+        "CalibrationError", "read_calibration", "read_kitti_calib", "read_opencv_calib",  # issue 11
+        "NoiseLevel", "estimate_noise_level", "estimate_noise_level_rectified", "QUANTIZATION_VARIANCE",  # issue 11
     ],
     "gtsam_rotfit.experiment": [
-        "ExperimentConfig", "ExperimentResults", "StereoSource", "Truth", "Draw", "run_experiment", "METHODS",
+        "ExperimentConfig", "ExperimentResults", "StereoSource", "Truth", "Draw", "run_experiment", "METHODS", "PEERS",
         "METHOD_LABELS", "default_sigmas",
     ],
     "gtsam_rotfit.io": ["PointPairs", "FileFormatError", "read_pairs", "read_csv", "read_npz", "write_csv",
                         "CSV_COLUMNS"],
     "gtsam_rotfit.cli": ["main"],
+    "gtsam_rotfit.testing": ["Efficiency", "efficiency", "assert_efficient", "SCENES", "get_scene"],
     "gtsam_rotfit.factors": [
         "PointPairFactor", "PointSetFactor", "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor",
         "PointSetBetweenFactor", "fit_rotation", "fit_pose", "GncTlsParams",
+        # similarity (issue 13)
+        "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
+        "SimilarityPointPairBetweenFactor", "fit_similarity",
     ],
 }
 

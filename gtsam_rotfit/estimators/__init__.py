@@ -8,6 +8,11 @@
 :mod:`.kcr`                 :func:`kcr_bound`: the KCR lower bound (eq. 50)
 :mod:`.pose`                :func:`pose_ml`: exact maximum-likelihood pose
                             r' = R r + t (Newton on SO(3), t eliminated)
+:mod:`.similarity`          the similarity r' = s R r + t: :func:`umeyama_similarity`,
+                            :func:`similarity_ml` (exact ML),
+                            :func:`similarity_kcr_bound`
+:mod:`.similarity_cost`     its cost in a centred, scaled frame, gradient,
+                            information, observability checks
 :mod:`.iteration`           the guards, anchors and second start shared by FNS
                             and renormalization
 :mod:`.newton`              the safeguarded Newton iteration on SO(3)
