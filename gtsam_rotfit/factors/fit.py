@@ -248,7 +248,7 @@ def _solve_with(problem: _Problem, x0, robust, lm: LM, min_pairs: int, at_optimu
     tol = max(STATIONARITY_TOL, floor_tol, _far_rotation_floor(problem, problem.get(values)))
     # (the linearization at the estimate has the error already, for the set
     # factor's unit noise model; a robust kernel's cost is not 0.5 |b|^2)
-    J = linear_error(gfg, 6 if problem.pose else 3) if gfg is not None and not robust_kernel else graph.error(values)
+    J = linear_error(gfg, values) if gfg is not None and not robust_kernel else graph.error(values)
     if not (s <= tol and np.isfinite(J)):
         converged = False
         why = "the linearized system is indeterminate" if not np.isfinite(s) else (

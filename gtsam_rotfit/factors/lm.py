@@ -16,13 +16,12 @@ from ..estimators.cost import far_from_origin
 __all__ = ["default_lm_params", "roundoff_floor", "stationarity", "STATIONARITY_TOL"]
 
 
-def linear_error(gfg, dim: int) -> float:
-    """The graph error at the linearization point, 0.5 |b|^2 of the linear
-    graph at zero (equal to the nonlinear error for unit noise models: the
-    residuals are whitened by the factors), without another evaluation."""
-    zero = gtsam.VectorValues()
-    zero.insert(_KEY, np.zeros(dim))
-    return float(gfg.error(zero))
+def linear_error(gfg, values) -> float:
+    """The graph error at ``values``, the linearization point of ``gfg``:
+    0.5 |b|^2 of the linear graph at zero (equal to the nonlinear error for
+    unit noise models: the residuals are whitened by the factors), without
+    another evaluation."""
+    return float(gfg.error(values.zeroVectors()))
 
 
 # The estimate counts as converged when the remaining Gauss-Newton step is
