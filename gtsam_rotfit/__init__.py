@@ -10,7 +10,8 @@ nothing listed below it, and nothing imports this root):
                            (:class:`RotationEstimate`, :class:`PoseEstimate`,
                            :class:`KCRBound`), the exceptions
 :mod:`~.estimators`        numpy estimators :func:`svd_rotation`,
-                           :func:`renormalization`, :func:`fns` (exact ML) and
+                           :func:`renormalization`, :func:`fns` (exact ML), the
+                           exact-ML pose :func:`pose_ml` and
                            the bound :func:`kcr_bound`; their shared iteration
                            machinery and the Newton safeguard
 :mod:`~.stereo`            the stereo noise model: cameras and rig, optimal
@@ -41,6 +42,8 @@ comparing with Ohta-Kanatani's method        :func:`renormalization` (near the
                                              bound, not exactly ML)
 the best accuracy possible, or the           :func:`kcr_bound`
 covariance of a given estimate
+rotation and translation, numpy only (exact   :func:`pose_ml` (with its 6x6
+ML, faster than GTSAM or Open3D's GICP)      covariance)
 rotation and translation, or a covariance    :func:`fit_pose`, :func:`fit_rotation`
 from ``gtsam.Marginals``                     (GTSAM Levenberg-Marquardt)
 outliers among the pairs                     ``fit_rotation/fit_pose(...,
@@ -72,6 +75,7 @@ from .core.exceptions import ConvergenceWarning, DegenerateGeometryError, Rotfit
 from .core.results import KCRBound, PoseEstimate, RotationEstimate
 from .estimators.fns import fns
 from .estimators.kcr import kcr_bound
+from .estimators.pose import pose_ml
 from .estimators.renormalization import renormalization
 from .estimators.svd import svd_rotation
 # --- similarity (issue 13) ---
@@ -127,6 +131,7 @@ __all__ = [
     "svd_rotation",
     "renormalization",
     "fns",
+    "pose_ml",
     "kcr_bound",
     "KCRBound",
     "RotationEstimate",

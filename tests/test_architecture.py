@@ -30,7 +30,7 @@ MAX_LINES = 500
 # ------------------------------------------------------------ public names
 PUBLIC = {
     "gtsam_rotfit": [
-        "svd_rotation", "renormalization", "fns", "kcr_bound", "KCRBound", "RotationEstimate", "RotfitError",
+        "svd_rotation", "renormalization", "fns", "pose_ml", "kcr_bound", "KCRBound", "RotationEstimate", "RotfitError",
         "DegenerateGeometryError", "ConvergenceWarning", "stereo", "PointPairFactor", "PointSetFactor",
         "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor",
         "fit_rotation", "fit_pose", "PoseEstimate", "GncTlsParams",

@@ -112,16 +112,20 @@ class PoseEstimate:
         with e_a = r'_a - R r_a - t (2 * cost is chi-square with 3N - 6
         degrees of freedom for absolute covariances).
     iterations : int
-        Levenberg-Marquardt iterations (summed over GNC rounds when robust).
+        Levenberg-Marquardt iterations (summed over GNC rounds when robust;
+        0 when LM only verified the numpy optimum), or Newton iterations
+        for :func:`~gtsam_rotfit.pose_ml`.
     converged : bool
         Whether the optimizer reached a stationary point (and, for GNC, the
         weights settled). A non-converged result is also announced with a
         :class:`~gtsam_rotfit.core.exceptions.ConvergenceWarning`.
     method : str
-        ``"gtsam-lm"``, ``"gtsam-lm+gnc-tls"``, ``"gtsam-lm+robust"``.
+        ``"gtsam-lm"``, ``"gtsam-lm+gnc-tls"``, ``"gtsam-lm+robust"``,
+        ``"pose-ml"``.
     covariance : ndarray, shape (6, 6) or None
         Covariance in GTSAM's Pose3 tangent (omega, v), T_hat = T Exp(xi), from
-        ``gtsam.Marginals`` at the estimate.
+        ``gtsam.Marginals`` at the estimate (for ``"pose-ml"``: the inverse
+        Fisher information at the estimate).
     message : str
         Human-readable detail.
     inliers : ndarray of bool, shape (N,), or None

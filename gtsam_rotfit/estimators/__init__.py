@@ -6,6 +6,8 @@
 :mod:`.renormalization`     :func:`renormalization`: Ohta-Kanatani (A.2)
 :mod:`.fns`                 :func:`fns`: exact maximum likelihood (section 5)
 :mod:`.kcr`                 :func:`kcr_bound`: the KCR lower bound (eq. 50)
+:mod:`.pose`                :func:`pose_ml`: exact maximum-likelihood pose
+                            r' = R r + t (Newton on SO(3), t eliminated)
 :mod:`.similarity`          the similarity r' = s R r + t: :func:`umeyama_similarity`,
                             :func:`similarity_ml` (exact ML),
                             :func:`similarity_kcr_bound`

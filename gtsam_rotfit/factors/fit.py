@@ -4,12 +4,15 @@ factors of this package, with marginal covariances.
 The pipeline of :func:`fit_rotation` and :func:`fit_pose`:
 
 1. validate the input as the estimators do;
-2. start from FNS (for a pose: FNS on the centred points, t from the
-   centroids -- the paper's shortcut, which is not optimal under
-   inhomogeneous noise but a good start);
+2. start from the numpy ML estimate: FNS (rotation) or the exact-ML pose
+   (:func:`~gtsam_rotfit.pose_ml`, on the centred points);
 3. build the graph (one set factor; N per-pair factors with a robust kernel;
    or GNC-TLS over the set factor, see :mod:`gtsam_rotfit.factors.robust`);
-4. run GTSAM's Levenberg-Marquardt and, if it stopped by its own
+4. from that numpy optimum, without a robust option, LM only verifies: one
+   linearization there, and when its Gauss-Newton step is already below
+   the tolerance of step 5 the start is the result (0 iterations). Else
+   (a given start, a robust option, or a start LM improves on) run
+   GTSAM's Levenberg-Marquardt and, if it stopped by its own
    tolerance (not at ``maxIterations``), a few Gauss-Newton "polish" steps
    while they do not raise the error beyond its round-off: LM's stopping
    rule is on the cost decrease, which has no digits left below ~1e-7
@@ -22,7 +25,9 @@ The pipeline of :func:`fit_rotation` and :func:`fit_pose`:
    ``STATIONARITY_TOL`` or, where float64 cannot do better, the round-off
    floor; otherwise ``converged=False`` and a
    :class:`~gtsam_rotfit.core.exceptions.ConvergenceWarning`;
-6. covariance from ``gtsam.Marginals`` at the estimate.
+6. covariance from ``gtsam.Marginals`` at the estimate (computed from the
+   last linearization there, H^-1, which is what Marginals computes for
+   one variable, when that is well-conditioned).
 
 Note on the covariance: GTSAM linearizes the whitened residual
 z_a = L_a(R)^-1 e_a exactly, so its information H = sum J_a^T J_a contains the
@@ -51,8 +56,8 @@ from ..core.rotation import matrix_to_quat, skew
 from ..core.validation import PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
 from ..estimators.cost import far_from_origin
 from .lm import (
-    _FAR_POLISH_TRUST, _FLOOR_FACTOR, _KEY, _POLISH_TOL, STATIONARITY_TOL, _cholesky_fails, _far_rotation_floor,
-    _graph, _lm_params, _LinearSolver, _marginal, _optimize, default_lm_params, roundoff_floor, stationarity,
+    LM, _FAR_POLISH_TRUST, _FLOOR_FACTOR, _KEY, _POLISH_TOL, STATIONARITY_TOL, _far_rotation_floor,
+    _graph, _lm_params, _marginal, _optimize, default_lm_params, linear_error, roundoff_floor, stationarity,
 )
 from .pose import PosePointPairFactor, PosePointSetFactor
 from .robust import _KEPT_CHI2_ALPHA, GncTlsParams, gnc_tls, kept_chi_square_range
@@ -151,39 +156,44 @@ class _Solution:
     method: str
 
 
-def _solve(problem: _Problem, x0, robust, lm, min_pairs: int) -> _Solution:
+def _solve(problem: _Problem, x0, robust, lm, min_pairs: int, at_optimum: bool = False) -> _Solution:
     """Build the graph for ``robust``, run LM (and GNC), check stationarity and
-    compute the marginal covariance."""
-    with _LinearSolver(lm, _cholesky_fails(_graph([problem.base]), x0)):
-        return _solve_with(problem, x0, robust, lm, min_pairs)
+    compute the marginal covariance. ``at_optimum``: x0 is the numpy ML
+    estimate (fns, pose_ml), which LM then only verifies unless a robust
+    option is on (:func:`.lm._optimize`)."""
+    return _solve_with(problem, x0, robust, LM(lm, _graph([problem.base]), x0), min_pairs, at_optimum)
 
 
-def _solve_with(problem: _Problem, x0, robust, lm, min_pairs: int):
+def _solve_with(problem: _Problem, x0, robust, lm: LM, min_pairs: int, at_optimum: bool):
     # (the pose is solved around the centroids, where the same holds at low
     # noise: e.g. 1e-5 relative noise, LM stopping 5e-6 sd short)
     trust = _FAR_POLISH_TRUST if problem.pose or far_from_origin(problem.data) else 0.0
     mode = _robust_mode(robust)
+    robust_kernel = mode is not None and not isinstance(mode, GncTlsParams)
     notes = []
     inliers = None
     if mode is None:
         graph = _graph([problem.base])
-        values, iters, s, steps, floor = _optimize(graph, x0, lm, problem.floor_of(), trust)
+        values, iters, s, steps, floor, gfg = _optimize(graph, x0, lm, problem.floor_of(), trust, at_optimum)
         converged = True
         method = "gtsam-lm"
     elif isinstance(mode, GncTlsParams):
         total = [0]
 
-        def solve(w, x):
+        def solve(w, x, at_opt=False):
             g = _graph([problem.base.with_weights(w)])
-            vals, it, _, _, _ = _optimize(g, x, lm, problem.floor_of(w), trust)
+            vals, it, _, _, _, _ = _optimize(g, x, lm, problem.floor_of(w), trust, at_opt)
             total[0] += it
             return problem.get(vals)
 
-        x_ls = solve(np.ones(problem.data.n), x0)
+        x_ls = solve(np.ones(problem.data.n), x0, at_optimum)
         res = gnc_tls(solve, problem.distances, x_ls, problem.data.n, mode, min_pairs)
         w_in = res.inliers.astype(float)
         graph = _graph([problem.base.with_weights(w_in)])
-        values, iters, s, steps, floor = _optimize(graph, res.state, lm, problem.floor_of(w_in), trust)
+        # res.state already solves these weights (gnc_tls's last solve, unless
+        # it had too few pairs): LM only verifies it then
+        values, iters, s, steps, floor, gfg = _optimize(graph, res.state, lm, problem.floor_of(w_in), trust,
+                                                        res.final_solved)
         iters += total[0]
         converged = res.converged
         inliers = res.inliers
@@ -191,7 +201,8 @@ def _solve_with(problem: _Problem, x0, robust, lm, min_pairs: int):
         method = "gtsam-lm+gnc-tls"
     else:
         graph = _graph(problem.pair_factors(mode))
-        values, iters, s, steps, floor = _optimize(graph, x0, lm, problem.floor_of(_kernel_weights(mode, problem)), trust)
+        values, iters, s, steps, floor, gfg = _optimize(graph, x0, lm, problem.floor_of(_kernel_weights(mode, problem)),
+                                                        trust)
         converged = True
         method = "gtsam-lm+robust"
         x = problem.get(values)
@@ -226,7 +237,7 @@ def _solve_with(problem: _Problem, x0, robust, lm, min_pairs: int):
                 "or misstated covariances"
             )
     # (for GNC, iters sums the inner solves and says nothing about the budget)
-    hit_max = iters >= lm.getMaxIterations() and not isinstance(mode, GncTlsParams)
+    hit_max = iters >= lm.params.getMaxIterations() and not isinstance(mode, GncTlsParams)
     floor_tol = _FLOOR_FACTOR * floor
     at_floor = np.isfinite(s) and _POLISH_TOL < s <= floor_tol
     notes.insert(0, f"LM: {iters} iterations{' (the maximum)' if hit_max else ''}, "
@@ -235,17 +246,20 @@ def _solve_with(problem: _Problem, x0, robust, lm, min_pairs: int):
     # (far from the origin the dense information may be too ill-conditioned
     # for roundoff_floor: _far_rotation_floor bounds the step's round-off there)
     tol = max(STATIONARITY_TOL, floor_tol, _far_rotation_floor(problem, problem.get(values)))
-    if not (s <= tol and np.isfinite(graph.error(values))):
+    # (the linearization at the estimate has the error already, for the set
+    # factor's unit noise model; a robust kernel's cost is not 0.5 |b|^2)
+    J = linear_error(gfg, values) if gfg is not None and not robust_kernel else graph.error(values)
+    if not (s <= tol and np.isfinite(J)):
         converged = False
         why = "the linearized system is indeterminate" if not np.isfinite(s) else (
             f"the Gauss-Newton step is {s:.3g} > {tol:.3g} standard deviations"
             + (" (the round-off floor of these data)" if floor_tol > STATIONARITY_TOL else ""))
         notes.append(f"not stationary: {why}")
-    cov, note = _marginal(graph, values)
+    cov, note = _marginal(graph, values, gfg)
     message = "; ".join(notes) + note
     if not converged:
         warnings.warn(f"{message}; the result may be inaccurate", ConvergenceWarning, stacklevel=3)
-    return _Solution(problem.get(values), graph.error(values), iters, converged, cov, message, inliers, method)
+    return _Solution(problem.get(values), J, iters, converged, cov, message, inliers, method)
 
 
 def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None) -> RotationEstimate:
@@ -315,7 +329,8 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
     else:
         R0 = as_rotation_matrix(initial, "initial")
     problem = _Problem(data, pose=False)
-    sol = _solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3)
+    # from the FNS optimum LM only verifies (one linearization) unless a robust option is on
+    sol = _solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3, at_optimum=initial is None)
     R, msg = sol.state.matrix(), sol.message
     from ..estimators.iteration import rotation_note
 
@@ -342,20 +357,6 @@ def centroid_pose(r, r_prime, cov, cov_prime):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         R = np.array(fns(r - c, rp - cp, cov, cov_prime).R)
-    return R, cp - R @ c
-
-
-def _centroid_start(data: PairData):
-    """:func:`centroid_pose` on validated pairs (no second validation; the
-    same arithmetic as ``centroid_pose(data.r.T, data.rp.T, ...)``)."""
-    from ..estimators.fns import fns_from_data
-
-    r, rp = data.r.T, data.rp.T
-    c, cp = r.mean(axis=0), rp.mean(axis=0)
-    centred = PairData(np.ascontiguousarray((r - c).T), np.ascontiguousarray((rp - cp).T), data.V, data.Vp)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        R = np.array(fns_from_data(centred).R)
     return R, cp - R @ c
 
 
@@ -419,7 +420,9 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     .. math:: \frac12 \sum_a e_a^T (V_0[r'_a] + R V_0[r_a] R^T)^{-1} e_a, \qquad e_a = r'_a - R r_a - t,
 
     jointly in R and t with :class:`~gtsam_rotfit.PosePointSetFactor`, from the
-    centroid + FNS start (:func:`centroid_pose`).
+    numpy exact-ML pose (:func:`~gtsam_rotfit.pose_ml`, on the same centred
+    pairs), which LM then only verifies (one linearization, 0 iterations)
+    unless a robust option is on.
 
     Parameters
     ----------
@@ -451,7 +454,12 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     lm = _lm_params(params)
     _robust_mode(robust)
     if initial is None:
-        R0, t0 = _centroid_start(centred)  # validated once, above
+        # the exact ML pose in numpy on the same validated, centred pairs
+        from ..estimators.pose import solve_centred
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)  # a start only; LM decides
+            R0, t0, _ = solve_centred(centred)
     elif isinstance(initial, gtsam.Pose3):
         R0, t0 = initial.rotation().matrix(), pose_to_centred(initial.rotation().matrix(),
                                                                np.asarray(initial.translation(), float), c, cp)
@@ -462,7 +470,7 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
         R0 = as_rotation_matrix(a[:3, :3], "initial")
         t0 = pose_to_centred(R0, a[:3, 3], c, cp)
     problem = _Problem(centred, pose=True)
-    sol = _solve(problem, gtsam.Pose3(gtsam.Rot3(R0), t0), robust, lm, min_pairs=3)
+    sol = _solve(problem, gtsam.Pose3(gtsam.Rot3(R0), t0), robust, lm, min_pairs=3, at_optimum=initial is None)
     T = sol.state
     R, t, C = pose_from_centred(T.rotation().matrix(), np.asarray(T.translation()), sol.covariance, c, cp)
     return PoseEstimate(R=R, t=t, cost=sol.cost, iterations=sol.iterations, converged=sol.converged,

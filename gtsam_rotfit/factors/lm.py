@@ -16,6 +16,14 @@ from ..estimators.cost import far_from_origin
 __all__ = ["default_lm_params", "roundoff_floor", "stationarity", "STATIONARITY_TOL"]
 
 
+def linear_error(gfg, values) -> float:
+    """The graph error at ``values``, the linearization point of ``gfg``:
+    0.5 |b|^2 of the linear graph at zero (equal to the nonlinear error for
+    unit noise models: the residuals are whitened by the factors), without
+    another evaluation."""
+    return float(gfg.error(values.zeroVectors()))
+
+
 # The estimate counts as converged when the remaining Gauss-Newton step is
 # below this many standard deviations of the estimate (sqrt(delta^T H delta)),
 # far below any statistical meaning -- or below the round-off floor of the
@@ -134,13 +142,33 @@ def _cholesky_fails(graph, value) -> bool:
 def stationarity(graph, values) -> tuple[float, gtsam.VectorValues]:
     """The Gauss-Newton step delta at ``values`` and its size in standard
     deviations, sqrt(delta^T H delta) = sqrt(-g^T delta) (no cancellation)."""
+    s, delta, _ = _stationarity(graph, values)
+    return s, delta
+
+
+def _stationarity(graph, values):
+    """:func:`stationarity` and the linearized graph it came from."""
     gfg = graph.linearize(values)
     try:
         delta = _gaussian_optimize(gfg)
     except RuntimeError:  # indeterminate system: no step, not stationary
-        return float("inf"), None
+        return float("inf"), None, gfg
     g0 = gfg.gradientAtZero()
-    return float(np.sqrt(max(-g0.dot(delta), 0.0))) + 0.0, delta  # + 0.0: no "-0"
+    return float(np.sqrt(max(-g0.dot(delta), 0.0))) + 0.0, delta, gfg  # + 0.0: no "-0"
+
+
+def _covariance_of(gfg):
+    """The marginal covariance of the one key from a linearization at the
+    estimate: H^-1 with H = A^T A (what gtsam.Marginals computes for a graph
+    of one variable, to round-off), or None where H is not safely positive
+    definite (eigenvalue ratio below _JACOBIAN_RTOL^2: Marginals' own
+    Cholesky, or the Jacobian's SVD, decides then)."""
+    H, _ = gfg.hessian()
+    w, U = np.linalg.eigh(H)
+    if not (np.isfinite(w).all() and w[0] > _JACOBIAN_RTOL**2 * w[-1]):
+        return None
+    C = (U / w) @ U.T
+    return 0.5 * (C + C.T)
 
 
 def roundoff_floor(data: PairData, R: np.ndarray, t=None, weights=None) -> tuple[float, float]:
@@ -204,50 +232,81 @@ def roundoff_floor(data: PairData, R: np.ndarray, t=None, weights=None) -> tuple
     return floor, J_slack
 
 
+def _lam_max(S: np.ndarray) -> np.ndarray:
+    """Largest eigenvalue of each symmetric 3x3 (6, N), closed form (the
+    trigonometric solution of the characteristic cubic; accurate to ~1e-15
+    relative for the largest eigenvalue, which is all the floor needs)."""
+    xx, yy, zz, xy, xz, yz = S
+    q = (xx + yy + zz) / 3.0
+    a, b, c = xx - q, yy - q, zz - q
+    p = np.sqrt((a * a + b * b + c * c + 2.0 * (xy * xy + xz * xz + yz * yz)) / 6.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        det = a * (b * c - yz * yz) - xy * (xy * c - yz * xz) + xz * (xy * yz - b * xz)
+        cos3 = np.where(p > 0, np.clip(det / (2.0 * p**3), -1.0, 1.0), 0.0)
+    return q + 2.0 * p * np.cos(np.arccos(cos3) / 3.0)
+
+
+def _information(x: np.ndarray, S: np.ndarray, pose: bool) -> np.ndarray:
+    """sum_a D_a^T S_a D_a with D_a = [[x_a]x] (rotation) or [[x_a]x, -I]
+    (pose), for a symmetric stack S (6, N)."""
+    F_ww = la.skew_congruence_sum(x, S)
+    if not pose:
+        return F_ww
+    Sf = S[la.FULL_INDEX]
+    F_wt = np.stack([la.cross_sum(x, Sf[:, j]) for j in range(3)], axis=1)  # sum [x]x S
+    return np.block([[F_ww, F_wt], [F_wt.T, S.sum(axis=1)[la.FULL_INDEX]]])
+
+
 def _roundoff_floor(data, R, t, weights):
+    # structure-of-arrays form of the docstring's model (as fast as one
+    # evaluation of the cost; the (N, 3, 3) form took 4x the whole numpy pose
+    # estimate at N = 1e4)
     eps = np.finfo(float).eps
     R = np.asarray(R, dtype=float)
-    r, rp = data.r.T, data.rp.T
-    S = la.from_sym6(data.Vp) + np.einsum("ij,njk,lk->nil", R, la.from_sym6(data.V), R)
-    s = r @ R.T
-    e = rp - s if t is None else rp - s - np.asarray(t, dtype=float)
-    Si = np.linalg.inv(S)
-    p = np.einsum("nij,nj->ni", Si, e)
-    lam_max = np.linalg.eigvalsh(S)[:, -1]
-    nrm = np.linalg.norm
-    t_size = 0.0 if t is None else float(nrm(t))
-    c = eps * (nrm(r, axis=1) + nrm(rp, axis=1) + t_size + lam_max * nrm(p, axis=1))
+    Sigma = data.Vp + la.apply(la.congruence_matrix(R), data.V)
+    s = la.apply(R, data.r)
+    e = data.rp - s if t is None else data.rp - s - np.asarray(t, dtype=float)[:, None]
+    W, _ = la.inv(Sigma)
+    p = la.matvec(W, e)
+    t_size = 0.0 if t is None else float(np.linalg.norm(t))
+    norm = lambda v: np.sqrt(np.einsum("in,in->n", v, v))  # noqa: E731
+    p_size = norm(p)
+    c = eps * (norm(data.r) + norm(data.rp) + t_size + _lam_max(Sigma) * p_size)
     w = np.ones(data.n) if weights is None else np.asarray(weights, dtype=float)
-    K = np.zeros((data.n, 3, 3))  # [R r_a]x = -d(R r_a)/dw for a left increment w (the sign does not matter)
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -s[:, 2], s[:, 1], -s[:, 0]
-    K -= np.swapaxes(K, 1, 2)
-    D = K if t is None else np.concatenate([K, np.broadcast_to(-np.eye(3), K.shape)], axis=2)
-    SiD = np.einsum("nij,njk->nik", Si, D)
-    H = np.einsum("n,nji,njk->ik", w, D, SiD)
-    G = np.einsum("n,nji,njk->ik", w**2 * c**2 / 3.0, SiD, SiD)
+    # sum_a w_a^2 c_a^2 / 3 D_a^T Sigma_a^-2 D_a: the information with W^2 w^2 c^2 / 3 for W
+    Wf = W[la.FULL_INDEX]
+    W2 = np.stack([np.einsum("kn,kn->n", Wf[i], Wf[:, j]) for i, j in la.SYM_INDEX])
+    W2 *= w * w * c * c / 3.0
+    H = _information(s, W * w, t is not None)
+    G = _information(s, W2, t is not None)
     floor = float(np.sqrt(max(np.trace(np.linalg.solve(H, G)), 0.0)))
-    return floor, float(np.sum(w * nrm(p, axis=1) * c))
+    return floor, float(np.sum(w * p_size * c))
 
 
 def _polish(graph, values, floor_of, trust: float = 0.0):
     """Gauss-Newton steps from the LM result while they do not raise the
     error beyond its round-off (steps below ``trust`` standard deviations are
     taken regardless), until the step is below _POLISH_TOL or the round-off
-    floor. Returns (values, s, steps, floor)."""
-    s, delta = stationarity(graph, values)
+    floor (evaluated once, at the LM result). Returns (values, s, steps,
+    floor, gfg), gfg the linearization at the returned values."""
+    s, delta, gfg = _stationarity(graph, values)
     floor, J_slack = floor_of(values)
     steps = 0
+    J0 = None
     while np.isfinite(s) and s > max(_POLISH_TOL, _FLOOR_FACTOR * floor) and steps < _MAX_POLISH:
         cand = values.retract(delta)
-        J0, J1 = graph.error(values), graph.error(cand)
+        J0 = graph.error(values) if J0 is None else J0  # (the accepted candidate's J from the last step)
+        J1 = graph.error(cand)
         # accept a decrease, or a change within the round-off of J (at least
         # a few ulps of each of its positive terms), or a step below `trust`
         if not (J1 <= J0 + max(_FLOOR_FACTOR * J_slack, 1e-13 * abs(J0)) or s <= trust):
             break
-        values, steps = cand, steps + 1
-        s, delta = stationarity(graph, values)
-        floor, J_slack = floor_of(values)
-    return values, s, steps, floor
+        values, steps, J0 = cand, steps + 1, J1
+        s, delta, gfg = _stationarity(graph, values)
+        # (the floor is not re-evaluated: the polish moves LM's converged
+        # result by a tiny fraction of a standard deviation, which changes
+        # the floor by as little, relatively)
+    return values, s, steps, floor, gfg
 
 
 # For points far from the origin the error J cannot resolve a Gauss-Newton
@@ -262,15 +321,52 @@ def _polish(graph, values, floor_of, trust: float = 0.0):
 _FAR_POLISH_TRUST = 1e-3
 
 
-def _optimize(graph, initial_value, lm, floor_of, trust: float = 0.0):
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, _values(initial_value), lm)
-    values = opt.optimize()
-    iters = int(opt.iterations())
-    if iters >= lm.getMaxIterations():  # respect the iteration budget: no polish
+class LM:
+    """GTSAM's Levenberg-Marquardt for one fit: its parameters, with the
+    multifrontal QR solver for the LM runs where GTSAM's Cholesky rejects the
+    linearized system at the fit's start (see _gaussian_optimize). That
+    check takes a linearization; it is done at the first LM run, so a fit
+    that LM only verifies needs none."""
+
+    def __init__(self, params: gtsam.LevenbergMarquardtParams, graph, x0):
+        self.params = params
+        self._graph, self._x0 = graph, x0
+        self._qr = None
+
+    def run(self, graph, x):
+        """LM from ``x``: (values, iterations)."""
+        if self._qr is None:
+            self._qr = _cholesky_fails(self._graph, self._x0)
+        with _LinearSolver(self.params, self._qr):
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, _values(x), self.params)
+            values = opt.optimize()
+            return values, int(opt.iterations())
+
+
+def _optimize(graph, initial_value, lm: LM, floor_of, trust: float = 0.0, at_optimum: bool = False):
+    """LM (and the polish) from ``initial_value``. Returns (values,
+    iterations, s, polish steps, floor, gfg), gfg a linearization at the
+    returned values (None when LM used its whole budget).
+
+    With ``at_optimum`` (the start is an ML estimate already: fns, pose_ml,
+    or an LM result of the same graph) LM only verifies it: one
+    linearization there, and when its Gauss-Newton step is below
+    STATIONARITY_TOL or the round-off floor, the start is the result with 0
+    iterations; otherwise LM runs from it as from any start."""
+    if at_optimum:
+        values = _values(initial_value)
+        s, _, gfg = _stationarity(graph, values)
+        # (the round-off floor only matters above STATIONARITY_TOL: not
+        # evaluated below it, and reported as 0 there)
+        floor = 0.0 if s <= STATIONARITY_TOL else floor_of(values)[0]
+        if s <= max(STATIONARITY_TOL, _FLOOR_FACTOR * floor):
+            return values, 0, s, 0, floor, gfg
+    values, iters = lm.run(graph, initial_value)
+    if iters >= lm.params.getMaxIterations():  # respect the iteration budget: no polish
         s, _ = stationarity(graph, values)
-        return values, iters, s, 0, floor_of(values)[0]
-    values, s, steps, floor = _polish(graph, values, floor_of, trust)
-    return values, iters, s, steps, floor
+        return values, iters, s, 0, floor_of(values)[0], None
+    values, s, steps, floor, gfg = _polish(graph, values, floor_of, trust)
+    return values, iters, s, steps, floor, gfg
 
 
 def _gtsam_failure(exc: Exception) -> str:
@@ -289,7 +385,14 @@ def _gtsam_failure(exc: Exception) -> str:
 _JACOBIAN_RTOL = 1e-13
 
 
-def _marginal(graph, values):
+def _marginal(graph, values, gfg=None):
+    """The marginal covariance of the key at ``values`` and a note; from
+    ``gfg`` (a linearization at ``values``) when given and well-conditioned,
+    else by gtsam.Marginals (one more linearization)."""
+    if gfg is not None:
+        C = _covariance_of(gfg)
+        if C is not None:
+            return C, ""
     try:
         return gtsam.Marginals(graph, values).marginalCovariance(_KEY), ""
     except RuntimeError as exc:
