@@ -42,7 +42,6 @@ the load is printed (os.getloadavg) at the start and the end.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import os
 import sys
 import time
@@ -59,18 +58,14 @@ from einsum_fns import einsum_fns  # noqa: E402
 
 
 def load_open3d():
-    """Open3D's pipelines.registration, or (None, reason). Its wheels link
-    libusb-1.0.so.0, which many systems lack; the libusb-package wheel ships
-    one, loaded here (RTLD_GLOBAL) before importing open3d."""
-    try:
-        import libusb_package
+    """Open3D, or (None, reason): through the package's one loader
+    (:func:`gtsam_rotfit.experiment.peers.import_open3d`, which loads the
+    libusb-1.0 of the ``libusb-package`` wheel where the system has none)."""
+    from gtsam_rotfit.experiment.peers import import_open3d
 
-        ctypes.CDLL(str(libusb_package.get_library_path()), mode=ctypes.RTLD_GLOBAL)
-    except Exception:  # noqa: BLE001 - optional; open3d may find a system libusb
-        pass
     try:
-        import open3d as o3d
-    except Exception as exc:  # noqa: BLE001 - ImportError or OSError from the shared library
+        o3d = import_open3d()
+    except (ImportError, OSError) as exc:
         return None, f"{type(exc).__name__}: {exc}"
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     return o3d, ""
