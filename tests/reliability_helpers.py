@@ -209,8 +209,14 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
     over R (left increment w, R <- Exp(w) R) and X_1..X_N by Gauss-Newton
     with the exact (analytic) Jacobian and the points eliminated from each
     step by the Schur complement (as in bundle adjustment), with step
-    halving on J. O(N) per iteration with np.linalg on (N, 3, 3) stacks, so
-    it runs at N = 1e4; no code is shared with the library.
+    halving on J. After every step the points are set to their exact
+    conditional optimum X*(R) (J is quadratic in X: one 3x3 solve per pair),
+    so that each step starts with grad_X J = 0 and its rotation part is the
+    Gauss-Newton step of min_X J(R, X) -- the distance to the stationary
+    point that the step control measures (see the comment in the loop for
+    why the plain joint update X + dX is not enough). O(N) per iteration
+    with np.linalg on (N, 3, 3) stacks, so it runs at N = 1e4; no code is
+    shared with the library.
 
     A side whose covariances are all zero is exact: its points are not
     unknowns (X_a = r_a, or X_a = R^T r'_a), which leaves a Gauss-Newton on w
@@ -303,12 +309,29 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
         S = Hww - np.einsum("nji,njk->ik", Hxw, Hxx_inv_Hxw)  # Schur complement
         rhs = gw - np.einsum("nji,nj->i", Hxw, Hxx_inv_gx)
         dw = -np.linalg.solve(S, rhs)
-        dX = -(Hxx_inv_gx + np.einsum("nij,j->ni", Hxx_inv_Hxw, dw))
         C = np.linalg.inv(S)
         small, done = ctl.update(dw, S, dw)
         alpha, slack = 1.0, J_slack(R, X)
         while True:
-            R_new, X_new = _expmap(alpha * dw) @ R, X + alpha * dX
+            # The points go to their conditional optimum X*(R_new), not to the
+            # joint Gauss-Newton update X + dX (the first version). Joint GN
+            # drops the cross curvature b_a^T V'_a^-1 d2(R X_a)/dw dX_a (first
+            # order in the residual b_a), so after a step X + dX misses
+            # X*(R + dw) by O(residual x |dw|) and grad_X J != 0; the next joint
+            # step then mostly restores X: its reduced gradient
+            # g_w - H_wx H_xx^-1 g_x nearly cancels and its rotation part is
+            # tiny while R is not converged. Measured (test_reliability_regressions,
+            # N = 125 in +-1, noise 1e-2, covariances handed over as 10 I = 1e5 x true):
+            # rotation steps alternated 9.6e-4, 2.8e-10, 1.5e-7, 4.3e-14 rad
+            # (|g_w| 2.5e-6 but reduced gradient 1.2e-9 on the odd steps), and
+            # the 4.3e-14 rad step (< 1e-13 sd) stopped the solve 2.5e-11 rad
+            # from the optimum (a 40-digit Newton solve of the same data; FNS
+            # was 2.5e-17 rad from it). With X = X*(R) every step starts at
+            # grad_X J = 0, where g_w is the exact gradient of min_X J
+            # (envelope theorem) and the Schur complement S its Gauss-Newton
+            # Hessian: the rotation steps shrink by 1.6e-4 per step there.
+            R_new = _expmap(alpha * dw) @ R
+            X_new = best_points(R_new)
             J_new = J_of(R_new, X_new)
             if J_new <= J + slack or small or alpha < 1e-6:
                 break
@@ -336,11 +359,14 @@ class _StepControl:
     Done when the small steps have stopped shrinking -- no new smallest step
     (by a factor 2) in three consecutive small steps: Gauss-Newton has
     reached the round-off floor -- or are below 1e-13 standard deviations.
-    Three, not one: Gauss-Newton with all points kept converges only
-    linearly where the residuals are large against the curvature (found
-    under another BLAS kernel: pair covariances spanning 1e12 gave small
-    steps 2e-6, 6e-6, 9e-8, 1e-9, 1.4e-9, 2e-11, ... rad, and stopping at the
-    first non-halving step left the reference 1.5e-7 rad from the optimum).
+    Three, not one: Gauss-Newton converges only linearly where the
+    residuals are large against the curvature, and near the floor a step
+    can happen not to halve (found under another BLAS kernel: pair
+    covariances spanning 1e12 gave small steps 2e-6, 6e-6, 9e-8, 1e-9,
+    1.4e-9, 2e-11, ... rad, and stopping at the first non-halving step left
+    the reference 1.5e-7 rad from the optimum; that erratic sequence was the
+    joint update of the points, fixed since in ml_points: the steps are
+    now 4.8e-6, 6.7e-8, 9.4e-10, 1.4e-11 rad, then ~5e-13 at the floor).
     ``last`` is the rotation part (radians) of the last step taken: at the
     floor the steps stop shrinking, so it measures the solve's own precision.
     """
@@ -595,8 +621,10 @@ def renormalization_fixed_point(r, rp, V, Vp, R, R0):
 def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
     """Independent ML solve of the pose problem r'_a = R X_a + t (eq. 7 with a
     translation): Gauss-Newton over (w, t) (R <- Exp(w) R, t <- t + dt) and
-    every true point X_a, the points eliminated by the Schur complement, with
-    the analytic Jacobian; step control as :func:`ml_points` (the step size
+    every true point X_a, the points eliminated by the Schur complement and
+    after each step set to their conditional optimum X*(R, t) (as in
+    :func:`ml_points`), with the analytic Jacobian; step control as
+    :func:`ml_points` (the step size
     in standard deviations includes the translation). A side whose
     covariances are all zero is exact (X_a = r_a, or X_a = R^T (r'_a - t)).
     Returns (R, t, J, C, last), C the 6x6 Gauss-Newton covariance of (w, t)."""
@@ -678,12 +706,13 @@ def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
         S = Htt - np.einsum("nji,njk->ik", Hxt, Hxx_inv_Hxt)
         rhs = gt - np.einsum("nji,nj->i", Hxt, Hxx_inv_gx)
         step = -np.linalg.solve(S, rhs)
-        dX = -(Hxx_inv_gx + np.einsum("nij,j->ni", Hxx_inv_Hxt, step))
         C = np.linalg.inv(S)
         small, done = ctl.update(step, S, step[:3])
         alpha, slack = 1.0, J_slack(R, t, X)
         while True:
-            R_new, t_new, X_new = _expmap(alpha * step[:3]) @ R, t + alpha * step[3:], X + alpha * dX
+            # points at their conditional optimum, as in ml_points (see there)
+            R_new, t_new = _expmap(alpha * step[:3]) @ R, t + alpha * step[3:]
+            X_new = best_points(R_new, t_new)
             J_new = J_of(R_new, t_new, X_new)
             if J_new <= J + slack or small or alpha < 1e-6:
                 break

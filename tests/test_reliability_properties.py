@@ -262,6 +262,11 @@ def test_fns_converges_or_says_so_and_agrees_with_independent_ml(params):
     check_fns(params)
 
 
+# found by the slow variant under OPENBLAS_CORETYPE=Haswell: the reference
+# ml_points stopped 2.5e-11 rad from the optimum (test_reliability_regressions
+# bug 11), FNS was right
+@example(params=dict(n=125, rotation="identity", scale=1.0, rel_noise=0.01, cond=1.0, cov_factor=1e5, layout="box",
+                     noise_free_side=None, shared=False, spread=0.0, seed=1))
 @_settings(300)
 @given(params=hard_problems())
 def test_fns_at_tight_tolerance_converges_or_says_so_and_agrees(params):

@@ -342,7 +342,10 @@ def test_pair_covariances_spanning_1e12_still_give_the_ml_estimate():
     points converges erratically here (small steps 2e-6, 6e-6, 9e-8, 1e-9,
     1.4e-9, ...) and it stopped at the first step that did not halve; started
     from the FNS answer it stayed there to 2e-12. Fixed in ml_points'
-    step control (reliability_helpers._StepControl)."""
+    step control (reliability_helpers._StepControl); the erratic steps
+    themselves were bug 11 below (the points not re-eliminated after a
+    step): now they shrink steadily, 4.8e-6, 6.7e-8, 9.4e-10, 1.4e-11 rad,
+    to the round-off floor (~5e-13)."""
     from helpers import make_problem
     from reliability_helpers import EPS, ml_points, roundoff_floor, sample
 
@@ -438,3 +441,69 @@ def test_fns_second_start_from_renormalization_rescues_hardest_corner():
         out = ml_points(arr["r"], arr["rp"], arr["V"], arr["Vp"], arr["R"])
         R_ml = out[0] if isinstance(out, tuple) else out
         assert angle_between(est.R, R_ml) < 1e-9, key
+
+
+
+# -- bug 11: the ML reference stopped on a step that only restored the points
+def test_ml_references_reach_the_procrustes_optimum_of_isotropic_equal_covariances():
+    """Found by the slow tight-tolerance FNS property test under
+    OPENBLAS_CORETYPE=Haswell (its examples reached it; the case fails under
+    every kernel): N = 125 in a box of +-1, noise 1e-2, isotropic equal
+    covariances handed over 1e5 times too large (10 I). ``fns`` was
+    2.5e-17 rad from a 40-digit Newton solve of the data, ``ml_points``
+    2.5e-11 rad, after a last step of 4.3e-14 rad. Joint Gauss-Newton over
+    (w, X) left X off its conditional optimum after each step, the next
+    step's rotation part nearly vanished while it restored X, and the
+    stopping rule read that as convergence (root cause and numbers in
+    ``ml_points``). Now the points are re-eliminated exactly after every
+    step.
+
+    The same data with covariances exactly 10 I on both sides make J = sum
+    |r' - R r - t|^2 / 40 the orthogonal Procrustes problem, solved in
+    closed form by the SVD of M = sum (r' - c')(r - c)^T (c = c' = 0 for a
+    rotation): an independent optimum. Before the fix the references were
+    2.5e-11 (rotation) and 2.3e-11 rad (pose) from it, beyond their own
+    claimed precision 10 (floor + last) + 4 eps (the property tests'
+    reference terms, 4e-13 here); now 8e-17 and 6e-17 (measured).
+    Procrustes' own round-off: M carries an error <= eps sum |r'_a - c'|
+    |r_a - c| (+ eps |M| from the SVD's backward error), which turns the
+    polar factor by <= 2 |dM| / (sigma_2 + sigma_3) (its first-order
+    perturbation; det M > 0 here, so no sign flip); x10 for unit constants
+    and summation order (1.1e-14 here)."""
+    from reliability_helpers import (
+        EPS, make_hard_problem, ml_points, ml_points_pose, roundoff_floor, roundoff_floor_pose,
+    )
+
+    p = make_hard_problem(np.random.default_rng(1), n=125, rotation="identity", scale=1.0, rel_noise=0.01, cond=1.0,
+                          cov_factor=1e5, layout="box", noise_free_side=None, shared=False, spread=0.0)
+    r, rp, n = p["r"], p["rp"], len(p["r"])
+    V = np.broadcast_to(10.0 * np.eye(3), (n, 3, 3)).copy()
+
+    def procrustes(a, b):
+        M = b.T @ a
+        U, sv, Wt = np.linalg.svd(M)
+        assert np.linalg.det(M) > 0
+        mag = np.sum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)) + np.linalg.norm(M)
+        return U @ Wt, 10 * 2 * EPS * mag / (sv[1] + sv[2])
+
+    # rotation only
+    R_star, err = procrustes(r, rp)
+    R_ref, _, _, last = ml_points(r, rp, V, V, p["R"])
+    floor = roundoff_floor(r, rp, V, V, R_ref)
+    assert angle_between(R_ref, R_star) <= 10 * (floor + last) + 4 * EPS + err
+    est = gr.fns(r, rp, V, V, tol=1e-13)
+    assert est.converged and angle_between(est.R, R_star) <= 100 * 1e-13 + 1e-12 + err
+
+    # pose (a translation added): R* from the centred points, t* = c' - R* c
+    t = np.array([0.3, -0.5, 0.7])
+    rp = rp + t
+    c, cp = r.mean(axis=0), rp.mean(axis=0)
+    R_star, err = procrustes(r - c, rp - cp)
+    t_star = cp - R_star @ c
+    R_ref, t_ref, _, _, last = ml_points_pose(r, rp, V, V, p["R"], t)
+    floor_w, floor_t = roundoff_floor_pose(r, rp, V, V, R_ref, t_ref)
+    d = angle_between(R_ref, R_star)
+    assert d <= 10 * (floor_w + last) + 4 * EPS + err
+    # t* carries R*'s error through R c, and c, c' their sums' round-off
+    t_err = (err + d) * np.linalg.norm(c) + 4 * EPS * (np.abs(r).max() + np.abs(rp).max())
+    assert np.linalg.norm(t_ref - t_star) <= 10 * floor_t + t_err
