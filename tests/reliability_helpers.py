@@ -210,7 +210,8 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
     with the exact (analytic) Jacobian and the points eliminated from each
     step by the Schur complement (as in bundle adjustment), with step
     halving on J. After every step the points are set to their exact
-    conditional optimum X*(R) (J is quadratic in X: one 3x3 solve per pair),
+    conditional optimum X*(R) (J is quadratic in X: one Newton correction,
+    a 3x3 solve per pair),
     so that each step starts with grad_X J = 0 and its rotation part is the
     Gauss-Newton step of min_X J(R, X) -- the distance to the stationary
     point that the step control measures (see the comment in the loop for
@@ -283,6 +284,18 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
         b = np.einsum("nij,nj->ni", Vi, r) + np.einsum("ji,njk,nk->ni", R, Vpi, rp)
         return np.linalg.solve(A, b[..., None])[..., 0]
 
+    def refine_points(R, X):
+        # X*(R) from a nearby X: J is quadratic in X, so one Newton step
+        # X - H_xx^-1 g_x is exact; done as a correction (iterative
+        # refinement), its error is eps cond(H_xx) |correction| + the
+        # residuals' round-off, where the direct solve best_points has
+        # eps cond(H_xx) |X| (covariances of condition 5e7 and sizes
+        # spanning 1e6: X off by 1e-8 against standard deviations of 1e-13)
+        a, b = r - X, rp - X @ R.T
+        Hxx = Vi + np.einsum("ji,njk,kl->nil", R, Vpi, R)
+        gx = -np.einsum("nij,nj->ni", Vi, a) - np.einsum("ji,njk,nk->ni", R, Vpi, b)
+        return X - np.linalg.solve(Hxx, gx[..., None])[..., 0]
+
     def J_of(R, X):
         a, b = r - X, rp - X @ R.T
         return 0.5 * float(np.einsum("ni,nij,nj->", a, Vi, a) + np.einsum("ni,nij,nj->", b, Vpi, b))
@@ -292,7 +305,7 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
         nX = nrm(X, axis=1)
         return _cost_slack([(r - X, Vi, nrm(r, axis=1) + nX), (rp - X @ R.T, Vpi, nrm(rp, axis=1) + nX)])
 
-    X = best_points(R)
+    X = refine_points(R, best_points(R))
     J = J_of(R, X)
     ctl = _StepControl()
     for _ in range(max_iter):
@@ -309,12 +322,14 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
         S = Hww - np.einsum("nji,njk->ik", Hxw, Hxx_inv_Hxw)  # Schur complement
         rhs = gw - np.einsum("nji,nj->i", Hxw, Hxx_inv_gx)
         dw = -np.linalg.solve(S, rhs)
+        dX = -(Hxx_inv_gx + np.einsum("nij,j->ni", Hxx_inv_Hxw, dw))
         C = np.linalg.inv(S)
         small, done = ctl.update(dw, S, dw)
         alpha, slack = 1.0, J_slack(R, X)
         while True:
-            # The points go to their conditional optimum X*(R_new), not to the
-            # joint Gauss-Newton update X + dX (the first version). Joint GN
+            # The points go to their conditional optimum X*(R_new) (from the
+            # joint Gauss-Newton update X + dX, refined), not just to X + dX
+            # (the first version). Joint GN
             # drops the cross curvature b_a^T V'_a^-1 d2(R X_a)/dw dX_a (first
             # order in the residual b_a), so after a step X + dX misses
             # X*(R + dw) by O(residual x |dw|) and grad_X J != 0; the next joint
@@ -331,7 +346,7 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
             # (envelope theorem) and the Schur complement S its Gauss-Newton
             # Hessian: the rotation steps shrink by 1.6e-4 per step there.
             R_new = _expmap(alpha * dw) @ R
-            X_new = best_points(R_new)
+            X_new = refine_points(R_new, X + alpha * dX)
             J_new = J_of(R_new, X_new)
             if J_new <= J + slack or small or alpha < 1e-6:
                 break
@@ -682,6 +697,13 @@ def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
         b = np.einsum("nij,nj->ni", Vi, r) + np.einsum("ji,njk,nk->ni", R, Vpi, rp - t)
         return np.linalg.solve(A, b[..., None])[..., 0]
 
+    def refine_points(R, t, X):
+        # X*(R, t) from a nearby X by one exact Newton correction (as in ml_points)
+        a, b = r - X, rp - X @ R.T - t
+        Hxx = Vi + np.einsum("ji,njk,kl->nil", R, Vpi, R)
+        gx = -np.einsum("nij,nj->ni", Vi, a) - np.einsum("ji,njk,nk->ni", R, Vpi, b)
+        return X - np.linalg.solve(Hxx, gx[..., None])[..., 0]
+
     def J_of(R, t, X):
         a, b = r - X, rp - X @ R.T - t
         return 0.5 * float(np.einsum("ni,nij,nj->", a, Vi, a) + np.einsum("ni,nij,nj->", b, Vpi, b))
@@ -690,7 +712,7 @@ def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
         nX = nrm(X, axis=1)
         return _cost_slack([(r - X, Vi, nrm(r, axis=1) + nX), (rp - X @ R.T - t, Vpi, nrm(rp, axis=1) + nX + nrm(t))])
 
-    X = best_points(R, t)
+    X = refine_points(R, t, best_points(R, t))
     J = J_of(R, t, X)
     for _ in range(max_iter):
         a, b = r - X, rp - X @ R.T - t
@@ -706,13 +728,14 @@ def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
         S = Htt - np.einsum("nji,njk->ik", Hxt, Hxx_inv_Hxt)
         rhs = gt - np.einsum("nji,nj->i", Hxt, Hxx_inv_gx)
         step = -np.linalg.solve(S, rhs)
+        dX = -(Hxx_inv_gx + np.einsum("nij,j->ni", Hxx_inv_Hxt, step))
         C = np.linalg.inv(S)
         small, done = ctl.update(step, S, step[:3])
         alpha, slack = 1.0, J_slack(R, t, X)
         while True:
             # points at their conditional optimum, as in ml_points (see there)
             R_new, t_new = _expmap(alpha * step[:3]) @ R, t + alpha * step[3:]
-            X_new = best_points(R_new, t_new)
+            X_new = refine_points(R_new, t_new, X + alpha * dX)
             J_new = J_of(R_new, t_new, X_new)
             if J_new <= J + slack or small or alpha < 1e-6:
                 break

@@ -276,6 +276,12 @@ def test_fns_at_tight_tolerance_converges_or_says_so_and_agrees(params):
     check_fns(params, tol=1e-13)
 
 
+# found under OPENBLAS_CORETYPE=Prescott while fixing ml_points (bug 11 of
+# test_reliability_regressions): the points re-eliminated by a direct solve
+# were off by eps cond(H_xx) |X| = 1e-8 against standard deviations of 1e-13,
+# the reference stalled with J 0.04 above renormalization's
+@example(params=dict(n=54, rotation="near_half_turn", scale=1.0, rel_noise=1e-06, cond=48696752.51658631,
+                     cov_factor=1.0, layout="box", noise_free_side=None, shared=False, spread=3.0, seed=0))
 @_with_examples
 @_settings(600)
 @given(params=hard_problems())
