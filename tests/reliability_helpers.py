@@ -209,8 +209,15 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
     over R (left increment w, R <- Exp(w) R) and X_1..X_N by Gauss-Newton
     with the exact (analytic) Jacobian and the points eliminated from each
     step by the Schur complement (as in bundle adjustment), with step
-    halving on J. O(N) per iteration with np.linalg on (N, 3, 3) stacks, so
-    it runs at N = 1e4; no code is shared with the library.
+    halving on J. After every step the points are set to their exact
+    conditional optimum X*(R) (J is quadratic in X: one Newton correction,
+    a 3x3 solve per pair),
+    so that each step starts with grad_X J = 0 and its rotation part is the
+    Gauss-Newton step of min_X J(R, X) -- the distance to the stationary
+    point that the step control measures (see the comment in the loop for
+    why the plain joint update X + dX is not enough). O(N) per iteration
+    with np.linalg on (N, 3, 3) stacks, so it runs at N = 1e4; no code is
+    shared with the library.
 
     A side whose covariances are all zero is exact: its points are not
     unknowns (X_a = r_a, or X_a = R^T r'_a), which leaves a Gauss-Newton on w
@@ -277,6 +284,18 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
         b = np.einsum("nij,nj->ni", Vi, r) + np.einsum("ji,njk,nk->ni", R, Vpi, rp)
         return np.linalg.solve(A, b[..., None])[..., 0]
 
+    def refine_points(R, X):
+        # X*(R) from a nearby X: J is quadratic in X, so one Newton step
+        # X - H_xx^-1 g_x is exact; done as a correction (iterative
+        # refinement), its error is eps cond(H_xx) |correction| + the
+        # residuals' round-off, where the direct solve best_points has
+        # eps cond(H_xx) |X| (covariances of condition 5e7 and sizes
+        # spanning 1e6: X off by 1e-8 against standard deviations of 1e-13)
+        a, b = r - X, rp - X @ R.T
+        Hxx = Vi + np.einsum("ji,njk,kl->nil", R, Vpi, R)
+        gx = -np.einsum("nij,nj->ni", Vi, a) - np.einsum("ji,njk,nk->ni", R, Vpi, b)
+        return X - np.linalg.solve(Hxx, gx[..., None])[..., 0]
+
     def J_of(R, X):
         a, b = r - X, rp - X @ R.T
         return 0.5 * float(np.einsum("ni,nij,nj->", a, Vi, a) + np.einsum("ni,nij,nj->", b, Vpi, b))
@@ -286,7 +305,7 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
         nX = nrm(X, axis=1)
         return _cost_slack([(r - X, Vi, nrm(r, axis=1) + nX), (rp - X @ R.T, Vpi, nrm(rp, axis=1) + nX)])
 
-    X = best_points(R)
+    X = refine_points(R, best_points(R))
     J = J_of(R, X)
     ctl = _StepControl()
     for _ in range(max_iter):
@@ -308,7 +327,26 @@ def ml_points(r, rp, V, Vp, R0, *, max_iter=60):
         small, done = ctl.update(dw, S, dw)
         alpha, slack = 1.0, J_slack(R, X)
         while True:
-            R_new, X_new = _expmap(alpha * dw) @ R, X + alpha * dX
+            # The points go to their conditional optimum X*(R_new) (from the
+            # joint Gauss-Newton update X + dX, refined), not just to X + dX
+            # (the first version). Joint GN
+            # drops the cross curvature b_a^T V'_a^-1 d2(R X_a)/dw dX_a (first
+            # order in the residual b_a), so after a step X + dX misses
+            # X*(R + dw) by O(residual x |dw|) and grad_X J != 0; the next joint
+            # step then mostly restores X: its reduced gradient
+            # g_w - H_wx H_xx^-1 g_x nearly cancels and its rotation part is
+            # tiny while R is not converged. Measured (test_reliability_regressions,
+            # N = 125 in +-1, noise 1e-2, covariances handed over as 10 I = 1e5 x true):
+            # rotation steps alternated 9.6e-4, 2.8e-10, 1.5e-7, 4.3e-14 rad
+            # (|g_w| 2.5e-6 but reduced gradient 1.2e-9 on the odd steps), and
+            # the 4.3e-14 rad step (< 1e-13 sd) stopped the solve 2.5e-11 rad
+            # from the optimum (a 40-digit Newton solve of the same data; FNS
+            # was 2.5e-17 rad from it). With X = X*(R) every step starts at
+            # grad_X J = 0, where g_w is the exact gradient of min_X J
+            # (envelope theorem) and the Schur complement S its Gauss-Newton
+            # Hessian: the rotation steps shrink by 1.6e-4 per step there.
+            R_new = _expmap(alpha * dw) @ R
+            X_new = refine_points(R_new, X + alpha * dX)
             J_new = J_of(R_new, X_new)
             if J_new <= J + slack or small or alpha < 1e-6:
                 break
@@ -336,11 +374,14 @@ class _StepControl:
     Done when the small steps have stopped shrinking -- no new smallest step
     (by a factor 2) in three consecutive small steps: Gauss-Newton has
     reached the round-off floor -- or are below 1e-13 standard deviations.
-    Three, not one: Gauss-Newton with all points kept converges only
-    linearly where the residuals are large against the curvature (found
-    under another BLAS kernel: pair covariances spanning 1e12 gave small
-    steps 2e-6, 6e-6, 9e-8, 1e-9, 1.4e-9, 2e-11, ... rad, and stopping at the
-    first non-halving step left the reference 1.5e-7 rad from the optimum).
+    Three, not one: Gauss-Newton converges only linearly where the
+    residuals are large against the curvature, and near the floor a step
+    can happen not to halve (found under another BLAS kernel: pair
+    covariances spanning 1e12 gave small steps 2e-6, 6e-6, 9e-8, 1e-9,
+    1.4e-9, 2e-11, ... rad, and stopping at the first non-halving step left
+    the reference 1.5e-7 rad from the optimum; that erratic sequence was the
+    joint update of the points, fixed since in ml_points: the steps are
+    now 4.8e-6, 6.7e-8, 9.4e-10, 1.4e-11 rad, then ~5e-13 at the floor).
     ``last`` is the rotation part (radians) of the last step taken: at the
     floor the steps stop shrinking, so it measures the solve's own precision.
     """
@@ -595,8 +636,10 @@ def renormalization_fixed_point(r, rp, V, Vp, R, R0):
 def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
     """Independent ML solve of the pose problem r'_a = R X_a + t (eq. 7 with a
     translation): Gauss-Newton over (w, t) (R <- Exp(w) R, t <- t + dt) and
-    every true point X_a, the points eliminated by the Schur complement, with
-    the analytic Jacobian; step control as :func:`ml_points` (the step size
+    every true point X_a, the points eliminated by the Schur complement and
+    after each step set to their conditional optimum X*(R, t) (as in
+    :func:`ml_points`), with the analytic Jacobian; step control as
+    :func:`ml_points` (the step size
     in standard deviations includes the translation). A side whose
     covariances are all zero is exact (X_a = r_a, or X_a = R^T (r'_a - t)).
     Returns (R, t, J, C, last), C the 6x6 Gauss-Newton covariance of (w, t)."""
@@ -654,6 +697,13 @@ def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
         b = np.einsum("nij,nj->ni", Vi, r) + np.einsum("ji,njk,nk->ni", R, Vpi, rp - t)
         return np.linalg.solve(A, b[..., None])[..., 0]
 
+    def refine_points(R, t, X):
+        # X*(R, t) from a nearby X by one exact Newton correction (as in ml_points)
+        a, b = r - X, rp - X @ R.T - t
+        Hxx = Vi + np.einsum("ji,njk,kl->nil", R, Vpi, R)
+        gx = -np.einsum("nij,nj->ni", Vi, a) - np.einsum("ji,njk,nk->ni", R, Vpi, b)
+        return X - np.linalg.solve(Hxx, gx[..., None])[..., 0]
+
     def J_of(R, t, X):
         a, b = r - X, rp - X @ R.T - t
         return 0.5 * float(np.einsum("ni,nij,nj->", a, Vi, a) + np.einsum("ni,nij,nj->", b, Vpi, b))
@@ -662,7 +712,7 @@ def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
         nX = nrm(X, axis=1)
         return _cost_slack([(r - X, Vi, nrm(r, axis=1) + nX), (rp - X @ R.T - t, Vpi, nrm(rp, axis=1) + nX + nrm(t))])
 
-    X = best_points(R, t)
+    X = refine_points(R, t, best_points(R, t))
     J = J_of(R, t, X)
     for _ in range(max_iter):
         a, b = r - X, rp - X @ R.T - t
@@ -683,7 +733,9 @@ def ml_points_pose(r, rp, V, Vp, R0, t0, *, max_iter=60):
         small, done = ctl.update(step, S, step[:3])
         alpha, slack = 1.0, J_slack(R, t, X)
         while True:
-            R_new, t_new, X_new = _expmap(alpha * step[:3]) @ R, t + alpha * step[3:], X + alpha * dX
+            # points at their conditional optimum, as in ml_points (see there)
+            R_new, t_new = _expmap(alpha * step[:3]) @ R, t + alpha * step[3:]
+            X_new = refine_points(R_new, t_new, X + alpha * dX)
             J_new = J_of(R_new, t_new, X_new)
             if J_new <= J + slack or small or alpha < 1e-6:
                 break

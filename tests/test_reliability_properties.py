@@ -262,6 +262,11 @@ def test_fns_converges_or_says_so_and_agrees_with_independent_ml(params):
     check_fns(params)
 
 
+# found by the slow variant under OPENBLAS_CORETYPE=Haswell: the reference
+# ml_points stopped 2.5e-11 rad from the optimum (test_reliability_regressions
+# bug 11), FNS was right
+@example(params=dict(n=125, rotation="identity", scale=1.0, rel_noise=0.01, cond=1.0, cov_factor=1e5, layout="box",
+                     noise_free_side=None, shared=False, spread=0.0, seed=1))
 @_settings(300)
 @given(params=hard_problems())
 def test_fns_at_tight_tolerance_converges_or_says_so_and_agrees(params):
@@ -271,6 +276,12 @@ def test_fns_at_tight_tolerance_converges_or_says_so_and_agrees(params):
     check_fns(params, tol=1e-13)
 
 
+# found under OPENBLAS_CORETYPE=Prescott while fixing ml_points (bug 11 of
+# test_reliability_regressions): the points re-eliminated by a direct solve
+# were off by eps cond(H_xx) |X| = 1e-8 against standard deviations of 1e-13,
+# the reference stalled with J 0.04 above renormalization's
+@example(params=dict(n=54, rotation="near_half_turn", scale=1.0, rel_noise=1e-06, cond=48696752.51658631,
+                     cov_factor=1.0, layout="box", noise_free_side=None, shared=False, spread=3.0, seed=0))
 @_with_examples
 @_settings(600)
 @given(params=hard_problems())
