@@ -83,21 +83,15 @@ def _estimate(method: str, data, args):
 
 def similarity_report(est, n: int, file: str) -> dict:
     import numpy as np
-    from scipy.stats import chi2
+    from ._report import chi_square_check
 
     from ..core.rotation import logmap
 
     dof = 3 * n - 7  # 2J ~ chi-square(3N - 7): 7 parameters (R, s, t)
     two_j = 2.0 * est.cost
-    p = float(chi2.sf(two_j, dof)) if dof > 0 else float("nan")
-    if not math.isfinite(p) or est.method == "umeyama":
-        verdict = "undetermined" if est.method != "umeyama" else "not tested (isotropic estimate)"
-    elif p < 0.01:
-        verdict = "too large: the covariances are too small for the residuals, or there are outliers"
-    elif p > 0.99:
-        verdict = "too small: the covariances are larger than the residuals suggest"
-    else:
-        verdict = "consistent with the covariances"
+    p, verdict = chi_square_check(two_j, dof)
+    if est.method == "umeyama":
+        verdict = "not tested (isotropic estimate)"
     R = np.asarray(est.R)
     rv = logmap(R)
     angle = float(np.linalg.norm(rv))

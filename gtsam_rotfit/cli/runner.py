@@ -257,7 +257,7 @@ def _estimator(method: str, pose: bool):
 
 def _fit_report(est, n: int, args) -> dict:
     import numpy as np
-    from scipy.stats import chi2
+    from ._report import chi_square_check
 
     from ..core.rotation import logmap, matrix_to_quat
 
@@ -265,15 +265,7 @@ def _fit_report(est, n: int, args) -> dict:
     # 2J ~ chi-square with 3N - 3 (rotation: 3 parameters) or 3N - 6 (pose) degrees of freedom
     dof = 3 * n - (6 if pose else 3)
     two_j = 2.0 * est.cost
-    p = float(chi2.sf(two_j, dof)) if dof > 0 else float("nan")
-    if not math.isfinite(p):
-        verdict = "undetermined"
-    elif p < 0.01:
-        verdict = "too large: the covariances are too small for the residuals, or there are outliers"
-    elif p > 0.99:
-        verdict = "too small: the covariances are larger than the residuals suggest"
-    else:
-        verdict = "consistent with the covariances"
+    p, verdict = chi_square_check(two_j, dof)
     R = np.asarray(est.R)
     rv = logmap(R)
     angle = float(np.linalg.norm(rv))
