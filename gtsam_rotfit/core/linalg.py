@@ -76,6 +76,22 @@ def relative_min_eigenvalue(S: np.ndarray) -> np.ndarray:
         return (d1 * d2 * d3) / (c2 * (xx + yy + zz))
 
 
+def _inv_from_ldl(d1, d2, d3, l21, l31, l32) -> np.ndarray:
+    """S^-1 (6, N) from the LDL^T factors of :func:`ldl` (call under the
+    caller's np.errstate)."""
+    a = l21 * l32 - l31  # L^-1 = [[1, 0, 0], [-l21, 1, 0], [a, -l32, 1]]
+    i1, i2, i3 = 1.0 / d1, 1.0 / d2, 1.0 / d3
+    a3, l32_3 = a * i3, l32 * i3
+    return np.stack([
+        i1 + l21 * l21 * i2 + a * a3,  # xx
+        i2 + l32 * l32_3,  # yy
+        i3,  # zz
+        -l21 * i2 - a * l32_3,  # xy
+        a3,  # xz
+        -l32_3,  # yz
+    ])
+
+
 def inv(S: np.ndarray):
     """Inverse of each symmetric positive definite matrix, from its LDL^T
     factors (:func:`ldl`): S^-1 = sum_k m_k m_k^T / d_k with m_k the rows of
@@ -84,17 +100,7 @@ def inv(S: np.ndarray):
     Returns (Sinv (6, N), det (N,)); singular S gives non-finite entries."""
     d1, d2, d3, l21, l31, l32 = ldl(S)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        a = l21 * l32 - l31  # L^-1 = [[1, 0, 0], [-l21, 1, 0], [a, -l32, 1]]
-        i1, i2, i3 = 1.0 / d1, 1.0 / d2, 1.0 / d3
-        a3, l32_3 = a * i3, l32 * i3
-        W = np.stack([
-            i1 + l21 * l21 * i2 + a * a3,  # xx
-            i2 + l32 * l32_3,  # yy
-            i3,  # zz
-            -l21 * i2 - a * l32_3,  # xy
-            a3,  # xz
-            -l32_3,  # yz
-        ])
+        W = _inv_from_ldl(d1, d2, d3, l21, l31, l32)
         return W, d1 * d2 * d3
 
 
@@ -268,17 +274,7 @@ def inv_checked(S: np.ndarray):
     xx, yy, zz, xy, xz, yz = S
     d1, d2, d3, l21, l31, l32 = ldl(S)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore", under="ignore"):
-        a = l21 * l32 - l31  # L^-1 = [[1, 0, 0], [-l21, 1, 0], [a, -l32, 1]]
-        i1, i2, i3 = 1.0 / d1, 1.0 / d2, 1.0 / d3
-        a3, l32_3 = a * i3, l32 * i3
-        W = np.stack([
-            i1 + l21 * l21 * i2 + a * a3,  # xx
-            i2 + l32 * l32_3,  # yy
-            i3,  # zz
-            -l21 * i2 - a * l32_3,  # xy
-            a3,  # xz
-            -l32_3,  # yz
-        ])
+        W = _inv_from_ldl(d1, d2, d3, l21, l31, l32)
         inv_tr = 1.0 / (xx + yy + zz)
         # c2 / tr^2, the leading minor xx yy - xy^2 = d1 d2 from the factorization
         c2 = (d1 * d2 + (xx * zz - xz * xz) + (yy * zz - yz * yz)) * inv_tr * inv_tr
