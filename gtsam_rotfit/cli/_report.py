@@ -23,3 +23,18 @@ def chi_square_check(two_j: float, dof: int) -> tuple[float, str]:
     else:
         verdict = "consistent with the covariances"
     return p, verdict
+
+
+def fit_fields(est, two_j: float, dof: int, p: float, verdict: str) -> dict:
+    """The fields that close every ``fit`` report (cost, its chi-square check,
+    iterations, convergence), in the order the reports print them."""
+    return {
+        "cost_J": est.cost,
+        "two_J": two_j,
+        "dof": dof,
+        "p_value": p,
+        "chi2_check": verdict,
+        "iterations": est.iterations,
+        "converged": est.converged,
+        "message": est.message,
+    }

@@ -83,7 +83,7 @@ def _estimate(method: str, data, args):
 
 def similarity_report(est, n: int, file: str) -> dict:
     import numpy as np
-    from ._report import chi_square_check
+    from ._report import chi_square_check, fit_fields
 
     from ..core.rotation import logmap
 
@@ -113,14 +113,7 @@ def similarity_report(est, n: int, file: str) -> dict:
         "sigma_deg": None,
         "sigma_scale_ppm": None,
         "sigma_translation": None,
-        "cost_J": est.cost,
-        "two_J": two_j,
-        "dof": dof,
-        "p_value": p,
-        "chi2_check": verdict,
-        "iterations": est.iterations,
-        "converged": est.converged,
-        "message": est.message,
+        **fit_fields(est, two_j, dof, p, verdict),
     }
     if est.covariance is not None:
         C = np.asarray(est.covariance)

@@ -257,7 +257,7 @@ def _estimator(method: str, pose: bool):
 
 def _fit_report(est, n: int, args) -> dict:
     import numpy as np
-    from ._report import chi_square_check
+    from ._report import chi_square_check, fit_fields
 
     from ..core.rotation import logmap, matrix_to_quat
 
@@ -285,14 +285,7 @@ def _fit_report(est, n: int, args) -> dict:
         "sigma_deg": None,
         "sigma_angle_deg": None,
         "sigma_translation": None,
-        "cost_J": est.cost,
-        "two_J": two_j,
-        "dof": dof,
-        "p_value": p,
-        "chi2_check": verdict,
-        "iterations": est.iterations,
-        "converged": est.converged,
-        "message": est.message,
+        **fit_fields(est, two_j, dof, p, verdict),
     }
     if est.covariance is not None and est.method != "svd":
         C = np.asarray(est.covariance)
