@@ -43,7 +43,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import gtsam_rotfit as gr
-from gtsam_rotfit.factors import lm as fit_lm
+from gtsam_rotfit.core.validation import validate_pairs
+from gtsam_rotfit.estimators.roundoff import residual_roundoff_bound
 from gtsam_rotfit.factors.fit import STATIONARITY_TOL, pose_from_centred
 
 EPS = np.finfo(float).eps
@@ -326,7 +327,7 @@ def check_rotation_offset(seed, n, spread, rel_noise, offset):
             # FNS's own guarantee: Newton step < 100 tol + 1e-12 rad (tol = 1e-10)
             assert np.linalg.norm(dw) <= 100 * 1e-10 + 1e-12 + 10 * dz / sv[-1] + 4 * EPS, f.__name__
         else:
-            tol = max(STATIONARITY_TOL, fit_lm._far_rotation_floor(_problem(r, rp, V), gtsam.Rot3(est.R)))
+            tol = max(STATIONARITY_TOL, residual_roundoff_bound(validate_pairs(r, rp, V, V), est.R))
             assert np.linalg.norm(A @ dw) <= 2 * tol + 10 * dz + 4 * EPS * sv[0], f.__name__
         # no worse than the reference: J within the round-off of both and the
         # quadratic change at the measured distance
@@ -341,13 +342,6 @@ def check_rotation_offset(seed, n, spread, rel_noise, offset):
             L = np.linalg.cholesky(C_ref)
             E = np.linalg.solve(L, np.linalg.solve(L, (est.covariance - C_ref).T).T)
             assert np.abs(E).max() <= 1e-6 + 100 * EPS * (sv[0] / sv[-1]) ** 2, np.abs(E).max()
-
-
-def _problem(r, rp, V):
-    from gtsam_rotfit.core.validation import validate_pairs
-    from gtsam_rotfit.factors.fit import _Problem
-
-    return _Problem(validate_pairs(r, rp, V, V), pose=False)
 
 
 def _rotation_offsets(max_exp):
@@ -440,3 +434,23 @@ def test_rotation_far_from_origin_anisotropic_covariances(offset):
     assert abs(a.cost - b.cost) <= slack
     if offset >= 1e8:
         assert "from the origin" in a.message and "from the origin" in b.message
+
+
+def test_fns_newton_stops_at_the_round_off_floor_far_from_the_origin():
+    """The slow suite's example (issue 9): N = 3 within 1 of (0, 1e8, 0), 1%
+    noise. The rotation about the centroid's direction has sd ~1e-2 rad, and
+    its step's round-off (~eps |r| / sigma ~ 1e-6 sd, ~1e-8 rad) is far above
+    FNS's tol of 1e-10 rad: before, Newton ran its 100 iterations and reported
+    converged=False at J 5e-7 above the reference's. Now it stops at the
+    floor of these data (estimators.roundoff.step_floor), says so, and is as
+    close to the independent solve as the test above allows."""
+    rng = np.random.default_rng(0)
+    r, rp, V, sig2, R_true = rotation_problem(rng, 3, 1.0, 0.01, np.array([0.0, 1e8, 0.0]))
+    R_ref, A, z = rotation_reference(r, rp, sig2, R_true)
+    est = _fit(gr.fns, r, rp, V, V)
+    assert est.converged, est.message
+    assert "at the round-off floor" in est.message
+    sv = np.linalg.svd(A, compute_uv=False)
+    dz = 3 * EPS * np.sqrt(np.sum((np.linalg.norm(r, axis=1) + np.linalg.norm(rp, axis=1)) ** 2 / (2 * sig2)))
+    assert np.linalg.norm(_left_log(R_ref, est.R)) <= 10 * dz / sv[-1]
+    assert est.cost <= 0.5 * float(z @ z) + 10 * dz * np.sqrt(float(z @ z) + 1)

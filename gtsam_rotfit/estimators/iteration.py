@@ -144,7 +144,7 @@ def _second_start(data, R0, R, t, tol, max_iter, notes, restart: Iteration):
         return R, t, False
     notes.append(
         f"second start from {restart.method} ({out.iterations} iterations): Newton "
-        f"{'converged' if nr.converged else 'did not converge'} in {nr.iterations} iterations"
+        f"{'converged' if nr.converged else 'did not converge'} in {nr.iterations} iterations{nr.note}"
     )
     if nr.converged and nr.terms.J <= t.J * (1.0 + 1e-12):
         return nr.R, nr.terms, True
@@ -186,7 +186,7 @@ def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, it: Iterat
         iters += it2
         notes.append(
             f"safeguard: Newton with line search {'converged' if converged else 'did not converge'} "
-            f"in {it2} iterations"
+            f"in {it2} iterations{nr.note}"
         )
         if restart is not None:
             # FNS's own iteration failed, so the problem is hard, and Newton

@@ -9,8 +9,12 @@ wherever it is not positive definite; a backtracking line search makes J
 decrease monotonically, so it cannot wander off.
 
 Convergence means that the full step, the distance to the stationary point
-predicted from the exact gradient, is below ``tol`` radians. A step that the
-line search shortened says nothing about that distance and never counts.
+predicted from the exact gradient, is below ``tol`` radians, or, where the
+data cannot resolve that (far from the origin, along the poorly determined
+axis), below the round-off floor of the step in standard deviations
+(:func:`.roundoff.step_floor`, the same rule as GTSAM's side,
+:mod:`gtsam_rotfit.factors.lm`). A step that the line search shortened says
+nothing about that distance and never counts.
 Within a small fraction of the statistical uncertainty the quadratic model is
 trusted without a line search: J cannot resolve such steps in floating point
 (its round-off, ~eps cond(Sigma_a) J, exceeds the decrease).
@@ -28,6 +32,7 @@ from .cost import (
     DENSE_INFO_RTOL, FACTOR_INFO_RTOL, CostTerms, cost_terms, far_from_origin, gradient_left, information_factor,
     information_left,
 )
+from .roundoff import step_floor
 
 # Difference step, as a fraction of the rotation's standard deviation
 # sqrt(tr F^-1): truncation error ~(h/sd)^2, round-off ~eps / (h/sd), both
@@ -51,9 +56,15 @@ _TRUST_FRACTION = 1e-3
 _MAX_STEP = np.pi / 4
 
 
+# The round-off floor is evaluated (one pass over the data) only once the
+# step is below this many standard deviations; no floor comes near it.
+_FLOOR_CHECK = 1e-2
+
+
 def newton_step(data: PairData, R: np.ndarray, t):
-    """The Newton step w (R -> Exp(w) R) and the rotation's standard
-    deviation sd = sqrt(tr F^-1). Raises LinAlgError if F is singular."""
+    """The Newton step w (R -> Exp(w) R), the rotation's standard deviation
+    sd = sqrt(tr F^-1) and the step's size in standard deviations,
+    sqrt(w^T F w). Raises LinAlgError if F is singular."""
     g = gradient_left(t)
     F = information_left(t, t.s)
     w_F, U_F = np.linalg.eigh(F)
@@ -77,7 +88,7 @@ def newton_step(data: PairData, R: np.ndarray, t):
     w = -np.linalg.solve(H, g)
     if not np.isfinite(w).all():
         raise np.linalg.LinAlgError("Newton step not finite")
-    return w, sd
+    return w, sd, float(np.sqrt(max(w @ F @ w, 0.0)))
 
 
 def _preconditioned_step(data: PairData, R: np.ndarray, t, g: np.ndarray):
@@ -110,21 +121,31 @@ def _preconditioned_step(data: PairData, R: np.ndarray, t, g: np.ndarray):
         np.linalg.cholesky(H)
     except np.linalg.LinAlgError:
         H = np.eye(3)  # the information, in these coordinates
-    w = -P @ np.linalg.solve(H, gy)
+    y = -np.linalg.solve(H, gy)
+    w = P @ y
     if not np.isfinite(w).all():
         raise np.linalg.LinAlgError("Newton step not finite")
-    return w, sd
+    return w, sd, float(np.linalg.norm(y))
 
 
 @dataclass(frozen=True)
 class NewtonResult:
     """The end of :func:`minimize`: the rotation, its cost terms, the
-    iterations used and whether the full step fell below ``tol``."""
+    iterations used, whether the full step fell below ``tol`` (or the
+    round-off floor), and that floor (standard deviations) when it was the
+    floor that stopped the iteration (0 otherwise)."""
 
     R: np.ndarray
     terms: CostTerms
     iterations: int
     converged: bool
+    floor: float = 0.0
+
+    @property
+    def note(self) -> str:
+        """The stop in words, for the estimators' messages."""
+        return (f" (at the round-off floor {self.floor:.2g} standard deviations of these data: stopped there)"
+                if self.floor > 0 else "")
 
 
 def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int = 100) -> NewtonResult:
@@ -132,11 +153,14 @@ def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int
     t = cost_terms(data, R)
     for it in range(1, max_iter + 1):
         try:
-            w, sd = newton_step(data, R, t)
+            w, sd, step_sd = newton_step(data, R, t)
         except np.linalg.LinAlgError:
             return NewtonResult(R, t, it, False)
         step = float(np.linalg.norm(w))
-        trusted = step < _TRUST_FRACTION * sd
+        floor = step_floor(data, R)[0] if step >= tol and step_sd < _FLOOR_CHECK else 0.0
+        # (a step at the round-off floor is taken in full, as a trusted one:
+        # J cannot resolve it either)
+        trusted = step < _TRUST_FRACTION * sd or step_sd <= floor
         alpha = min(1.0, _MAX_STEP / step) if step > 0 else 1.0
         while True:
             R_new = expmap(alpha * w) @ R
@@ -150,4 +174,6 @@ def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int
         R, t = R_new, t_new
         if step < tol:
             return NewtonResult(R, t, it, True)
+        if step_sd <= floor:
+            return NewtonResult(R, t, it, True, floor)
     return NewtonResult(R, t, max_iter, False)

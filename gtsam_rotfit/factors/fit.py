@@ -55,8 +55,9 @@ from ..core.results import PoseEstimate, RotationEstimate
 from ..core.rotation import matrix_to_quat, skew
 from ..core.validation import PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
 from ..estimators.cost import far_from_origin
+from ..estimators.roundoff import residual_roundoff_bound
 from .lm import (
-    LM, _FAR_POLISH_TRUST, _FLOOR_FACTOR, _KEY, _POLISH_TOL, STATIONARITY_TOL, _far_rotation_floor,
+    LM, _FAR_POLISH_TRUST, _FLOOR_FACTOR, _KEY, _POLISH_TOL, STATIONARITY_TOL,
     _graph, _lm_params, _marginal, _optimize, default_lm_params, linear_error, roundoff_floor, stationarity,
 )
 from .pose import PosePointPairFactor, PosePointSetFactor
@@ -243,9 +244,10 @@ def _solve_with(problem: _Problem, x0, robust, lm: LM, min_pairs: int, at_optimu
     notes.insert(0, f"LM: {iters} iterations{' (the maximum)' if hit_max else ''}, "
                     f"{steps} Gauss-Newton polish steps, remaining step {s:.2g} standard deviations"
                     + (f" (at the round-off floor {floor_tol:.2g} of these data: stopped there)" if at_floor else ""))
-    # (far from the origin the dense information may be too ill-conditioned
-    # for roundoff_floor: _far_rotation_floor bounds the step's round-off there)
-    tol = max(STATIONARITY_TOL, floor_tol, _far_rotation_floor(problem, problem.get(values)))
+    # (for a rotation far from the origin, residual_roundoff_bound bounds the
+    # step's round-off from the residuals' error, as FNS's Newton stop does)
+    far = 0.0 if problem.pose else residual_roundoff_bound(problem.data, problem.get(values).matrix())
+    tol = max(STATIONARITY_TOL, floor_tol, far)
     # (the linearization at the estimate has the error already, for the set
     # factor's unit noise model; a robust kernel's cost is not 0.5 |b|^2)
     J = linear_error(gfg, values) if gfg is not None and not robust_kernel else graph.error(values)

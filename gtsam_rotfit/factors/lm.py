@@ -9,9 +9,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from ..core import linalg as la
-from ..core.validation import PairData
-from ..estimators.cost import far_from_origin
+from ..estimators.roundoff import FLOOR_FACTOR, roundoff_floor
 
 __all__ = ["default_lm_params", "roundoff_floor", "stationarity", "STATIONARITY_TOL"]
 
@@ -34,11 +32,10 @@ STATIONARITY_TOL = 1e-6
 # or below the round-off floor, whichever is larger.
 _POLISH_TOL = 1e-10
 _MAX_POLISH = 20  # plain LS needs 1-2; IRLS (robust kernels) converges only linearly
-# The floor is an RMS value; the step's round-off is a sum of many terms, so
-# nearly Gaussian: 10 RMS is never exceeded in practice (and covers the unit
-# constants of the first-order model).
-_FLOOR_FACTOR = 10.0
+_FLOOR_FACTOR = FLOOR_FACTOR  # (estimators.roundoff: 10 RMS of the floor)
 _KEY = gtsam.symbol("x", 0)
+
+
 def default_lm_params() -> gtsam.LevenbergMarquardtParams:
     """Levenberg-Marquardt settings used when ``params`` is None.
 
@@ -72,29 +69,6 @@ def _values(value) -> gtsam.Values:
     v = gtsam.Values()
     v.insert(_KEY, value)
     return v
-
-
-def _far_rotation_floor(problem, x) -> float:
-    """The size, in standard deviations, below which the Gauss-Newton step of
-    a rotation is round-off: each residual e_a = r'_a - R r_a is computed
-    with an error <= 3 eps (|r_a| + |r'_a|) (3-term dot products), i.e. in
-    whitened units <= that / sqrt(lambda_min(Sigma_a)); the step, the
-    projection of the whitened residual onto the 3 columns of the Jacobian,
-    moves by at most the norm of that error. It exceeds ``STATIONARITY_TOL``
-    for points far from the origin with small noise (e.g. 1.7e8 from the
-    origin with 1 cm noise: ~2e-5 sd), and is applied only there (0
-    otherwise: near the origin the stopping rule is STATIONARITY_TOL's
-    alone, and the pose is solved around the centroids)."""
-    d = problem.data
-    if problem.pose or not far_from_origin(d):
-        return 0.0
-    R = x.matrix()
-    Sigma = d.Vp + la.congruence_matrix(R) @ d.V
-    lam = np.linalg.eigvalsh(la.from_sym6(Sigma))[:, 0]
-    mag = np.linalg.norm(d.r, axis=0) + np.linalg.norm(d.rp, axis=0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        floor = 3.0 * np.finfo(float).eps * np.sqrt(np.sum(mag**2 / lam))
-    return float(floor) if np.isfinite(floor) else 0.0
 
 
 def _gaussian_optimize(gfg: gtsam.GaussianFactorGraph) -> gtsam.VectorValues:
@@ -171,118 +145,6 @@ def _covariance_of(gfg):
     return 0.5 * (C + C.T)
 
 
-def roundoff_floor(data: PairData, R: np.ndarray, t=None, weights=None) -> tuple[float, float]:
-    """Round-off floors of the stationarity measure and of the cost.
-
-    The Gauss-Newton step is computed from the whitened residuals
-    z_a = L_a^-1 e_a, e_a = r'_a - R r_a - t (eq. 13), Sigma_a = L_a L_a^T =
-    V0[r'_a] + R V0[r_a] R^T (eq. 14). In float64, by the standard model:
-
-    - e_a carries an absolute error ~eps (|r_a| + |r'_a| + |t|) per component
-      (a difference of numbers of that size; the data are only defined to
-      that precision);
-    - a backward-stable whitening or solve is exact for Sigma_a + dSigma_a
-      with |dSigma_a| ~ eps lambda_max(Sigma_a), the same as an error
-      eps lambda_max(Sigma_a) |p_a| in e_a, p_a = Sigma_a^-1 e_a.
-
-    So e_a has an effective error of size c_a = eps (|r_a| + |r'_a| + |t| +
-    lambda_max(Sigma_a) |p_a|). Taken independent between pairs, isotropic
-    with covariance c_a^2 I / 3, it moves the gradient by
-    dg = sum_a w_a D_a^T Sigma_a^-1 de_a (D_a = de_a/dx, w_a the pair's
-    weight), and the stationarity measure sqrt(delta^T H delta) =
-    sqrt(dg^T H^-1 dg) by
-
-        floor^2 = E[dg^T H^-1 dg] = tr(H^-1 sum_a w_a^2 c_a^2 / 3 D_a^T Sigma_a^-2 D_a),
-
-    H = sum_a w_a D_a^T Sigma_a^-1 D_a; invariant to the choice of tangent
-    coordinates, so D_a = [[R r_a]x] (rotation) or [[R r_a]x, -I] (pose)
-    serves for GTSAM's right tangent too. With coordinates much larger than
-    the noise this is ~sqrt(dim / 3) eps |r| / sigma standard deviations,
-    independent of N; with covariances spanning orders of magnitude it grows
-    with their condition numbers through lambda_max |p_a|.
-
-    The cost J = 1/2 sum_a w_a e_a^T Sigma_a^-1 e_a moves by at most
-    sum_a w_a |p_a| c_a (first order; a bound, summed linearly).
-
-    Parameters
-    ----------
-    data : PairData
-    R : ndarray, shape (3, 3)
-    t : ndarray, shape (3,), optional
-        Translation (pose problems); None for a rotation.
-    weights : ndarray, shape (N,), optional
-        Per-pair weights (GNC inliers, robust-kernel weights); default 1.
-
-    Returns
-    -------
-    (float, float)
-        The RMS round-off of the stationarity measure (standard deviations)
-        and the round-off bound of J (chi-square units); (0, 0) -- no floor
-        claimed -- where they cannot be evaluated (a numerically singular
-        Sigma_a or information), so that such an estimate is never accepted
-        on the strength of an infinite floor.
-    """
-    try:
-        with np.errstate(all="ignore"):
-            floor, J_slack = _roundoff_floor(data, R, t, weights)
-    except np.linalg.LinAlgError:
-        return 0.0, 0.0
-    if not (np.isfinite(floor) and np.isfinite(J_slack)):
-        return 0.0, 0.0
-    return floor, J_slack
-
-
-def _lam_max(S: np.ndarray) -> np.ndarray:
-    """Largest eigenvalue of each symmetric 3x3 (6, N), closed form (the
-    trigonometric solution of the characteristic cubic; accurate to ~1e-15
-    relative for the largest eigenvalue, which is all the floor needs)."""
-    xx, yy, zz, xy, xz, yz = S
-    q = (xx + yy + zz) / 3.0
-    a, b, c = xx - q, yy - q, zz - q
-    p = np.sqrt((a * a + b * b + c * c + 2.0 * (xy * xy + xz * xz + yz * yz)) / 6.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        det = a * (b * c - yz * yz) - xy * (xy * c - yz * xz) + xz * (xy * yz - b * xz)
-        cos3 = np.where(p > 0, np.clip(det / (2.0 * p**3), -1.0, 1.0), 0.0)
-    return q + 2.0 * p * np.cos(np.arccos(cos3) / 3.0)
-
-
-def _information(x: np.ndarray, S: np.ndarray, pose: bool) -> np.ndarray:
-    """sum_a D_a^T S_a D_a with D_a = [[x_a]x] (rotation) or [[x_a]x, -I]
-    (pose), for a symmetric stack S (6, N)."""
-    F_ww = la.skew_congruence_sum(x, S)
-    if not pose:
-        return F_ww
-    Sf = S[la.FULL_INDEX]
-    F_wt = np.stack([la.cross_sum(x, Sf[:, j]) for j in range(3)], axis=1)  # sum [x]x S
-    return np.block([[F_ww, F_wt], [F_wt.T, S.sum(axis=1)[la.FULL_INDEX]]])
-
-
-def _roundoff_floor(data, R, t, weights):
-    # structure-of-arrays form of the docstring's model (as fast as one
-    # evaluation of the cost; the (N, 3, 3) form took 4x the whole numpy pose
-    # estimate at N = 1e4)
-    eps = np.finfo(float).eps
-    R = np.asarray(R, dtype=float)
-    Sigma = data.Vp + la.apply(la.congruence_matrix(R), data.V)
-    s = la.apply(R, data.r)
-    e = data.rp - s if t is None else data.rp - s - np.asarray(t, dtype=float)[:, None]
-    W, _ = la.inv(Sigma)
-    p = la.matvec(W, e)
-    t_size = 0.0 if t is None else float(np.linalg.norm(t))
-    norm = lambda v: np.sqrt(np.einsum("in,in->n", v, v))  # noqa: E731
-    p_size = norm(p)
-    c = eps * (norm(data.r) + norm(data.rp) + t_size + _lam_max(Sigma) * p_size)
-    w = np.ones(data.n) if weights is None else np.asarray(weights, dtype=float)
-    # sum_a w_a^2 c_a^2 / 3 D_a^T Sigma_a^-2 D_a: the information with W^2 w^2 c^2 / 3 for W
-    Wf = W[la.FULL_INDEX]
-    W2 = np.stack([np.einsum("kn,kn->n", Wf[i], Wf[:, j]) for i, j in la.SYM_INDEX])
-    W2 *= w * w * c * c / 3.0
-    H = _information(s, W * w, t is not None)
-    G = _information(s, W2, t is not None)
-    floor = float(np.sqrt(max(np.trace(np.linalg.solve(H, G)), 0.0)))
-    return floor, float(np.sum(w * p_size * c))
-
-
 def _polish(graph, values, floor_of, trust: float = 0.0):
     """Gauss-Newton steps from the LM result while they do not raise the
     error beyond its round-off (steps below ``trust`` standard deviations are
@@ -312,7 +174,7 @@ def _polish(graph, values, floor_of, trust: float = 0.0):
 # For points far from the origin the error J cannot resolve a Gauss-Newton
 # step of s standard deviations (its decrease s^2 / 2) below
 # ~sqrt(2 |z| |dz|), with |dz| the whitened round-off of the residuals
-# (_far_rotation_floor; e.g. 3e7 m from the origin with 0.6 m noise: ~1e-3 sd),
+# (estimators.roundoff.residual_roundoff_bound; e.g. 3e7 m from the origin with 0.6 m noise: ~1e-3 sd),
 # so the polish would stop at the LM result. Below this many standard
 # deviations the step is taken without that test: the quadratic model is
 # exact there to ~1e-3 of the relative noise, and nothing measurable can get
