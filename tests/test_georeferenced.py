@@ -454,3 +454,21 @@ def test_fns_newton_stops_at_the_round_off_floor_far_from_the_origin():
     dz = 3 * EPS * np.sqrt(np.sum((np.linalg.norm(r, axis=1) + np.linalg.norm(rp, axis=1)) ** 2 / (2 * sig2)))
     assert np.linalg.norm(_left_log(R_ref, est.R)) <= 10 * dz / sv[-1]
     assert est.cost <= 0.5 * float(z @ z) + 10 * dz * np.sqrt(float(z @ z) + 1)
+
+
+def test_fns_newton_differences_above_the_rounding_of_r():
+    """The slow suite's second example (issue 9): N = 92 within 1 of
+    (0, 3.16e7, 0), noise 3.2e-4. The best determined axes have a standard
+    deviation of ~1e-12 rad, so the Hessian's difference step of 1e-4 sd was
+    1e-16 rad, below the rounding of R: the differenced Hessian was noise and
+    Newton's steps stayed at 0.02 sd until its line search gave up
+    (converged=False). The step is now at least 1e3 times that noise
+    (newton._preconditioned_step); FNS converges to the independent solve."""
+    rng = np.random.default_rng(90)
+    r, rp, V, sig2, R_true = rotation_problem(rng, 92, 1.0, 10**-3.5, np.array([0.0, 31622776.60168379, 0.0]))
+    R_ref, A, z = rotation_reference(r, rp, sig2, R_true)
+    est = _fit(gr.fns, r, rp, V, V)
+    assert est.converged, est.message
+    sv = np.linalg.svd(A, compute_uv=False)
+    dz = 3 * EPS * np.sqrt(np.sum((np.linalg.norm(r, axis=1) + np.linalg.norm(rp, axis=1)) ** 2 / (2 * sig2)))
+    assert np.linalg.norm(_left_log(R_ref, est.R)) <= 100 * 1e-10 + 1e-12 + 10 * dz / sv[-1] + 4 * EPS

@@ -38,6 +38,9 @@ from .roundoff import step_floor
 # sqrt(tr F^-1): truncation error ~(h/sd)^2, round-off ~eps / (h/sd), both
 # far below the 1e-10-level tolerances for h/sd = 1e-4.
 _FD_STEP = 1e-4
+# See _preconditioned_step: the difference step is at least this many times
+# the gradient's noise from the rounding of R.
+_FD_NOISE = 1e3
 
 # Below this fraction of sd the quadratic model of J is exact to ~1e-3
 # relative, while the decrease it predicts is below (1/2) 1e-6, less than the
@@ -109,13 +112,23 @@ def _preconditioned_step(data: PairData, R: np.ndarray, t, g: np.ndarray):
     P = Vt.T / sv
     sd = float(np.sqrt(np.sum(1.0 / sv**2)))
     gy = P.T @ g
+    # The difference step, in these coordinates: _FD_STEP, or larger where
+    # the rotation matrix cannot resolve it. R is stored to ~eps rad about
+    # every axis, ~eps sv[0] standard deviations about the best determined
+    # one (found: 1e-16 rad there was 1e-4 sd, below R's own rounding, and
+    # the differenced Hessian was noise, its Newton steps 0.02 sd that never
+    # shrank). The gradient then carries ~3 eps sv[0] of noise; a step
+    # _FD_NOISE times that keeps it at 1/(2 _FD_NOISE) of the difference,
+    # while the step in radians (~_FD_NOISE 3 eps sv[0] / sv[j]) stays far
+    # below the scale on which J departs from its quadratic model (~1 rad).
+    h = max(_FD_STEP, _FD_NOISE * 3.0 * np.finfo(float).eps * sv[0])
     try:
         HP = np.empty((3, 3))
         for j in range(3):
-            d = _FD_STEP * P[:, j]
+            d = h * P[:, j]
             gp = gradient_left(cost_terms(data, expmap(d) @ R))
             gm = gradient_left(cost_terms(data, expmap(-d) @ R))
-            HP[:, j] = (gp - gm) / (2.0 * _FD_STEP)
+            HP[:, j] = (gp - gm) / (2.0 * h)
         H = P.T @ HP
         H = 0.5 * (H + H.T)
         np.linalg.cholesky(H)

@@ -74,6 +74,12 @@ def roundoff_floor(data: PairData, R: np.ndarray, t=None, weights=None) -> tuple
     singular values and vectors of B carry errors ~eps sqrt(cond H) and eps,
     where those of the dense H would carry eps cond H.
 
+    The rotation matrix itself is stored to ~eps rad about each axis, so the
+    optimum lies up to that far from every representable rotation: eps^2 tr
+    H_ww is added to floor^2 (H_ww the rotation block of H); it matters only
+    where the best determined axis has a standard deviation near eps rad
+    (points far from the origin with small noise).
+
     The cost J = 1/2 sum_a w_a e_a^T Sigma_a^-1 e_a moves by at most
     sum_a w_a |p_a| c_a (first order; a bound, summed linearly).
 
@@ -218,4 +224,8 @@ def _roundoff_floor(data, R, t, weights):
         trace = float(np.trace(np.linalg.solve(H, G)))
     else:
         trace = _trace_by_factor(s, W, w, w * c / np.sqrt(3.0), pose)
+    # the rotation itself is stored to ~eps rad about each axis: eps^2 tr H_ww
+    # in squared standard deviations (the step cannot resolve the optimum
+    # between two representable rotations)
+    trace += eps * eps * float(np.trace(H[:3, :3]))
     return float(np.sqrt(max(trace, 0.0))), float(np.sum(w * p_size * c))

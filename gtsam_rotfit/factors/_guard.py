@@ -29,6 +29,7 @@ import numbers
 import gtsam
 import numpy as np
 
+from ..core import linalg as la
 from ..core.validation import PairData, validate_pairs
 
 _KEY_MAX = 2**64
@@ -187,6 +188,82 @@ def flatten(z: np.ndarray, z_D_x: np.ndarray | None, sqrt_w: np.ndarray | None):
     return zv, np.ascontiguousarray(np.swapaxes(z_D_x, 1, 2)).reshape(P, 3 * n).T
 
 
+# The compressed rows come from the Cholesky factor of the Gauss-Newton
+# matrix H = J^T J while its eigenvalue ratio is above this (relative error
+# ~eps / ratio < 2e-8 in its weakest direction: what GTSAM's own default
+# Cholesky elimination of the full rows has too), else from a QR of [J z],
+# which keeps the digits of J itself (points far from the origin).
+_COMPRESS_CHOLESKY_RTOL = 1e-8
+
+
+# Pairs per block of the compressed evaluation: the block's temporaries
+# (~30 rows of it) stay in the CPU caches; measured at N = 1e5, 22 ms per
+# linearization of the pose set factor in blocks of 8192 against 50 ms in
+# one pass (and 27-40 ms for blocks of 1024-4096 or 32768).
+COMPRESS_BLOCK = 8192
+
+
+def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bool):
+    """The whitened residuals of N pairs, in blocks, -> the same Gauss-Newton
+    model in P + 1 rows: (P + 1,) and (P + 1, P) (P = ``dim``).
+
+    ``whitened(sl, jacobian, offset)`` returns the (3, B) whitened residuals
+    z of the pairs ``sl`` and their (P, 3, B) Jacobians. With J the (3N, P)
+    Jacobian of all 3N residuals (as :func:`flatten` gives them), the rows
+    [[A], [0]] and [d; rho], A upper triangular, satisfy A^T A = J^T J,
+    A^T d = J^T z and |d|^2 + rho^2 = |z|^2; so |[d; rho] + [A; 0] delta|^2 =
+    |z + J delta|^2 for every step delta: the error, gradient, Gauss-Newton
+    and LM steps and the marginal covariance are those of the full rows,
+    while GTSAM copies and eliminates P + 1 rows instead of 3N, and the
+    blocks' temporaries stay in cache. Without a Jacobian, the residual is
+    (0, ..., 0, |z|) (the same error)."""
+    P = dim
+    zz = 0.0
+    H = np.zeros((P, P))
+    g = np.zeros(P)
+    for sl in _blocks(n):
+        z, z_D_x = _weighted(whitened(sl, jacobian, sl.start), None if sqrt_w is None else sqrt_w[sl])
+        zz += la.dot(z, z)
+        if jacobian:
+            Jr = z_D_x.reshape(P, -1)  # row p: dz / dx_p over (component, pair)
+            H += la.gram(Jr, Jr)
+            g += la.gram(Jr, z.reshape(1, -1))[:, 0]
+    r = np.zeros(P + 1)
+    if not jacobian:
+        r[P] = np.sqrt(zz)
+        return r, None
+    A = np.zeros((P + 1, P))
+    w = np.linalg.eigvalsh(H) if np.isfinite(H).all() else np.array([0.0, 1.0])
+    if w[0] > _COMPRESS_CHOLESKY_RTOL * w[-1]:
+        L = np.linalg.cholesky(H)
+        d = np.linalg.solve(L, g)  # (L lower triangular: L d = J^T z)
+        A[:P] = L.T
+        r[:P] = d
+        r[P] = np.sqrt(max(zz - float(d @ d), 0.0))
+        return r, A
+    # ill-conditioned: QR of [J z], block by block (the R factors of the
+    # blocks stacked and factored again: the same R as one QR of all rows)
+    Rs = []
+    for sl in _blocks(n):
+        z, z_D_x = _weighted(whitened(sl, True, sl.start), None if sqrt_w is None else sqrt_w[sl])
+        Rs.append(np.linalg.qr(np.vstack([z_D_x.reshape(P, -1), z.reshape(1, -1)]).T, mode="r"))
+    Rq = np.linalg.qr(np.vstack(Rs), mode="r") if len(Rs) > 1 else Rs[0]
+    A[: Rq.shape[0]] = Rq[:, :P]
+    r[: Rq.shape[0]] = Rq[:, P]
+    return r, A
+
+
+def _blocks(n: int):
+    return [slice(a, min(a + COMPRESS_BLOCK, n)) for a in range(0, n, COMPRESS_BLOCK)]
+
+
+def _weighted(zs, sqrt_w):
+    z, z_D_x = zs
+    if sqrt_w is None:
+        return z, z_D_x
+    return z * sqrt_w, (None if z_D_x is None else z_D_x * sqrt_w)
+
+
 class GuardedFactor(gtsam.CustomFactor):
     """A CustomFactor whose residual comes from a numpy model.
 
@@ -236,5 +313,6 @@ class SetFactorMixin:
     def with_weights(self, weights):
         """A copy with other per-pair weights (no re-validation of the data)."""
         new = type(self).__new__(type(self))
-        new._init(*self._keys, self._model.data, check_weights(weights, self.n))
+        extra = {"compressed": True} if getattr(self._model, "compressed", False) else {}
+        new._init(*self._keys, self._model.data, check_weights(weights, self.n), **extra)
         return new

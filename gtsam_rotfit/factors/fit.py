@@ -100,7 +100,9 @@ class _Problem:
         self.dim = 6 if pose else 3  # parameters of the estimate (tangent dimension)
         self.set_cls = PosePointSetFactor if pose else PointSetFactor
         self.pair_cls = PosePointPairFactor if pose else PointPairFactor
-        self.base = self.set_cls._from_data(_KEY, data)
+        # compressed rows (the same error, steps and marginals as the 3N
+        # whitened rows; GTSAM copies and eliminates dim + 1 rows)
+        self.base = self.set_cls._from_data(_KEY, data, compressed=True)
 
     def get(self, values):
         return values.atPose3(_KEY) if self.pose else values.atRot3(_KEY)

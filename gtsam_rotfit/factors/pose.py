@@ -42,7 +42,7 @@ import numpy as np
 
 from ..core import linalg as la
 from ._guard import (
-    GuardedFactor, SetFactorMixin, check_key, check_weights, flatten, pair_inputs, pose3_at, set_inputs,
+    GuardedFactor, SetFactorMixin, check_key, check_weights, compress, flatten, pair_inputs, pose3_at, set_inputs,
     unit_or_robust_noise,
 )
 from ..core.validation import PairData
@@ -67,30 +67,35 @@ def _as_pose(T):
 class PosePairsModel:
     """N pairs r'_a = T r_a on one pose."""
 
-    def __init__(self, data: PairData, sqrt_w):
+    def __init__(self, data: PairData, sqrt_w, compressed: bool = False):
         self.data = data
         self.sqrt_w = sqrt_w
-        self.dim = 3 * data.n
+        self.compressed = compressed
+        self.dim = 7 if compressed else 3 * data.n
 
-    def whitened(self, R, t, jacobian):
+    def whitened(self, R, t, jacobian, sl: slice = slice(None), offset: int = 0):
+        """z (3, B) and dz/dxi (6, 3, B) of the pairs ``sl`` (all by default)."""
         d = self.data
-        s = R @ d.r
-        U = la.congruence_matrix(R) @ d.V
-        Sigma = d.Vp + U  # eq. (14), rotation form
-        e = d.rp - s - t[:, None]  # eq. (13) with translation
+        s = la.apply(R, d.r[:, sl])
+        U = la.apply(la.congruence_matrix(R), d.V[:, sl])
+        Sigma = d.Vp[:, sl] + U  # eq. (14), rotation form
+        e = d.rp[:, sl] - s - t[:, None]  # eq. (13) with translation
         if not jacobian:
-            return whiten(e, Sigma, None, None)
-        n = d.n
-        e_D_xi = np.empty((6, 3, n))
+            return whiten(e, Sigma, None, None, offset)
+        e_D_xi = np.empty((6,) + s.shape)
         for j in range(3):
             e_D_xi[j] = la.cross(s, R[:, j : j + 1])  # [s]x R
             e_D_xi[3 + j] = -R[:, j : j + 1]  # -R
-        return whiten(e, Sigma, e_D_xi, commutator_right(U, R))
+        return whiten(e, Sigma, e_D_xi, commutator_right(U, R), offset)
 
     def evaluate(self, states, jacobian):
         ((R, t),) = states
-        z, z_D_xi = self.whitened(R, t, jacobian)
-        zv, res_D_T = flatten(z, z_D_xi, self.sqrt_w)
+        if self.compressed:
+            zv, res_D_T = compress(lambda sl, jac, o: self.whitened(R, t, jac, sl, o), self.data.n, self.sqrt_w, 6,
+                                   jacobian)
+        else:
+            z, z_D_xi = self.whitened(R, t, jacobian)
+            zv, res_D_T = flatten(z, z_D_xi, self.sqrt_w)
         return zv, ([res_D_T] if jacobian else None)
 
     def pair_errors(self, R, t):
@@ -109,10 +114,10 @@ class BetweenPairsModel:
 
     def whitened(self, Ri, ti, Rj, tj, jacobian):
         d = self.data
-        si = Ri @ d.r
-        sj = Rj @ d.rp
-        Ui = la.congruence_matrix(Ri) @ d.V
-        Uj = la.congruence_matrix(Rj) @ d.Vp
+        si = la.apply(Ri, d.r)
+        sj = la.apply(Rj, d.rp)
+        Ui = la.apply(la.congruence_matrix(Ri), d.V)
+        Uj = la.apply(la.congruence_matrix(Rj), d.Vp)
         Sigma = Ui + Uj
         e = (si + ti[:, None]) - (sj + tj[:, None])
         if not jacobian:
@@ -231,22 +236,30 @@ class PosePointSetFactor(SetFactorMixin, GuardedFactor):
         Their absolute covariances.
     weights : array-like, shape (N,), optional
         Non-negative per-pair weights.
+    compressed : bool, optional
+        Return the residual in compressed form: the same error, gradient,
+        Gauss-Newton and LM steps and marginals, as 7 rows instead of 3N
+        (the Cholesky factor of J^T J and the projected residual, see
+        ``factors._guard.compress``), so that GTSAM copies and eliminates a
+        7x6 block instead of a 3Nx6 one. The residual vector itself is then
+        not the per-pair whitened residuals (use ``pair_errors`` for those).
+        Default False.
     """
 
-    def __init__(self, key, r, r_prime, cov, cov_prime, *, weights=None):
+    def __init__(self, key, r, r_prime, cov, cov_prime, *, weights=None, compressed: bool = False):
         key = check_key(key)
         data = set_inputs(r, r_prime, cov, cov_prime)
-        self._init(key, data, check_weights(weights, data.n))
+        self._init(key, data, check_weights(weights, data.n), compressed=bool(compressed))
 
     @classmethod
-    def _from_data(cls, key: int, data: PairData, weights=None) -> "PosePointSetFactor":
+    def _from_data(cls, key: int, data: PairData, weights=None, compressed: bool = False) -> "PosePointSetFactor":
         """From already validated data (no re-validation)."""
         new = cls.__new__(cls)
-        new._init(key, data, check_weights(weights, data.n))
+        new._init(key, data, check_weights(weights, data.n), compressed=compressed)
         return new
 
-    def _init(self, key, data, sqrt_w):
-        model = PosePairsModel(data, sqrt_w)
+    def _init(self, key, data, sqrt_w, compressed: bool = False):
+        model = PosePairsModel(data, sqrt_w, compressed)
         super().__init__([key], [6], [pose3_at], model, unit_or_robust_noise(model.dim, None, "PosePointSetFactor"),
                          "PosePointSetFactor")
         self._keys = (key,)

@@ -31,7 +31,7 @@ import numpy as np
 
 from ..core import linalg as la
 from ._guard import (
-    GuardedFactor, SetFactorMixin, check_key, check_weights, flatten, pair_inputs, rot3_at, set_inputs,
+    GuardedFactor, SetFactorMixin, check_key, check_weights, compress, flatten, pair_inputs, rot3_at, set_inputs,
     unit_or_robust_noise,
 )
 from ..core.validation import PairData
@@ -44,27 +44,33 @@ __all__ = ["PointPairFactor", "PointSetFactor"]
 class RotationPairsModel:
     """Residual model of N pairs on one rotation (shared by both factors)."""
 
-    def __init__(self, data: PairData, sqrt_w: np.ndarray | None):
+    def __init__(self, data: PairData, sqrt_w: np.ndarray | None, compressed: bool = False):
         self.data = data
         self.sqrt_w = sqrt_w
-        self.dim = 3 * data.n
+        self.compressed = compressed
+        self.dim = 4 if compressed else 3 * data.n
 
-    def whitened(self, R: np.ndarray, jacobian: bool):
+    def whitened(self, R: np.ndarray, jacobian: bool, sl: slice = slice(None), offset: int = 0):
+        """z (3, B) and dz/d (3, 3, B) of the pairs ``sl`` (all by default)."""
         d = self.data
-        s = R @ d.r
-        U = la.congruence_matrix(R) @ d.V
-        Sigma = d.Vp + U  # eq. (14), rotation form
-        e = d.rp - s  # eq. (13), rotation form
+        s = la.apply(R, d.r[:, sl])
+        U = la.apply(la.congruence_matrix(R), d.V[:, sl])
+        Sigma = d.Vp[:, sl] + U  # eq. (14), rotation form
+        e = d.rp[:, sl] - s  # eq. (13), rotation form
         if not jacobian:
-            return whiten(e, Sigma, None, None)
+            return whiten(e, Sigma, None, None, offset)
         e_D_d = np.stack([la.cross(s, R[:, j : j + 1]) for j in range(3)])  # [s]x R
         Sigma_D_d = commutator_right(U, R)
-        return whiten(e, Sigma, e_D_d, Sigma_D_d)
+        return whiten(e, Sigma, e_D_d, Sigma_D_d, offset)
 
     def evaluate(self, states, jacobian: bool):
         (R,) = states
-        z, z_D_d = self.whitened(R, jacobian)
-        zv, res_D_R = flatten(z, z_D_d, self.sqrt_w)
+        if self.compressed:
+            zv, res_D_R = compress(lambda sl, jac, o: self.whitened(R, jac, sl, o), self.data.n, self.sqrt_w, 3,
+                                   jacobian)
+        else:
+            z, z_D_d = self.whitened(R, jacobian)
+            zv, res_D_R = flatten(z, z_D_d, self.sqrt_w)
         return zv, ([res_D_R] if jacobian else None)
 
     def pair_errors(self, R) -> np.ndarray:
@@ -128,6 +134,14 @@ class PointSetFactor(SetFactorMixin, GuardedFactor):
         Absolute covariances of r and r' (one side of a pair may be zero).
     weights : array-like, shape (N,), optional
         Non-negative per-pair weights w_a (used by graduated non-convexity).
+    compressed : bool, optional
+        Return the residual in compressed form: the same error, gradient,
+        Gauss-Newton and LM steps and marginals, as 4 rows instead of 3N
+        (the Cholesky factor of J^T J and the projected residual, see
+        ``factors._guard.compress``), so that GTSAM copies and eliminates a
+        4x3 block instead of a 3Nx3 one. The residual vector itself is then
+        not the per-pair whitened residuals (use ``pair_errors`` for those).
+        Default False.
 
     Raises
     ------
@@ -144,20 +158,20 @@ class PointSetFactor(SetFactorMixin, GuardedFactor):
     ``robust="gnc-tls"`` or per-pair factors with a robust ``loss``.
     """
 
-    def __init__(self, key, r, r_prime, cov, cov_prime, *, weights=None):
+    def __init__(self, key, r, r_prime, cov, cov_prime, *, weights=None, compressed: bool = False):
         key = check_key(key)
         data = set_inputs(r, r_prime, cov, cov_prime)
-        self._init(key, data, check_weights(weights, data.n))
+        self._init(key, data, check_weights(weights, data.n), compressed=bool(compressed))
 
     @classmethod
-    def _from_data(cls, key: int, data: PairData, weights=None) -> "PointSetFactor":
+    def _from_data(cls, key: int, data: PairData, weights=None, compressed: bool = False) -> "PointSetFactor":
         """From already validated data (no re-validation)."""
         new = cls.__new__(cls)
-        new._init(key, data, check_weights(weights, data.n))
+        new._init(key, data, check_weights(weights, data.n), compressed=compressed)
         return new
 
-    def _init(self, key, data, sqrt_w):
-        model = RotationPairsModel(data, sqrt_w)
+    def _init(self, key, data, sqrt_w, compressed: bool = False):
+        model = RotationPairsModel(data, sqrt_w, compressed)
         super().__init__([key], [3], [rot3_at], model, unit_or_robust_noise(model.dim, None, "PointSetFactor"),
                          "PointSetFactor")
         self._keys = (key,)

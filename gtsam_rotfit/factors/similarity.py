@@ -131,8 +131,8 @@ class SimilarityPairsModel:
 
     def whitened(self, R, tg, s, jacobian):
         d = self.data
-        y = s * (R @ d.r)
-        U = (s * s) * (la.congruence_matrix(R) @ d.V)
+        y = s * la.apply(R, d.r)
+        U = (s * s) * la.apply(la.congruence_matrix(R), d.V)
         Sigma = d.Vp + U
         e = d.rp - y - (s * tg)[:, None]
         if not jacobian:
@@ -162,9 +162,9 @@ class SimilarityBetweenModel:
 
     def whitened(self, Ri, tgi, si, Rj, tgj, sj, jacobian):
         d = self.data
-        yi, yj = si * (Ri @ d.r), sj * (Rj @ d.rp)
-        Ui = (si * si) * (la.congruence_matrix(Ri) @ d.V)
-        Uj = (sj * sj) * (la.congruence_matrix(Rj) @ d.Vp)
+        yi, yj = si * la.apply(Ri, d.r), sj * la.apply(Rj, d.rp)
+        Ui = (si * si) * la.apply(la.congruence_matrix(Ri), d.V)
+        Uj = (sj * sj) * la.apply(la.congruence_matrix(Rj), d.Vp)
         e = (yi + (si * tgi)[:, None]) - (yj + (sj * tgj)[:, None])
         if not jacobian:
             return whiten(e, Ui + Uj, None, None)

@@ -44,7 +44,7 @@ from ..estimators.cost import SingularCovarianceError
 PIVOT_RTOL = 1e-13
 
 
-def cholesky_inverse(S: np.ndarray) -> np.ndarray:
+def cholesky_inverse(S: np.ndarray, offset: int = 0) -> np.ndarray:
     """M = L^-1 for S = L L^T, per point.
 
     Parameters
@@ -56,6 +56,10 @@ def cholesky_inverse(S: np.ndarray) -> np.ndarray:
     -------
     M : ndarray, shape (6, N)
         Lower-triangular inverse Cholesky factors, components (00, 11, 22, 10, 20, 21).
+
+    offset : int
+        Index of the first pair of S among all pairs (for the message, when
+        S is a block of them).
 
     Raises
     ------
@@ -76,7 +80,7 @@ def cholesky_inverse(S: np.ndarray) -> np.ndarray:
         l22 = np.sqrt(p2)
     bad = ~((p0 > scale) & (p1 > scale) & (p2 > scale))
     if bad.any():
-        i = int(np.argmax(bad))
+        i = int(np.argmax(bad)) + offset
         raise SingularCovarianceError(
             "Expected the covariance of every residual to be positive definite at the current "
             f"estimate, got a singular one at pair index {i} (both sides of that pair are singular "
@@ -151,10 +155,11 @@ def commutator_right(U: np.ndarray, R: np.ndarray) -> np.ndarray:
     2 Sym([R_j]x U): the three 6x6 maps stacked, one (18, 6) @ (6, N)
     product. Returns (3, 6, N)."""
     C = np.concatenate([2.0 * la.left_multiply_matrix(skew(R[:, j])) for j in range(3)])
-    return (C @ U).reshape(3, 6, -1)
+    return la.apply(C, U).reshape(3, 6, -1)  # (la.apply: no threaded BLAS)
 
 
-def whiten(e: np.ndarray, Sigma: np.ndarray, e_D_x: np.ndarray | None, Sigma_D_x: np.ndarray | None):
+def whiten(e: np.ndarray, Sigma: np.ndarray, e_D_x: np.ndarray | None, Sigma_D_x: np.ndarray | None,
+           offset: int = 0):
     """Whitened residuals and their exact Jacobians.
 
     Parameters
@@ -168,13 +173,15 @@ def whiten(e: np.ndarray, Sigma: np.ndarray, e_D_x: np.ndarray | None, Sigma_D_x
     Sigma_D_x : ndarray, shape (Q, 6, N) or None
         dSigma/dx_p for the first Q <= P coordinates (the others do not move
         Sigma, e.g. translations).
+    offset : int
+        Index of the first pair among all pairs (messages; for blocks).
 
     Returns
     -------
     z : ndarray, shape (3, N)
     z_D_x : ndarray, shape (P, 3, N) or None
     """
-    M = cholesky_inverse(Sigma)
+    M = cholesky_inverse(Sigma, offset)
     z = lower_matvec(M, e)
     if e_D_x is None:
         return z, None

@@ -1,0 +1,163 @@
+"""The compressed set factors (``compressed=True``): the same error, gradient,
+Gauss-Newton model and marginals as the 3N whitened rows, in dim + 1 rows
+(``factors._guard.compress``), evaluated in blocks of COMPRESS_BLOCK pairs.
+
+Tolerances: the two forms sum the same squares and products in a different
+order and through a Cholesky (or QR) factor of the 3x3 / 6x6 Gauss-Newton
+matrix H, so they agree to a few eps times sqrt(N) relative in the error and
+to eps cond(H) (Cholesky, cond(H) < 1e8 there) in the step measured in
+standard deviations; the bounds below carry a factor 10-100 on those.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from gtsam_rotfit import PointSetFactor, PosePointSetFactor
+from gtsam_rotfit.factors._guard import COMPRESS_BLOCK
+from test_factors_common import Scene
+
+EPS = np.finfo(float).eps
+KEY = gtsam.symbol("x", 0)
+
+
+def _values(x):
+    v = gtsam.Values()
+    v.insert(KEY, x)
+    return v
+
+
+def _problem(pose: bool, n: int, seed: int = 0, offset=0.0):
+    rng = np.random.default_rng(seed)
+    sc = Scene(rng, n, t=[0.3, -0.2, 0.1] if pose else None)
+    r, rp, V, Vp = sc.data(rng)
+    r = r + offset
+    rp = rp + offset
+    # a point away from the optimum: the gradient is not small
+    R = sc.R @ gtsam.Rot3.Expmap(np.array([1e-3, -2e-3, 5e-4])).matrix()
+    x = gtsam.Pose3(gtsam.Rot3(R), sc.t + [1e-3, 0.0, -1e-3]) if pose else gtsam.Rot3(R)
+    return (r, rp, V, Vp), x
+
+
+def _factors(pose, args, weights=None):
+    cls = PosePointSetFactor if pose else PointSetFactor
+    return (cls(KEY, *args, weights=weights), cls(KEY, *args, weights=weights, compressed=True))
+
+
+def _gn(factor, x, qr=False):
+    """(error, H, g, step) of the factor alone at x: step = H^-1 g."""
+    g = gtsam.NonlinearFactorGraph()
+    g.add(factor)
+    gfg = g.linearize(_values(x))
+    H, b = gfg.hessian()
+    return g.error(_values(x)), H, b, np.linalg.solve(H, b)
+
+
+def _assert_same_model(full, comp, x, n):
+    e1, H1, b1, d1 = _gn(full, x)
+    e2, H2, b2, d2 = _gn(comp, x)
+    assert comp.dim() == (7 if isinstance(x, gtsam.Pose3) else 4)
+    assert full.dim() == 3 * n
+    # the error: the same sum of squares, another order
+    assert abs(e1 - e2) <= 100 * np.sqrt(n) * EPS * e1
+    # H = A^T A: Cholesky backward error ~eps |H| plus the summation order
+    np.testing.assert_allclose(H2, H1, rtol=0, atol=100 * (np.sqrt(n) + 3) * EPS * np.abs(H1).max())
+    # the Gauss-Newton step, in standard deviations (sqrt(d^T H d))
+    diff = d2 - d1
+    w = np.linalg.eigvalsh(H1)
+    tol = 100 * EPS * (w[-1] / w[0]) * (1.0 + np.sqrt(d1 @ H1 @ d1)) + 1e-12
+    assert np.sqrt(diff @ H1 @ diff) <= tol
+
+
+@pytest.mark.parametrize("pose", [False, True])
+@pytest.mark.parametrize("n", [5, COMPRESS_BLOCK + 1234])
+def test_compressed_set_factor_has_the_same_gauss_newton_model(pose, n):
+    args, x = _problem(pose, n)
+    full, comp = _factors(pose, args)
+    _assert_same_model(full, comp, x, n)
+
+
+@pytest.mark.parametrize("pose", [False, True])
+def test_compressed_weights_and_with_weights(pose):
+    n = 40
+    args, x = _problem(pose, n, seed=3)
+    w = np.random.default_rng(4).uniform(0.0, 2.0, n)
+    full, comp = _factors(pose, args, weights=w)
+    _assert_same_model(full, comp, x, n)
+    # with_weights keeps the form
+    full2, comp2 = full.with_weights(w[::-1]), comp.with_weights(w[::-1])
+    assert comp2.dim() == comp.dim() and full2.dim() == 3 * n
+    _assert_same_model(full2, comp2, x, n)
+
+
+def test_compressed_rotation_far_from_the_origin_takes_the_qr_rows():
+    """Points 1e7 from the origin within +-1: H has an eigenvalue ratio
+    ~1e-14, below the Cholesky threshold (1e-8), so the rows come from a
+    blockwise QR of [J z]. Compared through the Jacobian's SVD (what the fits
+    use there): the singular values agree to eps cond(J) relative, and the
+    least-squares steps |J^+ z| in standard deviations to the same."""
+    n = COMPRESS_BLOCK + 10  # two blocks: the stacked R factors are factored again
+    rng = np.random.default_rng(5)
+    R = gtsam.Rot3.Expmap(rng.normal(size=3)).matrix()
+    r = 1e7 * np.array([0.6, 0.0, 0.8]) + rng.uniform(-1, 1, (n, 3))
+    rp = r @ R.T + 1e-3 * rng.normal(size=(n, 3))
+    V = 1e-6 * np.eye(3)
+    x = gtsam.Rot3(R @ gtsam.Rot3.Expmap(np.array([1e-12, -2e-12, 1e-6])).matrix())
+    full, comp = _factors(False, (r, rp, V, V))
+    out = []
+    for f in (full, comp):
+        g = gtsam.NonlinearFactorGraph()
+        g.add(f)
+        A, b = g.linearize(_values(x)).jacobian()
+        out.append((A, b))
+    (A1, b1), (A2, b2) = out
+    assert A2.shape == (4, 3)
+    s1, s2 = np.linalg.svd(A1, compute_uv=False), np.linalg.svd(A2, compute_uv=False)
+    cond = s1[0] / s1[-1]
+    assert cond > 1e6  # the QR path is the one under test
+    np.testing.assert_allclose(s2, s1, rtol=100 * np.sqrt(n) * EPS * cond)
+    y1 = np.linalg.lstsq(A1, b1, rcond=None)[0]
+    y2 = np.linalg.lstsq(A2, b2, rcond=None)[0]
+    diff = A1 @ (y2 - y1)
+    assert np.linalg.norm(diff) <= 100 * np.sqrt(n) * EPS * cond * (1 + np.linalg.norm(A1 @ y1))
+    # the same error: |b|^2 / 2 of both rows
+    assert abs(0.5 * b2 @ b2 - 0.5 * b1 @ b1) <= 100 * np.sqrt(n) * EPS * (b1 @ b1)
+
+
+def test_compressed_lm_and_marginals_agree_with_full_rows():
+    """LM from the same start on a graph with a prior: the same estimate and
+    marginal covariance with either form."""
+    n = 300
+    args, x = _problem(True, n, seed=7)
+    res = []
+    for f in _factors(True, args):
+        g = gtsam.NonlinearFactorGraph()
+        g.add(f)
+        g.add(gtsam.PriorFactorPose3(KEY, x, gtsam.noiseModel.Isotropic.Sigma(6, 10.0)))
+        p = gtsam.LevenbergMarquardtParams()
+        p.setRelativeErrorTol(1e-14)
+        p.setAbsoluteErrorTol(0.0)
+        v = gtsam.LevenbergMarquardtOptimizer(g, _values(x), p).optimize()
+        res.append((v.atPose3(KEY), gtsam.Marginals(g, v).marginalCovariance(KEY)))
+    (T1, C1), (T2, C2) = res
+    # the two optima agree far below a standard deviation
+    xi = gtsam.Pose3.Logmap(T1.between(T2))
+    assert np.sqrt(xi @ np.linalg.solve(C1, xi)) < 1e-6
+    np.testing.assert_allclose(C2, C1, rtol=1e-8, atol=0)
+
+
+def test_compressed_singular_pair_in_a_later_block_names_its_index():
+    n = COMPRESS_BLOCK + 100
+    args, x = _problem(False, n, seed=9)
+    r, rp, V, Vp = args
+    V, Vp = V.copy(), Vp.copy()
+    bad = COMPRESS_BLOCK + 42
+    # V singular along z, V' along x: regular at R = I (validation passes),
+    # singular at the quarter turn about y that takes z to x
+    V[bad] = np.diag([1e-4, 1e-4, 0.0])
+    Vp[bad] = np.diag([0.0, 1e-4, 1e-4])
+    f = PointSetFactor(KEY, r, rp, V, Vp, compressed=True)
+    with pytest.raises(ValueError, match=f"index {bad}"):
+        f.error(_values(gtsam.Rot3.Ry(np.pi / 2)))
