@@ -62,9 +62,10 @@ def as_covariances(c, name: str, n: int, scratch: np.ndarray | None = None) -> n
     """Validate (N, 3, 3) or (3, 3) symmetric PSD covariances; returns (6, N).
 
     Works on the nine component rows (no (N, 3, 3) temporaries), in place
-    in them (``scratch``: an optional (>= 9, N) buffer for them), so that
-    validation costs a few element-wise passes even at N = 1e5; a shared
-    (3, 3) matrix is validated once.
+    in them, in blocks of _BLOCK pairs that stay in cache (``scratch``: an
+    optional (>= 9, >= min(N, _BLOCK)) buffer for them), so that validation
+    costs about one pass over the input even at N = 1e5; a shared (3, 3)
+    matrix is validated once.
     """
     if c is None:  # np.asarray(None, float) is a 0-d NaN: say None, not "got ()"
         raise ValueError(f"Expected `{name}` to be a numeric array of shape ({n}, 3, 3) or (3, 3), got None")
@@ -80,13 +81,32 @@ def as_covariances(c, name: str, n: int, scratch: np.ndarray | None = None) -> n
     elif a.shape != (n, 3, 3):
         raise ValueError(f"Expected `{name}` to have shape ({n}, 3, 3) or (3, 3), got {shape_of(a)}")
     m = a.shape[0]
-    # one blockwise pass to contiguous component rows (into the caller's
-    # scratch when given: no fresh (9, N) block per side)
-    C = la.transposed(a.reshape(-1, 9), scratch[:9] if scratch is not None and m == scratch.shape[1] else None)
+    S = np.empty((6, m))
+    flat = a.reshape(-1, 9)
+    B = min(m, _BLOCK)
+    C = scratch[:9, :B] if scratch is not None and scratch.shape[1] >= B else np.empty((9, B))
+    for start in range(0, m, _BLOCK):
+        stop = min(start + _BLOCK, m)
+        _covariance_block(flat[start:stop], S[:, start:stop], C[:, : stop - start], name, start)
+    if shared:
+        S = np.repeat(S, n, axis=1)
+    return S
+
+
+# Pairs per block of the covariance checks: the block's nine component rows
+# and its temporaries stay in the CPU caches (one pass over the input).
+_BLOCK = 8192
+
+
+def _covariance_block(a: np.ndarray, S: np.ndarray, C: np.ndarray, name: str, offset: int) -> None:
+    """:func:`as_covariances` on the (B, 9) rows ``a`` of pairs offset..:
+    their sym6 form into S (6, B), with C (9, B) as scratch; messages name
+    the pair's index among all pairs."""
+    # one blockwise pass to contiguous component rows
+    la.transposed(a, C)
     if not np.isfinite(C).all():
         i = int(np.argmin(np.isfinite(C).all(axis=0)))
-        raise ValueError(f"Expected finite values in `{name}`, got non-finite entries at index {i}")
-    S = np.empty((6, m))
+        raise ValueError(f"Expected finite values in `{name}`, got non-finite entries at index {i + offset}")
     np.copyto(S[:3], C[[0, 4, 8]])
     half_asym = C[[1, 2, 5]]  # (xy, xz, yz); C[3], C[6], C[7] are (yx, zx, zy)
     for k, (u, l) in enumerate(((1, 3), (2, 6), (5, 7))):
@@ -104,7 +124,7 @@ def as_covariances(c, name: str, n: int, scratch: np.ndarray | None = None) -> n
     if bad.any():
         i = int(np.argmax(bad))
         raise ValueError(
-            f"Expected `{name}` to hold symmetric matrices, got an asymmetric one at index {i} "
+            f"Expected `{name}` to hold symmetric matrices, got an asymmetric one at index {i + offset} "
             f"(max |C - C^T| = {asym[i]:.3g}, max |C| = {scale[i]:.3g})"
         )
     # PSD. Fast accept: all LDL^T pivots positive -- such a matrix is positive
@@ -126,11 +146,8 @@ def as_covariances(c, name: str, n: int, scratch: np.ndarray | None = None) -> n
         ev = np.linalg.eigvalsh(la.from_sym6(S[:, i : i + 1])[0])
         raise ValueError(
             f"Expected `{name}` to hold positive semidefinite matrices, got one with eigenvalues "
-            f"{np.array2string(ev, precision=3)} at index {i}"
+            f"{np.array2string(ev, precision=3)} at index {i + offset}"
         )
-    if shared:
-        S = np.repeat(S, n, axis=1)
-    return S
 
 
 def _regular(Vs: np.ndarray, w: np.ndarray) -> np.ndarray:

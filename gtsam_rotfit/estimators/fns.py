@@ -97,49 +97,44 @@ class _Frame:
         self.cc = la.outer6(c)
 
 
+# Pairs per block of an iteration: the block's ~24 temporary rows stay in the
+# CPU caches (the whole (6, N) stacks do not beyond N ~ 1e4); M, L and J are
+# sums over the pairs, accumulated block by block. Measured (4 iterations,
+# one thread): 78 ms instead of 102 at N = 1e5; up to twice this size one
+# block is faster (at 1e4, two blocks took 7.3 ms against 6.3).
+_BLOCK = 8192
+
+
+def _block_size(n: int) -> int:
+    """One block up to 2 _BLOCK pairs, else equal blocks of about _BLOCK."""
+    if n <= 2 * _BLOCK:
+        return max(n, 1)
+    k = -(-n // _BLOCK)
+    return -(-n // k)
+
+
 def fns_iterations(data: PairData, R0: np.ndarray, tol: float, max_iter: int) -> IterationOutcome:
     """Plain FNS from R0: the lowest-cost point visited, its J, the
     iterations and the status ('converged', 'max_iter' or 'cost increased').
 
-    Per iteration one pass of small kernels over the (6, N) stacks into
-    preallocated buffers: V_a(q) by two 6x6 maps, W by the LDL^T inverse,
-    p = W X q, and M (eq. 19) and L (eq. 31) from Gram matrices of products
-    with the stacks (one matrix product each) instead of one reduction per
-    entry."""
+    Per iteration one pass of small kernels over the (6, N) stacks, in blocks
+    of _BLOCK pairs into preallocated buffers: V_a(q) by two 6x6 maps, W by
+    the LDL^T inverse, p = W X q, and M (eq. 19) and L (eq. 31) from Gram
+    matrices of products with the stacks (one matrix product each) instead
+    of one reduction per entry."""
     n = data.n
-    buf = np.empty((24, n))
-    Vq, W, tmp, Xq, p = buf[0:6], buf[6:12], buf[12:18], buf[18:21], buf[21:24]
-    Wd = buf[0:3]  # V_a(q) is dead once W is computed
+    buf = np.empty((24, _block_size(n)))
     f = _Frame(data, R0)
     q = _IDENTITY_Q.copy()
     J_best, R_best = np.inf, R0
     for it in range(1, max_iter + 1):
         K = skew(q[1:])
-        la.apply(la.congruence_matrix(q[0] * np.eye(3) - K), data.Vp, Vq)  # eq. (14)
-        Vq += la.apply(la.congruence_matrix(q[0] * np.eye(3) + K), f.Vs)
-        if not la.inv_into(Vq, W, tmp) and not np.isfinite(W).all():  # as weights()
-            raise FloatingPointError("V_a(q) is singular for some pair")
-        la.apply(np.hstack([q[0] * np.eye(3), -K]), f.z, Xq)  # X_a q = q0 d + c x q_l (eq. 16)
-        la.matvec_into(W, Xq, p, tmp[0])  # eq. (25)
-        J = 0.5 * la.dot(p, Xq)  # eq. (18)
+        maps = (la.congruence_matrix(q[0] * np.eye(3) - K), la.congruence_matrix(q[0] * np.eye(3) + K),
+                np.hstack([q[0] * np.eye(3), -K]))
+        J, M, L = _moments(data, f, maps, buf)
         if J > J_best * (1.0 + 1e-10) + 1e-300:
             return IterationOutcome(R_best, J_best, it, "cost increased")
         J_best, R_best = J, quat_to_matrix(q) @ f.R0
-        M = np.empty((4, 4))  # eq. (19): M_00 = sum d^T W d, M_0l = sum (W d) x c, M_ll = sum [c]x^T W [c]x
-        la.matvec_into(W, f.z[:3], Wd, tmp[0])
-        M[0, 0] = la.dot(Wd, f.z[:3])
-        G = la.gram(Wd, f.z[3:])
-        M[0, 1:] = M[1:, 0] = (G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0])
-        with np.errstate(over="ignore", invalid="ignore"):
-            M[1:, 1:] = la.skew_congruence_from_gram(la.gram(f.cc, W))
-            pp = la.outer6(p, tmp)
-            Hp, Hs = la.gram(pp, data.Vp), la.gram(pp, f.Vs)  # Gram of p p^T with V0' and V0[s]
-            L = (_L_OF_GRAM @ np.hstack([Hp + Hs, Hp - Hs]).ravel()).reshape(4, 4)  # eq. (31)
-        if not (np.isfinite(M).all() and np.isfinite(L).all()):
-            # products that overflow (p ~ 1e298 for a pair of covariance 1e-300 I):
-            # the entry-by-entry sums in the order that stays finite
-            a = SimpleNamespace(d=f.z[:3], c=f.z[3:], Vplus=data.Vp + f.Vs, Vminus=data.Vp - f.Vs)
-            M, L = moment(a, W), _L_matrix(a, W, p)
         lam, U = np.linalg.eigh(M - L)  # eq. (33)
         q_new = U[:, int(np.argmin(np.abs(lam)))]
         if q_new @ q < 0:
@@ -152,6 +147,59 @@ def fns_iterations(data: PairData, R0: np.ndarray, tol: float, max_iter: int) ->
             f = _Frame(data, quat_to_matrix(q) @ f.R0)
             q = _IDENTITY_Q.copy()
     return IterationOutcome(quat_to_matrix(q) @ f.R0, J_best, max_iter, "max_iter")
+
+
+def _moments(data: PairData, f: _Frame, maps, buf: np.ndarray):
+    """J (eq. 18), M (eq. 19) and L (eq. 31) at the current q, summed over
+    blocks of pairs. ``maps``: the 6x6 maps of eq. (14) for V0' and V0[s] and
+    the 3x6 map z -> X_a q."""
+    CA, CB, X = maps
+    J = 0.0
+    M = np.zeros((4, 4))  # M_00 = sum d^T W d, M_0l = sum (W d) x c, M_ll = sum [c]x^T W [c]x
+    G = np.zeros((3, 3))
+    Gcc, Hp, Hs = np.zeros((6, 6)), np.zeros((6, 6)), np.zeros((6, 6))
+    blocks = [slice(a, min(a + buf.shape[1], data.n)) for a in range(0, data.n, buf.shape[1])]
+    for sl in blocks:
+        b = buf[:, : sl.stop - sl.start]
+        Vq, W, tmp, Xq, p = b[0:6], b[6:12], b[12:18], b[18:21], b[21:24]
+        Wd = b[0:3]  # V_a(q) is dead once W is computed
+        z, cc, Vp, Vs = f.z[:, sl], f.cc[:, sl], data.Vp[:, sl], f.Vs[:, sl]
+        la.apply(CA, Vp, Vq)  # eq. (14)
+        Vq += la.apply(CB, Vs)
+        if not la.inv_into(Vq, W, tmp) and not np.isfinite(W).all():  # as weights()
+            raise FloatingPointError("V_a(q) is singular for some pair")
+        la.apply(X, z, Xq)  # X_a q = q0 d + c x q_l (eq. 16)
+        la.matvec_into(W, Xq, p, tmp[0])  # eq. (25)
+        J += 0.5 * la.dot(p, Xq)
+        la.matvec_into(W, z[:3], Wd, tmp[0])
+        M[0, 0] += la.dot(Wd, z[:3])
+        G += la.gram(Wd, z[3:])
+        with np.errstate(over="ignore", invalid="ignore"):
+            Gcc += la.gram(cc, W)
+            pp = la.outer6(p, tmp)
+            Hp += la.gram(pp, Vp)  # Gram of p p^T with V0' and V0[s]
+            Hs += la.gram(pp, Vs)
+    M[0, 1:] = M[1:, 0] = (G[1, 2] - G[2, 1], G[2, 0] - G[0, 2], G[0, 1] - G[1, 0])
+    with np.errstate(over="ignore", invalid="ignore"):
+        M[1:, 1:] = la.skew_congruence_from_gram(Gcc)
+        L = (_L_OF_GRAM @ np.hstack([Hp + Hs, Hp - Hs]).ravel()).reshape(4, 4)  # eq. (31)
+    if not (np.isfinite(M).all() and np.isfinite(L).all()):
+        # products that overflow (p ~ 1e298 for a pair of covariance 1e-300 I):
+        # the entry-by-entry sums in the order that stays finite
+        M, L = np.zeros((4, 4)), np.zeros((4, 4))
+        for sl in blocks:
+            b = buf[:, : sl.stop - sl.start]
+            Vq, W, tmp, Xq, p = b[0:6], b[6:12], b[12:18], b[18:21], b[21:24]
+            z, Vp, Vs = f.z[:, sl], data.Vp[:, sl], f.Vs[:, sl]
+            la.apply(CA, Vp, Vq)
+            Vq += la.apply(CB, Vs)
+            la.inv_into(Vq, W, tmp)
+            la.apply(X, z, Xq)
+            la.matvec_into(W, Xq, p, tmp[0])
+            a = SimpleNamespace(d=z[:3], c=z[3:], Vplus=Vp + Vs, Vminus=Vp - Vs)
+            M += moment(a, W)
+            L += _L_matrix(a, W, p)
+    return J, M, L
 
 
 FNS = Iteration("fns", fns_iterations)
