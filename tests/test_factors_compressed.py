@@ -72,7 +72,7 @@ def _assert_same_model(full, comp, x, n):
 
 
 @pytest.mark.parametrize("pose", [False, True])
-@pytest.mark.parametrize("n", [5, COMPRESS_BLOCK + 1234])
+@pytest.mark.parametrize("n", [5, 2 * COMPRESS_BLOCK + 1234])
 def test_compressed_set_factor_has_the_same_gauss_newton_model(pose, n):
     args, x = _problem(pose, n)
     full, comp = _factors(pose, args)
@@ -98,7 +98,7 @@ def test_compressed_rotation_far_from_the_origin_takes_the_qr_rows():
     blockwise QR of [J z]. Compared through the Jacobian's SVD (what the fits
     use there): the singular values agree to eps cond(J) relative, and the
     least-squares steps |J^+ z| in standard deviations to the same."""
-    n = COMPRESS_BLOCK + 10  # two blocks: the stacked R factors are factored again
+    n = 2 * COMPRESS_BLOCK + 10  # three blocks: the stacked R factors are factored again
     rng = np.random.default_rng(5)
     R = gtsam.Rot3.Expmap(rng.normal(size=3)).matrix()
     r = 1e7 * np.array([0.6, 0.0, 0.8]) + rng.uniform(-1, 1, (n, 3))
@@ -149,11 +149,11 @@ def test_compressed_lm_and_marginals_agree_with_full_rows():
 
 
 def test_compressed_singular_pair_in_a_later_block_names_its_index():
-    n = COMPRESS_BLOCK + 100
+    n = 2 * COMPRESS_BLOCK + 100
     args, x = _problem(False, n, seed=9)
     r, rp, V, Vp = args
     V, Vp = V.copy(), Vp.copy()
-    bad = COMPRESS_BLOCK + 42
+    bad = 2 * COMPRESS_BLOCK + 42
     # V singular along z, V' along x: regular at R = I (validation passes),
     # singular at the quarter turn about y that takes z to x
     V[bad] = np.diag([1e-4, 1e-4, 0.0])

@@ -254,7 +254,12 @@ def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bo
 
 
 def _blocks(n: int):
-    return [slice(a, min(a + COMPRESS_BLOCK, n)) for a in range(0, n, COMPRESS_BLOCK)]
+    """One block up to 2 COMPRESS_BLOCK pairs (a second, small block costs
+    more in per-call overhead than the cache saves), else equal blocks of
+    about COMPRESS_BLOCK."""
+    k = 1 if n <= 2 * COMPRESS_BLOCK else -(-n // COMPRESS_BLOCK)
+    b = max(-(-n // k), 1)
+    return [slice(a, min(a + b, n)) for a in range(0, n, b)]
 
 
 def _weighted(zs, sqrt_w):
