@@ -472,3 +472,23 @@ def test_fns_newton_differences_above_the_rounding_of_r():
     sv = np.linalg.svd(A, compute_uv=False)
     dz = 3 * EPS * np.sqrt(np.sum((np.linalg.norm(r, axis=1) + np.linalg.norm(rp, axis=1)) ** 2 / (2 * sig2)))
     assert np.linalg.norm(_left_log(R_ref, est.R)) <= 100 * 1e-10 + 1e-12 + 10 * dz / sv[-1] + 4 * EPS
+
+
+def test_fns_newton_trusts_steps_that_j_cannot_judge():
+    """The slow suite's example under Haswell's kernel (issue 9): N = 170
+    within 1 of a point 2.9e5 from the origin, noise 1e-5. Newton's steps of
+    1e-3 sd (predicted decrease of J 5e-7) sat just above the floor, J's
+    round-off (2e-3) made the line search halve them at random, and they
+    never shrank: converged=False; the second start, which converged, was
+    then refused for a J 6e-5 higher (inside J's round-off). Now such steps
+    are taken in full, and a converged second start is kept within J's
+    round-off of a non-converged first."""
+    offset = np.array([-182929.06935469198, 45388.87409624068, 220895.4799754771])
+    rng = np.random.default_rng(783780)
+    r, rp, V, sig2, R_true = rotation_problem(rng, 170, 1.0, 1e-5, offset)
+    R_ref, A, z = rotation_reference(r, rp, sig2, R_true)
+    est = _fit(gr.fns, r, rp, V, V)
+    assert est.converged, est.message
+    sv = np.linalg.svd(A, compute_uv=False)
+    dz = 3 * EPS * np.sqrt(np.sum((np.linalg.norm(r, axis=1) + np.linalg.norm(rp, axis=1)) ** 2 / (2 * sig2)))
+    assert np.linalg.norm(_left_log(R_ref, est.R)) <= 100 * 1e-10 + 1e-12 + 10 * dz / sv[-1] + 4 * EPS

@@ -36,6 +36,7 @@ from ..core.validation import PairData, as_rotation_matrix
 from . import newton
 from .cost import INFO_RTOL, SingularCovarianceError, cost_terms, gradient_left, information_eigh, right_covariance
 from .quaternion_form import anchor, moment_unweighted
+from .roundoff import FLOOR_FACTOR, roundoff_floor
 from .svd import svd_rotation_matrix
 
 __all__ = ["IterationOutcome", "Iteration", "check_params", "initial_rotation", "unweighted_start", "run",
@@ -129,13 +130,15 @@ def initial_rotation(data: PairData, initial) -> tuple[np.ndarray, str]:
     return as_rotation_matrix(initial, "initial"), "given"
 
 
-def _second_start(data, R0, R, t, tol, max_iter, notes, restart: Iteration):
+def _second_start(data, R0, R, t, tol, max_iter, notes, restart: Iteration, first_converged: bool = True):
     """Second safeguard start, from the ``restart`` estimate (renormalization
     for FNS): in the hardest corner of the property tests (N = 3-4,
     covariance condition > 4e5, noise ~1% of the extent) the Newton safeguard
     from FNS's best point fails in ~2 of 1000 draws, and from
     renormalization's answer it converges to the ML optimum. The lower-cost
-    result is kept."""
+    result is kept; where only the second converged, it is kept unless its
+    J exceeds the first's by more than J's round-off (far from the origin J
+    carries ~1e-5 relative round-off, and the two ends differ by that)."""
     try:
         out = restart.iterate(data, R0, tol, max_iter)
         nr = newton.minimize(data, out.R, tol=min(tol, 1e-10), max_iter=max_iter)
@@ -147,6 +150,8 @@ def _second_start(data, R0, R, t, tol, max_iter, notes, restart: Iteration):
         f"{'converged' if nr.converged else 'did not converge'} in {nr.iterations} iterations{nr.note}"
     )
     if nr.converged and nr.terms.J <= t.J * (1.0 + 1e-12):
+        return nr.R, nr.terms, True
+    if nr.converged and not first_converged and nr.terms.J <= t.J + FLOOR_FACTOR * roundoff_floor(data, nr.R)[1]:
         return nr.R, nr.terms, True
     return R, t, False
 
@@ -195,7 +200,7 @@ def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, it: Iterat
             # on a plane, shared covariance of condition 6.5e7, 1% noise;
             # tests/test_reliability_regressions.py). The second start is
             # tried whenever the safeguard ran; the lower J is kept.
-            R2, t2, converged2 = _second_start(data, R0, R, t, tol, max_iter, notes, restart)
+            R2, t2, converged2 = _second_start(data, R0, R, t, tol, max_iter, notes, restart, converged)
             if converged2:
                 R, t, converged = R2, t2, True
         F, eig = information_eigh(data, t, _fisher_point(data, t))

@@ -32,7 +32,7 @@ from .cost import (
     DENSE_INFO_RTOL, FACTOR_INFO_RTOL, CostTerms, cost_terms, far_from_origin, gradient_left, information_factor,
     information_left,
 )
-from .roundoff import step_floor
+from .roundoff import FLOOR_FACTOR, step_floor
 
 # Difference step, as a fraction of the rotation's standard deviation
 # sqrt(tr F^-1): truncation error ~(h/sd)^2, round-off ~eps / (h/sd), both
@@ -170,10 +170,14 @@ def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int
         except np.linalg.LinAlgError:
             return NewtonResult(R, t, it, False)
         step = float(np.linalg.norm(w))
-        floor = step_floor(data, R)[0] if step >= tol and step_sd < _FLOOR_CHECK else 0.0
-        # (a step at the round-off floor is taken in full, as a trusted one:
-        # J cannot resolve it either)
-        trusted = step < _TRUST_FRACTION * sd or step_sd <= floor
+        floor, J_slack = step_floor(data, R) if step >= tol and step_sd < _FLOOR_CHECK else (0.0, 0.0)
+        # A step at the round-off floor, or one whose predicted decrease of J
+        # (step_sd^2 / 2) is below J's own round-off, is taken in full, as a
+        # trusted one: J cannot judge it, and a line search on it would halve
+        # the step at random (found far from the origin: steps of 1e-3 sd
+        # that never shrank, J's round-off 2e-3 against a decrease of 5e-7).
+        trusted = (step < _TRUST_FRACTION * sd or step_sd <= floor
+                   or 0.5 * step_sd**2 <= FLOOR_FACTOR * J_slack)
         alpha = min(1.0, _MAX_STEP / step) if step > 0 else 1.0
         while True:
             R_new = expmap(alpha * w) @ R

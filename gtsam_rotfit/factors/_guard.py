@@ -197,10 +197,14 @@ _COMPRESS_CHOLESKY_RTOL = 1e-8
 
 
 # Pairs per block of the compressed evaluation: the block's temporaries
-# (~30 rows of it) stay in the CPU caches; measured at N = 1e5, 22 ms per
-# linearization of the pose set factor in blocks of 8192 against 50 ms in
-# one pass (and 27-40 ms for blocks of 1024-4096 or 32768).
-COMPRESS_BLOCK = 8192
+# (~30 rows of it) stay in the CPU caches, and the process's heap does not
+# grow and shrink by megabytes per call (glibc returns freed memory above its
+# trim threshold to the system, and every call then page-faults it back:
+# 2000 minor faults per fit_pose at N = 1e4 in one block, none in blocks of
+# 4096). Measured, fit_pose / pose_ml (benchmarks/bench_pose.py's scene,
+# medians): 1e4: 1.80 / 1.66 / 2.32 for blocks of 2048 / 4096 / 8192;
+# 3e4: 2.53 / 1.58 / 1.64; 1e5: 1.50 / 1.10 / 1.10.
+COMPRESS_BLOCK = 4096
 
 
 def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bool):
