@@ -120,3 +120,28 @@ def test_points_on_an_oblique_line_through_origin_are_degenerate(f):
     r = np.outer(np.arange(1.0, 6.0), [1, 2, 3])
     with pytest.raises(gr.DegenerateGeometryError, match="line through the origin"):
         f(r, r, 1e-4 * np.eye(3), 1e-4 * np.eye(3))
+
+
+@pytest.mark.parametrize("kind", ["non-finite", "asymmetric", "indefinite", "singular sum"])
+def test_errors_in_a_later_block_name_the_global_index(kind):
+    """Covariances are validated in blocks of core.validation._BLOCK pairs;
+    a bad pair in a later block is named by its index among all pairs."""
+    from gtsam_rotfit.core.validation import _BLOCK, validate_pairs
+
+    n = 2 * _BLOCK + 500
+    rng = np.random.default_rng(0)
+    r = rng.normal(size=(n, 3))
+    rp = r + 1e-3 * rng.normal(size=(n, 3))
+    V = np.tile(1e-6 * np.eye(3), (n, 1, 1))
+    Vp = V.copy()
+    bad = 2 * _BLOCK + 123
+    if kind == "non-finite":
+        V[bad, 0, 0] = np.nan
+    elif kind == "asymmetric":
+        V[bad, 0, 1] = 1e-7
+    elif kind == "indefinite":
+        V[bad] = np.diag([1e-6, -1e-6, 1e-6])
+    else:
+        V[bad] = Vp[bad] = np.diag([1e-6, 1e-6, 0.0])
+    with pytest.raises(ValueError, match=f"index {bad}"):
+        validate_pairs(r, rp, V, Vp)

@@ -210,7 +210,9 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
     rp = points_rows(r_prime, "r_prime", n)
     if n < min_points:
         raise ValueError(f"Expected at least {min_points} point pairs, got {n}")
-    scratch = np.empty((10, n))  # one buffer for both sides' component rows and the sum's test
+    # one block-sized buffer for both sides' component rows and the sum's test
+    # (a fresh (10, N) one costs its page faults: ~2 ms at N = 1e5)
+    scratch = np.empty((10, min(n, _BLOCK)))
     V = as_covariances(cov, "cov", n, scratch)
     Vp = as_covariances(cov_prime, "cov_prime", n, scratch)
     # The covariance of r' - R r is V0' + R V0 R^T; it must be invertible. Its
@@ -218,23 +220,25 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
     # the two parts' combined rank here (at R = I, and by the trace-scaled
     # determinant) catches the practical cases: both sides noise-free, or both
     # singular along the same direction.
-    Vs = scratch[:6]
-    with np.errstate(over="ignore"):
-        np.add(V, Vp, out=Vs)
-    if not np.isfinite(Vs).all():
-        i = int(np.argmin(np.isfinite(Vs).all(axis=0)))
-        raise ValueError(
-            f"Expected covariances whose sum cov[a] + cov_prime[a] is finite, got an overflow at index {i}"
-        )
-    bad = ~_regular(Vs, scratch[6:])
-    if bad.any():
-        i = int(np.argmax(bad))
-        ev = np.linalg.eigvalsh(la.from_sym6(Vs[:, i : i + 1])[0])
-        raise ValueError(
-            "Expected the summed covariance cov[a] + cov_prime[a] of every pair to be positive definite "
-            f"(condition number below ~1e13), got a singular one at index {i} (eigenvalues "
-            f"{np.array2string(ev, precision=3)}); at most one side of a pair may be noise-free"
-        )
+    for start in range(0, n, _BLOCK):
+        stop = min(start + _BLOCK, n)
+        Vs = scratch[:6, : stop - start]
+        with np.errstate(over="ignore"):
+            np.add(V[:, start:stop], Vp[:, start:stop], out=Vs)
+        if not np.isfinite(Vs).all():
+            i = int(np.argmin(np.isfinite(Vs).all(axis=0))) + start
+            raise ValueError(
+                f"Expected covariances whose sum cov[a] + cov_prime[a] is finite, got an overflow at index {i}"
+            )
+        bad = ~_regular(Vs, scratch[6:, : stop - start])
+        if bad.any():
+            i = int(np.argmax(bad))
+            ev = np.linalg.eigvalsh(la.from_sym6(Vs[:, i : i + 1])[0])
+            raise ValueError(
+                "Expected the summed covariance cov[a] + cov_prime[a] of every pair to be positive definite "
+                f"(condition number below ~1e13), got a singular one at index {i + start} (eigenvalues "
+                f"{np.array2string(ev, precision=3)}); at most one side of a pair may be noise-free"
+            )
     data = PairData(r, rp, V, Vp)
     if check_geometry:
         check_observable(data)
