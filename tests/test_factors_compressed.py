@@ -161,3 +161,32 @@ def test_compressed_singular_pair_in_a_later_block_names_its_index():
     f = PointSetFactor(KEY, r, rp, V, Vp, compressed=True)
     with pytest.raises(ValueError, match=f"index {bad}"):
         f.error(_values(gtsam.Rot3.Ry(np.pi / 2)))
+
+
+@pytest.mark.parametrize("pose", [False, True])
+def test_fits_give_the_same_answer_with_either_form(pose, monkeypatch):
+    """fit_rotation / fit_pose use the compressed rows from
+    factors.fit._COMPRESS_MIN_PAIRS pairs on: with the threshold forced to 0
+    and to infinity, the same estimate (to 1e-9 sd: both stop at a
+    Gauss-Newton step below 1e-10 sd, the polish's tolerance, or at the
+    round-off floor) and covariance (to 1e-8 relative: eps cond(H) of the two
+    Cholesky routes)."""
+    import gtsam_rotfit as gr
+    from gtsam_rotfit.factors import fit as fit_mod
+
+    n = 300
+    args, _ = _problem(pose, n, seed=11)
+    out = []
+    for threshold in (0, 10**9):
+        monkeypatch.setattr(fit_mod, "_COMPRESS_MIN_PAIRS", threshold)
+        est = (gr.fit_pose if pose else gr.fit_rotation)(*args, robust="gnc-tls" if not pose else None)
+        assert est.converged, est.message
+        out.append(est)
+    a, b = out
+    C = a.covariance
+    if pose:
+        xi = gtsam.Pose3.Logmap(gtsam.Pose3(gtsam.Rot3(a.R), a.t).between(gtsam.Pose3(gtsam.Rot3(b.R), b.t)))
+    else:
+        xi = gtsam.Rot3.Logmap(gtsam.Rot3(a.R.T @ b.R))
+    assert np.sqrt(xi @ np.linalg.solve(C, xi)) < 1e-9
+    np.testing.assert_allclose(b.covariance, C, rtol=1e-8, atol=1e-8 * np.abs(C).max())

@@ -91,6 +91,15 @@ def _robust_mode(robust):
     )
 
 
+# Pairs from which fit_rotation / fit_pose use the compressed set factor:
+# its rows cost ~40 us more to form (a 3x3 / 6x6 eigenvalue test, Cholesky
+# and solve) and save GTSAM's work on 3N rows. Measured, one linearization
+# and Gauss-Newton solve (Rot3 / Pose3, full -> compressed, us): N = 121:
+# 208 -> 254 / 225 -> 266; 1000: 395 -> 432 / 469 -> 493; 3000: 1204 -> 1110 /
+# 1698 -> 1285; 1e4: 3740 -> 2364 / 5441 -> 2696.
+_COMPRESS_MIN_PAIRS = 2048
+
+
 class _Problem:
     """What differs between rotation and pose estimation."""
 
@@ -101,8 +110,9 @@ class _Problem:
         self.set_cls = PosePointSetFactor if pose else PointSetFactor
         self.pair_cls = PosePointPairFactor if pose else PointPairFactor
         # compressed rows (the same error, steps and marginals as the 3N
-        # whitened rows; GTSAM copies and eliminates dim + 1 rows)
-        self.base = self.set_cls._from_data(_KEY, data, compressed=True)
+        # whitened rows; GTSAM copies and eliminates dim + 1 rows) from
+        # _COMPRESS_MIN_PAIRS on, below which their fixed cost is the larger
+        self.base = self.set_cls._from_data(_KEY, data, compressed=data.n >= _COMPRESS_MIN_PAIRS)
 
     def get(self, values):
         return values.atPose3(_KEY) if self.pose else values.atRot3(_KEY)
