@@ -266,3 +266,17 @@ def test_experiment_help_states_one_default_per_option(capsys):
                        ("--convergence", "convergence_deg")):
         m = re.search(re.escape(flag) + r" [A-Z_]+ .*?\(default ([0-9.]+)", text)
         assert m and float(m.group(1)) == float(sig[name].default), (flag, m and m.group(1))
+
+
+def test_python_dash_m_runs_without_runpy_warning():
+    """``python -m gtsam_rotfit.cli`` used to warn that the package had
+    imported its own ``__main__`` ("found in sys.modules ... unpredictable
+    behaviour"); with warnings as errors it now runs cleanly."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-W", "error", "-m", "gtsam_rotfit.cli", "--version"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stderr == ""
+    assert out.stdout.startswith("gtsam-rotfit ")

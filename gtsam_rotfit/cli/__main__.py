@@ -1,48 +1,11 @@
-"""Entry point of ``gtsam-rotfit`` (and ``python -m gtsam_rotfit.cli``).
+"""``python -m gtsam_rotfit.cli``: the ``gtsam-rotfit`` command (:mod:`.app`).
 
-Parses the arguments, runs the subcommand from :mod:`.runner` (imported only
-then) and turns expected failures into one-line messages with an exit status:
-0 success (for ``fit``: a converged estimate), 1 the estimation failed or
-did not converge (degenerate data, optional dependency missing), 2 bad input
-or usage (as argparse). Unexpected errors keep their
-traceback: they are bugs.
-"""
-
-from __future__ import annotations
+Only the call lives here: the package imports :func:`.app.main`, so running
+this module does not import it a second time (runpy warned when the package
+imported its own ``__main__``)."""
 
 import sys
 
-__all__ = ["main"]
+from .app import main
 
-
-def main(argv=None) -> int:
-    """Run ``gtsam-rotfit`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
-    from .parser import build_parser
-
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.version:
-        from importlib import metadata
-
-        print(f"gtsam-rotfit {metadata.version('gtsam_rotfit')}")
-        return 0
-    if args.command is None:
-        parser.print_help()
-        return 2
-    from . import runner
-    from ._errors import CommandError
-
-    command = {"experiment": runner.experiment, "plot": runner.plot, "fit": runner.fit,
-               "odometry": runner.odometry}[args.command]
-    try:
-        return int(command(args) or 0)
-    except CommandError as exc:
-        print(f"gtsam-rotfit {args.command}: error: {exc}", file=sys.stderr)
-        return exc.status
-    except KeyboardInterrupt:
-        print(f"gtsam-rotfit {args.command}: interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+sys.exit(main())
