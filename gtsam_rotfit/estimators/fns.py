@@ -149,11 +149,25 @@ def fns_iterations(data: PairData, R0: np.ndarray, tol: float, max_iter: int) ->
     return IterationOutcome(quat_to_matrix(q) @ f.R0, J_best, max_iter, "max_iter")
 
 
+def _block_weights(data: PairData, f: _Frame, maps, sl: slice, b: np.ndarray):
+    """V_a(q) (eq. 14), W = V_a(q)^-1, X_a q (eq. 16) and p = W X_a q
+    (eq. 25) of the pairs ``sl`` into the block buffer b (24, B); returns
+    (W, tmp, Xq, p), views of b (tmp: scratch; V_a(q) is overwritten)."""
+    CA, CB, X = maps
+    Vq, W, tmp, Xq, p = b[0:6], b[6:12], b[12:18], b[18:21], b[21:24]
+    la.apply(CA, data.Vp[:, sl], Vq)
+    Vq += la.apply(CB, f.Vs[:, sl])
+    if not la.inv_into(Vq, W, tmp) and not np.isfinite(W).all():  # as weights()
+        raise FloatingPointError("V_a(q) is singular for some pair")
+    la.apply(X, f.z[:, sl], Xq)
+    la.matvec_into(W, Xq, p, tmp[0])
+    return W, tmp, Xq, p
+
+
 def _moments(data: PairData, f: _Frame, maps, buf: np.ndarray):
     """J (eq. 18), M (eq. 19) and L (eq. 31) at the current q, summed over
     blocks of pairs. ``maps``: the 6x6 maps of eq. (14) for V0' and V0[s] and
     the 3x6 map z -> X_a q."""
-    CA, CB, X = maps
     J = 0.0
     M = np.zeros((4, 4))  # M_00 = sum d^T W d, M_0l = sum (W d) x c, M_ll = sum [c]x^T W [c]x
     G = np.zeros((3, 3))
@@ -161,15 +175,9 @@ def _moments(data: PairData, f: _Frame, maps, buf: np.ndarray):
     blocks = [slice(a, min(a + buf.shape[1], data.n)) for a in range(0, data.n, buf.shape[1])]
     for sl in blocks:
         b = buf[:, : sl.stop - sl.start]
-        Vq, W, tmp, Xq, p = b[0:6], b[6:12], b[12:18], b[18:21], b[21:24]
+        W, tmp, Xq, p = _block_weights(data, f, maps, sl, b)
         Wd = b[0:3]  # V_a(q) is dead once W is computed
         z, cc, Vp, Vs = f.z[:, sl], f.cc[:, sl], data.Vp[:, sl], f.Vs[:, sl]
-        la.apply(CA, Vp, Vq)  # eq. (14)
-        Vq += la.apply(CB, Vs)
-        if not la.inv_into(Vq, W, tmp) and not np.isfinite(W).all():  # as weights()
-            raise FloatingPointError("V_a(q) is singular for some pair")
-        la.apply(X, z, Xq)  # X_a q = q0 d + c x q_l (eq. 16)
-        la.matvec_into(W, Xq, p, tmp[0])  # eq. (25)
         J += 0.5 * la.dot(p, Xq)
         la.matvec_into(W, z[:3], Wd, tmp[0])
         M[0, 0] += la.dot(Wd, z[:3])
@@ -188,14 +196,8 @@ def _moments(data: PairData, f: _Frame, maps, buf: np.ndarray):
         # the entry-by-entry sums in the order that stays finite
         M, L = np.zeros((4, 4)), np.zeros((4, 4))
         for sl in blocks:
-            b = buf[:, : sl.stop - sl.start]
-            Vq, W, tmp, Xq, p = b[0:6], b[6:12], b[12:18], b[18:21], b[21:24]
+            W, _, _, p = _block_weights(data, f, maps, sl, buf[:, : sl.stop - sl.start])
             z, Vp, Vs = f.z[:, sl], data.Vp[:, sl], f.Vs[:, sl]
-            la.apply(CA, Vp, Vq)
-            Vq += la.apply(CB, Vs)
-            la.inv_into(Vq, W, tmp)
-            la.apply(X, z, Xq)
-            la.matvec_into(W, Xq, p, tmp[0])
             a = SimpleNamespace(d=z[:3], c=z[3:], Vplus=Vp + Vs, Vminus=Vp - Vs)
             M += moment(a, W)
             L += _L_matrix(a, W, p)
