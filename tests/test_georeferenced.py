@@ -436,6 +436,20 @@ def test_rotation_far_from_origin_anisotropic_covariances(offset):
         assert "from the origin" in a.message and "from the origin" in b.message
 
 
+def _fns_case(seed, n, spread, rel_noise, offset):
+    """fns on rotation_problem's data with the independent solve: (est,
+    distance to the reference (rad), dz, smallest singular value of the
+    whitened Jacobian, reference residual z); dz is check_rotation_offset's
+    bound of the whitened residuals' round-off."""
+    rng = np.random.default_rng(seed)
+    r, rp, V, sig2, R_true = rotation_problem(rng, n, spread, rel_noise, offset)
+    R_ref, A, z = rotation_reference(r, rp, sig2, R_true)
+    est = _fit(gr.fns, r, rp, V, V)
+    dz = 3 * EPS * np.sqrt(np.sum((np.linalg.norm(r, axis=1) + np.linalg.norm(rp, axis=1)) ** 2 / (2 * sig2)))
+    sv_min = np.linalg.svd(A, compute_uv=False)[-1]
+    return est, float(np.linalg.norm(_left_log(R_ref, est.R))), dz, sv_min, z
+
+
 def test_fns_newton_stops_at_the_round_off_floor_far_from_the_origin():
     """The slow suite's example (issue 9): N = 3 within 1 of (0, 1e8, 0), 1%
     noise. The rotation about the centroid's direction has sd ~1e-2 rad, and
@@ -444,15 +458,10 @@ def test_fns_newton_stops_at_the_round_off_floor_far_from_the_origin():
     converged=False at J 5e-7 above the reference's. Now it stops at the
     floor of these data (estimators.roundoff.step_floor), says so, and is as
     close to the independent solve as the test above allows."""
-    rng = np.random.default_rng(0)
-    r, rp, V, sig2, R_true = rotation_problem(rng, 3, 1.0, 0.01, np.array([0.0, 1e8, 0.0]))
-    R_ref, A, z = rotation_reference(r, rp, sig2, R_true)
-    est = _fit(gr.fns, r, rp, V, V)
+    est, dist, dz, sv_min, z = _fns_case(0, 3, 1.0, 0.01, np.array([0.0, 1e8, 0.0]))
     assert est.converged, est.message
     assert "at the round-off floor" in est.message
-    sv = np.linalg.svd(A, compute_uv=False)
-    dz = 3 * EPS * np.sqrt(np.sum((np.linalg.norm(r, axis=1) + np.linalg.norm(rp, axis=1)) ** 2 / (2 * sig2)))
-    assert np.linalg.norm(_left_log(R_ref, est.R)) <= 10 * dz / sv[-1]
+    assert dist <= 10 * dz / sv_min
     assert est.cost <= 0.5 * float(z @ z) + 10 * dz * np.sqrt(float(z @ z) + 1)
 
 
@@ -464,14 +473,9 @@ def test_fns_newton_differences_above_the_rounding_of_r():
     Newton's steps stayed at 0.02 sd until its line search gave up
     (converged=False). The step is now at least 1e3 times that noise
     (newton._preconditioned_step); FNS converges to the independent solve."""
-    rng = np.random.default_rng(90)
-    r, rp, V, sig2, R_true = rotation_problem(rng, 92, 1.0, 10**-3.5, np.array([0.0, 31622776.60168379, 0.0]))
-    R_ref, A, z = rotation_reference(r, rp, sig2, R_true)
-    est = _fit(gr.fns, r, rp, V, V)
+    est, dist, dz, sv_min, _ = _fns_case(90, 92, 1.0, 10**-3.5, np.array([0.0, 31622776.60168379, 0.0]))
     assert est.converged, est.message
-    sv = np.linalg.svd(A, compute_uv=False)
-    dz = 3 * EPS * np.sqrt(np.sum((np.linalg.norm(r, axis=1) + np.linalg.norm(rp, axis=1)) ** 2 / (2 * sig2)))
-    assert np.linalg.norm(_left_log(R_ref, est.R)) <= 100 * 1e-10 + 1e-12 + 10 * dz / sv[-1] + 4 * EPS
+    assert dist <= 100 * 1e-10 + 1e-12 + 10 * dz / sv_min + 4 * EPS
 
 
 def test_fns_newton_trusts_steps_that_j_cannot_judge():
@@ -484,11 +488,6 @@ def test_fns_newton_trusts_steps_that_j_cannot_judge():
     are taken in full, and a converged second start is kept within J's
     round-off of a non-converged first."""
     offset = np.array([-182929.06935469198, 45388.87409624068, 220895.4799754771])
-    rng = np.random.default_rng(783780)
-    r, rp, V, sig2, R_true = rotation_problem(rng, 170, 1.0, 1e-5, offset)
-    R_ref, A, z = rotation_reference(r, rp, sig2, R_true)
-    est = _fit(gr.fns, r, rp, V, V)
+    est, dist, dz, sv_min, _ = _fns_case(783780, 170, 1.0, 1e-5, offset)
     assert est.converged, est.message
-    sv = np.linalg.svd(A, compute_uv=False)
-    dz = 3 * EPS * np.sqrt(np.sum((np.linalg.norm(r, axis=1) + np.linalg.norm(rp, axis=1)) ** 2 / (2 * sig2)))
-    assert np.linalg.norm(_left_log(R_ref, est.R)) <= 100 * 1e-10 + 1e-12 + 10 * dz / sv[-1] + 4 * EPS
+    assert dist <= 100 * 1e-10 + 1e-12 + 10 * dz / sv_min + 4 * EPS

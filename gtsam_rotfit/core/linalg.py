@@ -381,6 +381,15 @@ def transposed(a: np.ndarray, out: np.ndarray | None = None, block: int = 2048) 
 _BLAS_MNK = 200_000
 
 
+def blocks(n: int, size: int) -> list[slice]:
+    """Slices of ``range(n)`` for processing N pairs in cache-sized blocks of
+    about ``size``: one block up to 2 ``size`` (a second, small block costs
+    more in per-call overhead than the cache saves), else equal blocks."""
+    k = 1 if n <= 2 * size else -(-n // size)
+    b = max(-(-n // k), 1)
+    return [slice(a, min(a + b, n)) for a in range(0, n, b)]
+
+
 def apply(K: np.ndarray, S: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """K S for a small K (k, m) and a stack S (m, N), blockwise."""
     out = np.empty((K.shape[0], S.shape[1])) if out is None else out

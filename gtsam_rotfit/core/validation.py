@@ -63,7 +63,7 @@ def as_covariances(c, name: str, n: int, scratch: np.ndarray | None = None) -> n
 
     Works on the nine component rows (no (N, 3, 3) temporaries), in place
     in them, in blocks of _BLOCK pairs that stay in cache (``scratch``: an
-    optional (>= 9, >= min(N, _BLOCK)) buffer for them), so that validation
+    optional (>= 9, >= the first block's length) buffer for them), so that validation
     costs about one pass over the input even at N = 1e5; a shared (3, 3)
     matrix is validated once.
     """
@@ -83,11 +83,11 @@ def as_covariances(c, name: str, n: int, scratch: np.ndarray | None = None) -> n
     m = a.shape[0]
     S = np.empty((6, m))
     flat = a.reshape(-1, 9)
-    B = min(m, _BLOCK)
+    parts = la.blocks(m, _BLOCK)
+    B = parts[0].stop
     C = scratch[:9, :B] if scratch is not None and scratch.shape[1] >= B else np.empty((9, B))
-    for start in range(0, m, _BLOCK):
-        stop = min(start + _BLOCK, m)
-        _covariance_block(flat[start:stop], S[:, start:stop], C[:, : stop - start], name, start)
+    for sl in parts:
+        _covariance_block(flat[sl], S[:, sl], C[:, : sl.stop - sl.start], name, sl.start)
     if shared:
         S = np.repeat(S, n, axis=1)
     return S
@@ -212,7 +212,8 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
         raise ValueError(f"Expected at least {min_points} point pairs, got {n}")
     # one block-sized buffer for both sides' component rows and the sum's test
     # (a fresh (10, N) one costs its page faults: ~2 ms at N = 1e5)
-    scratch = np.empty((10, min(n, _BLOCK)))
+    parts = la.blocks(n, _BLOCK)
+    scratch = np.empty((10, parts[0].stop))
     V = as_covariances(cov, "cov", n, scratch)
     Vp = as_covariances(cov_prime, "cov_prime", n, scratch)
     # The covariance of r' - R r is V0' + R V0 R^T; it must be invertible. Its
@@ -220,8 +221,8 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
     # the two parts' combined rank here (at R = I, and by the trace-scaled
     # determinant) catches the practical cases: both sides noise-free, or both
     # singular along the same direction.
-    for start in range(0, n, _BLOCK):
-        stop = min(start + _BLOCK, n)
+    for sl in parts:
+        start, stop = sl.start, sl.stop
         Vs = scratch[:6, : stop - start]
         with np.errstate(over="ignore"):
             np.add(V[:, start:stop], Vp[:, start:stop], out=Vs)

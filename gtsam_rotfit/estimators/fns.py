@@ -105,14 +105,6 @@ class _Frame:
 _BLOCK = 8192
 
 
-def _block_size(n: int) -> int:
-    """One block up to 2 _BLOCK pairs, else equal blocks of about _BLOCK."""
-    if n <= 2 * _BLOCK:
-        return max(n, 1)
-    k = -(-n // _BLOCK)
-    return -(-n // k)
-
-
 def fns_iterations(data: PairData, R0: np.ndarray, tol: float, max_iter: int) -> IterationOutcome:
     """Plain FNS from R0: the lowest-cost point visited, its J, the
     iterations and the status ('converged', 'max_iter' or 'cost increased').
@@ -123,7 +115,8 @@ def fns_iterations(data: PairData, R0: np.ndarray, tol: float, max_iter: int) ->
     matrices of products with the stacks (one matrix product each) instead
     of one reduction per entry."""
     n = data.n
-    buf = np.empty((24, _block_size(n)))
+    blocks = la.blocks(n, _BLOCK)
+    buf = np.empty((24, blocks[0].stop))
     f = _Frame(data, R0)
     q = _IDENTITY_Q.copy()
     J_best, R_best = np.inf, R0
@@ -131,7 +124,7 @@ def fns_iterations(data: PairData, R0: np.ndarray, tol: float, max_iter: int) ->
         K = skew(q[1:])
         maps = (la.congruence_matrix(q[0] * np.eye(3) - K), la.congruence_matrix(q[0] * np.eye(3) + K),
                 np.hstack([q[0] * np.eye(3), -K]))
-        J, M, L = _moments(data, f, maps, buf)
+        J, M, L = _moments(data, f, maps, buf, blocks)
         if J > J_best * (1.0 + 1e-10) + 1e-300:
             return IterationOutcome(R_best, J_best, it, "cost increased")
         J_best, R_best = J, quat_to_matrix(q) @ f.R0
@@ -164,15 +157,15 @@ def _block_weights(data: PairData, f: _Frame, maps, sl: slice, b: np.ndarray):
     return W, tmp, Xq, p
 
 
-def _moments(data: PairData, f: _Frame, maps, buf: np.ndarray):
+def _moments(data: PairData, f: _Frame, maps, buf: np.ndarray, blocks: list):
     """J (eq. 18), M (eq. 19) and L (eq. 31) at the current q, summed over
     blocks of pairs. ``maps``: the 6x6 maps of eq. (14) for V0' and V0[s] and
-    the 3x6 map z -> X_a q."""
+    the 3x6 map z -> X_a q; ``blocks``: the pairs' slices (core.linalg.blocks),
+    ``buf`` (24, >= the longest)."""
     J = 0.0
     M = np.zeros((4, 4))  # M_00 = sum d^T W d, M_0l = sum (W d) x c, M_ll = sum [c]x^T W [c]x
     G = np.zeros((3, 3))
     Gcc, Hp, Hs = np.zeros((6, 6)), np.zeros((6, 6)), np.zeros((6, 6))
-    blocks = [slice(a, min(a + buf.shape[1], data.n)) for a in range(0, data.n, buf.shape[1])]
     for sl in blocks:
         b = buf[:, : sl.stop - sl.start]
         W, tmp, Xq, p = _block_weights(data, f, maps, sl, b)

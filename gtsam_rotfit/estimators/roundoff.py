@@ -124,7 +124,7 @@ def residual_roundoff_bound(data: PairData, R: np.ndarray) -> float:
     alone is the floor, and the pose is solved around the centroids)."""
     if not far_from_origin(data):
         return 0.0
-    Sigma = data.Vp + la.congruence_matrix(np.asarray(R, dtype=float)) @ data.V
+    Sigma = data.Vp + la.apply(la.congruence_matrix(np.asarray(R, dtype=float)), data.V)
     lam = np.linalg.eigvalsh(la.from_sym6(Sigma))[:, 0]
     mag = np.linalg.norm(data.r, axis=0) + np.linalg.norm(data.rp, axis=0)
     with np.errstate(divide="ignore", invalid="ignore"):

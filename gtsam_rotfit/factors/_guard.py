@@ -258,12 +258,7 @@ def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bo
 
 
 def _blocks(n: int):
-    """One block up to 2 COMPRESS_BLOCK pairs (a second, small block costs
-    more in per-call overhead than the cache saves), else equal blocks of
-    about COMPRESS_BLOCK."""
-    k = 1 if n <= 2 * COMPRESS_BLOCK else -(-n // COMPRESS_BLOCK)
-    b = max(-(-n // k), 1)
-    return [slice(a, min(a + b, n)) for a in range(0, n, b)]
+    return la.blocks(n, COMPRESS_BLOCK)
 
 
 def _weighted(zs, sqrt_w):
