@@ -313,3 +313,51 @@ def test_renormalization_N_matrix_is_the_noise_expectation():
     assert np.all(np.abs(Ms.mean(axis=0) - N) < 5 * se)
     # the n-vector is resolved: its entries are well outside their error bars
     assert np.all(np.abs(N[0, 1:]) > 5 * se[0, 1:])
+
+
+def test_cost_summary_over_blocks_equals_the_independent_sums():
+    """cost.cost_summary sums J, the left gradient and the left Fisher
+    information over blocks of cost._BLOCK pairs: over three blocks they must
+    equal the independent einsum sums (tests/reliability_helpers.py:
+    J by np.linalg.solve; F = sum [m]x^T W [m]x, m = (r' + R r) / 2; the
+    gradient by central differences of the independent J, step h = 1e-6,
+    truncation ~h^2 |J'''| ~ 1e-12 J and cancellation ~eps J / h ~ 1e-10 J).
+    Summation order differs, so J and F agree to ~N eps relative; and a
+    pair whose V0' + R V0 R^T is singular in the last block is named by
+    its index among all pairs."""
+    from gtsam_rotfit.core.rotation import expmap
+    from gtsam_rotfit.estimators.cost import _BLOCK, SingularCovarianceError, cost, cost_summary
+    from gtsam_rotfit.core import linalg as la
+    from gtsam_rotfit.core.validation import PairData
+    from reliability_helpers import cost_independent, summed_covariance
+
+    rng = np.random.default_rng(12)
+    n = 2 * _BLOCK + 777
+    p = make_problem(rng, n=n)
+    r, rp, V, Vp = p["r"], p["rp"], p["V"], p["Vp"]
+    data = validate_pairs(r, rp, V, Vp)
+    R = random_rotation(rng)
+    s = cost_summary(data, R)
+    J = cost_independent(r, rp, V, Vp, R)
+    tol = 100 * n * np.finfo(float).eps
+    assert abs(s.J - J) <= tol * J and abs(cost(data, R) - J) <= tol * J
+    W = np.linalg.inv(summed_covariance(V, Vp, R))
+    m = 0.5 * (rp + r @ R.T)
+    K = np.zeros((n, 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -m[:, 2], m[:, 1], -m[:, 0]
+    K -= np.swapaxes(K, 1, 2)
+    F = np.einsum("nji,njk,nkl->il", K, W, K)
+    np.testing.assert_allclose(s.fisher, F, rtol=tol, atol=tol * np.abs(F).max())
+    h = 1e-6
+    num = np.array([(cost_independent(r, rp, V, Vp, expmap(h * e) @ R)
+                     - cost_independent(r, rp, V, Vp, expmap(-h * e) @ R)) / (2 * h) for e in np.eye(3)])
+    # central differences: cancellation ~eps J / h, truncation ~h^2 J (third derivative ~J)
+    np.testing.assert_allclose(s.gradient, num, rtol=0, atol=10 * (np.finfo(float).eps * J / h + h**2 * J))
+    bad = 2 * _BLOCK + 400
+    d = PairData(data.r, data.rp, data.V.copy(), data.Vp.copy())
+    # V0 = R^T D R and V0' = D, D singular: V0' + R V0 R^T = 2 D is singular
+    D = np.array([1e-6, 1e-6, 0.0, 0.0, 0.0, 0.0])
+    d.V[:, bad] = la.apply(la.congruence_matrix(R.T), D[:, None])[:, 0]
+    d.Vp[:, bad] = D
+    with pytest.raises(SingularCovarianceError, match=f"index {bad}"):
+        cost_summary(d, R)

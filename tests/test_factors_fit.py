@@ -235,9 +235,9 @@ def test_fits_validate_their_input_once(fit, monkeypatch):
     calls = []
     real = validation.as_covariances
 
-    def counting(c, name, n, *scratch):
+    def counting(c, name, n, *scratch, **out):
         calls.append(name)
-        return real(c, name, n, *scratch)
+        return real(c, name, n, *scratch, **out)
 
     monkeypatch.setattr(validation, "as_covariances", counting)
     rng = np.random.default_rng(11)

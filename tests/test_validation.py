@@ -145,3 +145,82 @@ def test_errors_in_a_later_block_name_the_global_index(kind):
         V[bad] = Vp[bad] = np.diag([1e-6, 1e-6, 0.0])
     with pytest.raises(ValueError, match=f"index {bad}"):
         validate_pairs(r, rp, V, Vp)
+
+
+def _covariance_zoo(rng):
+    """(K, 3, 3) matrices on both sides of every covariance test: SPD ones of
+    all scales, PSD singular ones (zero, rank one and two), asymmetric ones
+    just inside and just outside SYMMETRY_RTOL (of the largest entry, on the
+    diagonal and off it), indefinite ones, PSD up to round-off, non-finite
+    entries on and off the diagonal, and entries near the float limits."""
+    from gtsam_rotfit.core.validation import SYMMETRY_RTOL
+
+    out = []
+    for scale in (1e-300, 1e-150, 1e-6, 1.0, 1e150, 1e300):
+        A = rng.normal(size=(3, 3))
+        out.append(scale * (A @ A.T + 0.1 * np.eye(3)) / 10.0)
+        u = rng.normal(size=3)
+        out.append(scale * np.outer(u, u) / (u @ u))  # rank one
+    out.append(np.zeros((3, 3)))
+    B = rng.normal(size=(3, 2))
+    out.append(B @ B.T)  # rank two
+    S = np.diag([1.0, 4.0, 9.0])
+    for rel in (0.4, 0.6, 0.9, 1.1, 2.0):  # of SYMMETRY_RTOL * max|C|, asymmetry 2 x the perturbation
+        for i, j in ((0, 1), (0, 2), (1, 2)):
+            C = S.copy()
+            C[i, j] += rel * SYMMETRY_RTOL * 9.0
+            out.append(C)
+    C = np.array([[1.0, 3.0, 0.0], [3.0 + 1e-8 * 3.0 * 0.9, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    out.append(C)  # max entry off the diagonal (and indefinite)
+    out.append(np.diag([1.0, -1.0, 1.0]))
+    out.append(np.diag([1.0, 1.0, -1e-12]))  # PSD up to PSD_RTOL
+    out.append(np.diag([1.0, 1.0, -1e-8]))
+    for i, j in ((0, 0), (1, 1), (0, 1), (2, 1)):
+        for v in (np.nan, np.inf, -np.inf):
+            C = np.eye(3)
+            C[i, j] = v
+            out.append(C)
+    C = np.eye(3)
+    C[0, 1] = C[1, 0] = np.inf
+    out.append(C)
+    out.append(np.full((3, 3), 1.7e308) * np.eye(3))
+    return np.array(out)
+
+
+def test_covariance_fast_path_decides_and_words_as_the_exact_tests():
+    """core.validation accepts most pairs by a fast test and sends the rest to
+    the exact ones (_covariance_exact): for every matrix of the zoo, alone
+    and as a block of all of them, it must accept, reject and word the error
+    exactly as the exact tests alone, and its sym6 output must be the halves'
+    sum (u / 2 + l / 2) of the exact tests."""
+    from gtsam_rotfit.core.validation import _covariance_exact, as_covariances
+
+    zoo = _covariance_zoo(np.random.default_rng(3))
+
+    def outcome(f):
+        try:
+            with np.errstate(all="ignore"):
+                return "ok", f()
+        except ValueError as exc:
+            return str(exc), None
+
+    n_ok = 0
+    for k, C in enumerate(zoo):
+        fast, S = outcome(lambda: as_covariances(C[None], "cov", 1))
+        exact, _ = outcome(lambda: _covariance_exact(C.reshape(1, 9), "cov", np.array([0])))
+        assert fast == exact, (k, C)
+        if fast == "ok":
+            n_ok += 1
+            with np.errstate(all="ignore"):
+                half = 0.5 * C
+                expected = np.array([C[0, 0], C[1, 1], C[2, 2], half[0, 1] + half[1, 0],
+                                     half[0, 2] + half[2, 0], half[1, 2] + half[2, 1]])
+            np.testing.assert_array_equal(S[:, 0], expected)
+    assert 10 < n_ok < len(zoo) - 10  # both outcomes are exercised
+    # as one block: the first failing pair of the exact order (non-finite,
+    # then asymmetric, then not PSD) is named, wherever the others are
+    for order in (np.arange(len(zoo)), np.random.default_rng(4).permutation(len(zoo))):
+        block = zoo[order]
+        fast, _ = outcome(lambda: as_covariances(block, "cov", len(block)))
+        exact, _ = outcome(lambda: _covariance_exact(block.reshape(-1, 9), "cov", np.arange(len(block))))
+        assert fast == exact != "ok"

@@ -38,9 +38,10 @@ def as_points(x, name: str, n: int | None = None) -> np.ndarray:
     return np.ascontiguousarray(points_rows(x, name, n).T)
 
 
-def points_rows(x, name: str, n: int | None = None) -> np.ndarray:
+def points_rows(x, name: str, n: int | None = None, out: np.ndarray | None = None) -> np.ndarray:
     """:func:`as_points` in the internal layout: a (3, N) float64 copy (one
-    blockwise transposing copy of the input, then one finiteness pass)."""
+    blockwise transposing copy of the input, then one finiteness pass), into
+    ``out`` (3, N) when given."""
     if x is None:
         raise ValueError(f"Expected `{name}` to be a numeric array of shape (N, 3), got None")
     try:
@@ -51,15 +52,17 @@ def points_rows(x, name: str, n: int | None = None) -> np.ndarray:
         raise ValueError(f"Expected `{name}` to have shape (N, 3), got {shape_of(a)}")
     if n is not None and a.shape[0] != n:
         raise ValueError(f"Expected `{name}` to have shape ({n}, 3) to match `r`, got {shape_of(a)}")
-    P = la.transposed(a)
+    P = la.transposed(a, out)
     if not np.isfinite(P).all():
         i = int(np.argmin(np.isfinite(P).all(axis=0)))
         raise ValueError(f"Expected finite values in `{name}`, got {a[i].tolist()} at index {i}")
     return P
 
 
-def as_covariances(c, name: str, n: int, scratch: np.ndarray | None = None) -> np.ndarray:
-    """Validate (N, 3, 3) or (3, 3) symmetric PSD covariances; returns (6, N).
+def as_covariances(c, name: str, n: int, scratch: np.ndarray | None = None,
+                   out: np.ndarray | None = None) -> np.ndarray:
+    """Validate (N, 3, 3) or (3, 3) symmetric PSD covariances; returns (6, N)
+    (written into ``out`` when given).
 
     Works on the nine component rows (no (N, 3, 3) temporaries), in place
     in them, in blocks of _BLOCK pairs that stay in cache (``scratch``: an
@@ -81,7 +84,7 @@ def as_covariances(c, name: str, n: int, scratch: np.ndarray | None = None) -> n
     elif a.shape != (n, 3, 3):
         raise ValueError(f"Expected `{name}` to have shape ({n}, 3, 3) or (3, 3), got {shape_of(a)}")
     m = a.shape[0]
-    S = np.empty((6, m))
+    S = np.empty((6, m)) if out is None or shared else out
     flat = a.reshape(-1, 9)
     parts = la.blocks(m, _BLOCK)
     B = parts[0].stop
@@ -89,7 +92,10 @@ def as_covariances(c, name: str, n: int, scratch: np.ndarray | None = None) -> n
     for sl in parts:
         _covariance_block(flat[sl], S[:, sl], C[:, : sl.stop - sl.start], name, sl.start)
     if shared:
-        S = np.repeat(S, n, axis=1)
+        if out is None:
+            return np.repeat(S, n, axis=1)
+        np.copyto(out, S)
+        return out
     return S
 
 
@@ -101,16 +107,57 @@ _BLOCK = 8192
 def _covariance_block(a: np.ndarray, S: np.ndarray, C: np.ndarray, name: str, offset: int) -> None:
     """:func:`as_covariances` on the (B, 9) rows ``a`` of pairs offset..:
     their sym6 form into S (6, B), with C (9, B) as scratch; messages name
-    the pair's index among all pairs."""
+    the pair's index among all pairs.
+
+    A fast test accepts the usual pairs in ~20 array operations: finite,
+    symmetric to SYMMETRY_RTOL relative to the largest diagonal entry (which,
+    for a PSD matrix, is its largest entry: a stricter test than the exact
+    one's), and all LDL^T pivots positive. Non-finite entries cannot pass it:
+    they make the largest diagonal entry non-finite or the asymmetry NaN or
+    infinite. The other pairs (singular covariances such as a noise-free
+    side, and all bad ones) take the exact tests of :func:`_covariance_exact`,
+    which decide and word the error as if every pair had taken them."""
     # one blockwise pass to contiguous component rows
     la.transposed(a, C)
+    np.copyto(S[:3], C[0::4])  # xx, yy, zz
+    C *= 0.5  # halves first: (u + l) / 2 and u - l overflow for entries near the float maximum
+    for k, (u, l) in enumerate(((1, 3), (2, 6), (5, 7))):  # (xy, yx), (xz, zx), (yz, zy)
+        np.add(C[u], C[l], out=S[3 + k])
+        C[u] -= C[l]  # half the asymmetry
+    half_asym, top = C[1], C[0]
+    np.abs(C[1:3], out=C[1:3])
+    np.abs(C[5], out=C[5])
+    np.maximum(C[1], C[2], out=half_asym)
+    np.maximum(half_asym, C[5], out=half_asym)
+    np.maximum(S[0], S[1], out=top)
+    np.maximum(top, S[2], out=top)
+    ok = np.isfinite(top)
+    np.maximum(top, np.finfo(float).tiny, out=top)
+    top *= 0.5 * SYMMETRY_RTOL
+    with np.errstate(invalid="ignore"):
+        ok &= half_asym <= top
+        la.ldl_pivots_into(S, C[:4])
+        ok &= np.minimum(np.minimum(C[1], C[2]), S[0]) > 0.0
+    if not ok.all():
+        rest = np.flatnonzero(~ok)
+        _covariance_exact(a[rest], name, rest + offset)
+
+
+def _covariance_exact(a: np.ndarray, name: str, index: np.ndarray) -> None:
+    """The exact tests of :func:`_covariance_block` on the (K, 9) rows ``a``
+    of the pairs ``index``: finite, symmetric to SYMMETRY_RTOL of the largest
+    entry, positive semidefinite up to PSD_RTOL (by principal minors where
+    a pivot is not positive); raises for the first failing pair (the first
+    non-finite one, else the first asymmetric one, else the first that is not
+    PSD)."""
+    C = la.transposed(a)
     if not np.isfinite(C).all():
         i = int(np.argmin(np.isfinite(C).all(axis=0)))
-        raise ValueError(f"Expected finite values in `{name}`, got non-finite entries at index {i + offset}")
+        raise ValueError(f"Expected finite values in `{name}`, got non-finite entries at index {index[i]}")
+    S = np.empty((6, C.shape[1]))
     np.copyto(S[:3], C[[0, 4, 8]])
     half_asym = C[[1, 2, 5]]  # (xy, xz, yz); C[3], C[6], C[7] are (yx, zx, zy)
     for k, (u, l) in enumerate(((1, 3), (2, 6), (5, 7))):
-        # halves first: (u + l) / 2 and u - l overflow for entries near the float maximum
         C[l] *= 0.5
         np.multiply(C[u], 0.5, out=S[3 + k])
         S[3 + k] += C[l]
@@ -118,22 +165,22 @@ def _covariance_block(a: np.ndarray, S: np.ndarray, C: np.ndarray, name: str, of
         half_asym[k] -= C[l]
     np.abs(half_asym, out=half_asym)
     asym = 2.0 * half_asym.max(axis=0)
-    np.abs(S, out=C[:6])
-    scale = C[:6].max(axis=0)
+    scale = np.abs(S).max(axis=0)
     bad = asym > SYMMETRY_RTOL * np.maximum(scale, np.finfo(float).tiny)
     if bad.any():
         i = int(np.argmax(bad))
         raise ValueError(
-            f"Expected `{name}` to hold symmetric matrices, got an asymmetric one at index {i + offset} "
+            f"Expected `{name}` to hold symmetric matrices, got an asymmetric one at index {index[i]} "
             f"(max |C - C^T| = {asym[i]:.3g}, max |C| = {scale[i]:.3g})"
         )
     # PSD. Fast accept: all LDL^T pivots positive -- such a matrix is positive
     # definite up to the factorization's backward error (~eps max|S|), far
     # inside the principal-minor test below; the others (singular ones such as
     # a noise-free side, and any not positive definite) take that exact test.
-    la.ldl_pivots_into(S, C)
+    w = np.empty((4, S.shape[1]))
+    la.ldl_pivots_into(S, w)
     with np.errstate(invalid="ignore"):
-        ok = np.minimum(np.minimum(C[1], C[2]), S[0]) > 0.0
+        ok = np.minimum(np.minimum(w[1], w[2]), S[0]) > 0.0
     if not ok.all():
         rest = np.flatnonzero(~ok)
         Sr = S[:, rest]
@@ -146,7 +193,7 @@ def _covariance_block(a: np.ndarray, S: np.ndarray, C: np.ndarray, name: str, of
         ev = np.linalg.eigvalsh(la.from_sym6(S[:, i : i + 1])[0])
         raise ValueError(
             f"Expected `{name}` to hold positive semidefinite matrices, got one with eigenvalues "
-            f"{np.array2string(ev, precision=3)} at index {i + offset}"
+            f"{np.array2string(ev, precision=3)} at index {index[i]}"
         )
 
 
@@ -193,6 +240,18 @@ class PairData:
         return self.r.shape[1]
 
 
+def _n_rows(x, name: str) -> int:
+    """The number of rows N of the (N, 3) points ``x``, with the messages of
+    :func:`points_rows` for input that has none."""
+    try:
+        shape = np.shape(x) if x is not None else None
+    except ValueError:  # ragged nested sequences
+        shape = None
+    if shape is not None and len(shape) == 2 and shape[1] == 3:
+        return int(shape[0])
+    return points_rows(x, name).shape[1]  # raises with the message for this input
+
+
 def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geometry: bool = True) -> PairData:
     """Validate the common inputs of every estimator.
 
@@ -205,17 +264,22 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
     DegenerateGeometryError
         When all points lie on one line through the origin.
     """
-    r = points_rows(r, "r")
-    n = r.shape[1]
-    rp = points_rows(r_prime, "r_prime", n)
+    n = _n_rows(r, "r")
+    # The four stacks in one (18, N) allocation: numpy backs arrays of 4 MB
+    # and more with transparent huge pages where the OS offers them (Linux),
+    # one page fault per 2 MB instead of 512; at N = 1e5 the fresh pages of
+    # four separate stacks cost ~3 ms, as much as their checks.
+    out = np.empty((18, n))
+    r = points_rows(r, "r", out=out[0:3])
+    rp = points_rows(r_prime, "r_prime", n, out=out[3:6])
     if n < min_points:
         raise ValueError(f"Expected at least {min_points} point pairs, got {n}")
     # one block-sized buffer for both sides' component rows and the sum's test
     # (a fresh (10, N) one costs its page faults: ~2 ms at N = 1e5)
     parts = la.blocks(n, _BLOCK)
     scratch = np.empty((10, parts[0].stop))
-    V = as_covariances(cov, "cov", n, scratch)
-    Vp = as_covariances(cov_prime, "cov_prime", n, scratch)
+    V = as_covariances(cov, "cov", n, scratch, out=out[6:12])
+    Vp = as_covariances(cov_prime, "cov_prime", n, scratch, out=out[12:18])
     # The covariance of r' - R r is V0' + R V0 R^T; it must be invertible. Its
     # determinant depends on R only through the orientation of V0, so checking
     # the two parts' combined rank here (at R = I, and by the trace-scaled

@@ -43,14 +43,16 @@ class SingularCovarianceError(ValueError):
     """V0' + R V0 R^T is singular for some pair at this rotation."""
 
 
-def cost_terms(data: PairData, R: np.ndarray) -> CostTerms:
+def cost_terms(data: PairData, R: np.ndarray, offset: int = 0) -> CostTerms:
+    """J and its per-pair terms at R (``offset``: the index of the first pair
+    among all pairs, for the message when ``data`` is a block of them)."""
     s = la.apply(R, data.r)
     U = la.apply(la.congruence_matrix(R), data.V)
     Sigma = data.Vp + U
     W, rel = la.inv_checked(Sigma)  # the weights and the singularity test from one factorization
     bad = ~(rel > SINGULAR_RTOL)
     if bad.any():
-        i = int(np.argmax(bad))
+        i = int(np.argmax(bad)) + offset
         raise SingularCovarianceError(
             f"Expected V0[r'_a] + R V0[r_a] R^T to be positive definite, got a singular one at index {i} "
             "for the current rotation (both sides of that pair are singular along the same direction)"
@@ -61,8 +63,44 @@ def cost_terms(data: PairData, R: np.ndarray) -> CostTerms:
     return CostTerms(J, s, U, W, e, p)
 
 
+# Pairs per block of :func:`cost_summary` and :func:`cost`: the block's ~30
+# temporary rows stay in the CPU caches, and no (k, N) array is allocated
+# (at N = 1e5 the fresh pages of cost_terms' arrays, ~20 MB, cost more than
+# its arithmetic: 13 ms against ~4 ms).
+_BLOCK = 8192
+
+
+def _blocks_of(data: PairData):
+    """(offset, the pairs of one block as PairData views) over la.blocks."""
+    for sl in la.blocks(data.n, _BLOCK):
+        yield sl.start, PairData(data.r[:, sl], data.rp[:, sl], data.V[:, sl], data.Vp[:, sl])
+
+
+@dataclass(frozen=True)
+class CostSummary:
+    """J, its left gradient (:func:`gradient_left`) and the Fisher
+    information in the left tangent (:func:`fisher_left`) at one rotation."""
+
+    J: float
+    gradient: np.ndarray  # (3,)
+    fisher: np.ndarray  # (3, 3)
+
+
+def cost_summary(data: PairData, R: np.ndarray) -> CostSummary:
+    """:func:`cost_terms`' J, :func:`gradient_left` and :func:`fisher_left` at
+    R, summed over blocks of pairs (the same sums; one block, and then the same
+    result to the bit, up to 2 _BLOCK pairs)."""
+    J, g, F = 0.0, np.zeros(3), np.zeros((3, 3))
+    for offset, b in _blocks_of(data):
+        t = cost_terms(b, R, offset)
+        J += t.J
+        g += gradient_left(t)
+        F += fisher_left(b, t)
+    return CostSummary(J, g, F)
+
+
 def cost(data: PairData, R: np.ndarray) -> float:
-    return cost_terms(data, R).J
+    return sum(cost_terms(b, R, offset).J for offset, b in _blocks_of(data))
 
 
 def gradient_left(t: CostTerms) -> np.ndarray:
@@ -119,10 +157,14 @@ def geometric_ratio(data: PairData) -> float:
     """(spread / distance)^2 of the points r_a: their mean squared distance
     from their centroid over the centroid's squared distance from the
     origin (inf at the origin). The rotation information has a condition
-    number of at least ~1 / this."""
+    number of at least ~1 / this. (Blockwise: no (3, N) temporary.)"""
     c = data.r.mean(axis=1, keepdims=True)
     dist2 = float(np.sum(c**2))
-    spread2 = float(np.mean(np.sum((data.r - c) ** 2, axis=0)))
+    sq = 0.0
+    for sl in la.blocks(data.n, _BLOCK):
+        d = data.r[:, sl] - c
+        sq += la.dot(d, d)
+    spread2 = sq / data.n
     return spread2 / dist2 if dist2 > 0 else np.inf
 
 
@@ -134,21 +176,21 @@ def far_from_origin(data: PairData) -> bool:
     return geometric_ratio(data) < 1e-6
 
 
-def information_eigh(data: PairData, t: CostTerms, m: np.ndarray):
-    """The information F = sum_a [m_a]x^T W_a [m_a]x and, for points far from
-    the origin where F is ill-conditioned (eigenvalue ratio below
+def information_eigh(data: PairData, R: np.ndarray, F: np.ndarray):
+    """For points far from the origin where the information F (left tangent,
+    at R: :func:`fisher_left`) is ill-conditioned (eigenvalue ratio below
     DENSE_INFO_RTOL), its eigen-decomposition (w ascending, U, singularity
     threshold FACTOR_INFO_RTOL) from the SVD of its square root; else None
     (use F itself, as always, with INFO_RTOL)."""
-    F = information_left(t, m)
     if not np.isfinite(F).all() or not far_from_origin(data):
-        return F, None
+        return None
     w, U = np.linalg.eigh(F)
     if w[0] > DENSE_INFO_RTOL * w[-1]:
-        return F, None
-    _, sv, Vt = np.linalg.svd(information_factor(t, m), full_matrices=False)
+        return None
+    t = cost_terms(data, R)
+    _, sv, Vt = np.linalg.svd(information_factor(t, 0.5 * (data.rp + t.s)), full_matrices=False)
     order = np.argsort(sv)
-    return F, (sv[order] ** 2, Vt[order].T, FACTOR_INFO_RTOL)
+    return sv[order] ** 2, Vt[order].T, FACTOR_INFO_RTOL
 
 
 def right_covariance(F: np.ndarray, R: np.ndarray, eig=None):

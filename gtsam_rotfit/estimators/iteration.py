@@ -34,7 +34,7 @@ from ..core.results import RotationEstimate
 from ..core.rotation import matrix_to_quat, quat_to_matrix
 from ..core.validation import PairData, as_rotation_matrix
 from . import newton
-from .cost import INFO_RTOL, SingularCovarianceError, cost_terms, gradient_left, information_eigh, right_covariance
+from .cost import INFO_RTOL, SingularCovarianceError, cost, cost_summary, far_from_origin, information_eigh, right_covariance
 from .quaternion_form import anchor, moment_unweighted
 from .roundoff import FLOOR_FACTOR, roundoff_floor
 from .svd import svd_rotation_matrix
@@ -96,24 +96,23 @@ def unweighted_start(data: PairData) -> np.ndarray:
     return quat_to_matrix(U[:, 0])
 
 
-# Below this ratio of the points' RMS spread to their distance from the
-# origin, the SVD start of sum_a r'_a r_a^T is blind to the rotation about
-# the centroid's direction (the matrix is N c' c^T + O(|c| spread), and its
-# small singular values are lost at ~eps N |c|^2: measured 28-42 degrees off
-# for 50 points within +-1 at 1e8 (1, 1, 1)); the SVD of the centred points
-# determines that axis, and the start with the lower J is used.
-_FAR_FROM_ORIGIN = 1e-3
+# Below a ratio of 1e-3 of the points' RMS spread to their distance from
+# the origin (cost.far_from_origin), the SVD start of sum_a r'_a r_a^T is
+# blind to the rotation about the centroid's direction (the matrix is
+# N c' c^T + O(|c| spread), and its small singular values are lost at
+# ~eps N |c|^2: measured 28-42 degrees off for 50 points within +-1 at
+# 1e8 (1, 1, 1)); the SVD of the centred points determines that axis, and
+# the start with the lower J is used.
 
 
 def _svd_start(data: PairData) -> np.ndarray:
     R = svd_rotation_matrix(data.r, data.rp)
-    c, cp = data.r.mean(axis=1, keepdims=True), data.rp.mean(axis=1, keepdims=True)
-    spread = np.sqrt(np.mean(np.sum((data.r - c) ** 2, axis=0)))
-    if not spread < _FAR_FROM_ORIGIN * np.linalg.norm(c):
+    if not far_from_origin(data):
         return R
+    c, cp = data.r.mean(axis=1, keepdims=True), data.rp.mean(axis=1, keepdims=True)
     R_c = svd_rotation_matrix(data.r - c, data.rp - cp)
     try:
-        return R_c if cost_terms(data, R_c).J < cost_terms(data, R).J else R
+        return R_c if cost(data, R_c) < cost(data, R) else R
     except (SingularCovarianceError, FloatingPointError):
         return R
 
@@ -130,7 +129,7 @@ def initial_rotation(data: PairData, initial) -> tuple[np.ndarray, str]:
     return as_rotation_matrix(initial, "initial"), "given"
 
 
-def _second_start(data, R0, R, t, tol, max_iter, notes, restart: Iteration, first_converged: bool = True):
+def _second_start(data, R0, R, J, tol, max_iter, notes, restart: Iteration, first_converged: bool = True):
     """Second safeguard start, from the ``restart`` estimate (renormalization
     for FNS): in the hardest corner of the property tests (N = 3-4,
     covariance condition > 4e5, noise ~1% of the extent) the Newton safeguard
@@ -144,16 +143,16 @@ def _second_start(data, R0, R, t, tol, max_iter, notes, restart: Iteration, firs
         nr = newton.minimize(data, out.R, tol=min(tol, 1e-10), max_iter=max_iter)
     except (FloatingPointError, SingularCovarianceError, np.linalg.LinAlgError):
         notes.append(f"second start from {restart.method} failed (singular weights)")
-        return R, t, False
+        return R, J, False
     notes.append(
         f"second start from {restart.method} ({out.iterations} iterations): Newton "
         f"{'converged' if nr.converged else 'did not converge'} in {nr.iterations} iterations{nr.note}"
     )
-    if nr.converged and nr.terms.J <= t.J * (1.0 + 1e-12):
-        return nr.R, nr.terms, True
-    if nr.converged and not first_converged and nr.terms.J <= t.J + FLOOR_FACTOR * roundoff_floor(data, nr.R)[1]:
-        return nr.R, nr.terms, True
-    return R, t, False
+    if nr.converged and nr.terms.J <= J * (1.0 + 1e-12):
+        return nr.R, nr.terms.J, True
+    if nr.converged and not first_converged and nr.terms.J <= J + FLOOR_FACTOR * roundoff_floor(data, nr.R)[1]:
+        return nr.R, nr.terms.J, True
+    return R, J, False
 
 
 def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, it: Iteration,
@@ -171,9 +170,9 @@ def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, it: Iterat
     except FloatingPointError:
         R, iters, status = R0, 0, "singular weights"
     notes = [f"{method}: {status} after {iters} iterations"]
-    t = cost_terms(data, R)
-    g = gradient_left(t)
-    F, eig = information_eigh(data, t, _fisher_point(data, t))
+    summary = cost_summary(data, R)
+    J, g, F = summary.J, summary.gradient, summary.fisher
+    eig = information_eigh(data, R, F)
     if eig is None:
         try:
             step = float(np.linalg.norm(np.linalg.solve(F, g)))
@@ -187,7 +186,7 @@ def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, it: Iterat
     converged = status == "converged"
     if it.safeguard and not (converged and step < 100.0 * tol + 1e-12):
         nr = newton.minimize(data, R, tol=min(tol, 1e-10), max_iter=max_iter)
-        R, t, it2, converged = nr.R, nr.terms, nr.iterations, nr.converged
+        R, J, it2, converged = nr.R, nr.terms.J, nr.iterations, nr.converged
         iters += it2
         notes.append(
             f"safeguard: Newton with line search {'converged' if converged else 'did not converge'} "
@@ -200,10 +199,11 @@ def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, it: Iterat
             # on a plane, shared covariance of condition 6.5e7, 1% noise;
             # tests/test_reliability_regressions.py). The second start is
             # tried whenever the safeguard ran; the lower J is kept.
-            R2, t2, converged2 = _second_start(data, R0, R, t, tol, max_iter, notes, restart, converged)
+            R2, J2, converged2 = _second_start(data, R0, R, J, tol, max_iter, notes, restart, converged)
             if converged2:
-                R, t, converged = R2, t2, True
-        F, eig = information_eigh(data, t, _fisher_point(data, t))
+                R, J, converged = R2, J2, True
+        F = cost_summary(data, R).fisher
+        eig = information_eigh(data, R, F)
     cov = None
     if np.isfinite(F).all():
         cov, w_F, U_F = right_covariance(F, R, eig)  # right (body-frame) tangent, as gtsam.Rot3
@@ -218,7 +218,7 @@ def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, it: Iterat
     if not converged:
         warnings.warn(f"{message}; the result may be inaccurate", ConvergenceWarning, stacklevel=3)
     return RotationEstimate(
-        R=R, q=matrix_to_quat(R), cost=t.J, iterations=iters, converged=converged,
+        R=R, q=matrix_to_quat(R), cost=J, iterations=iters, converged=converged,
         method=method, covariance=cov, message=message,
     )
 
@@ -231,11 +231,6 @@ def run(data: PairData, R0: np.ndarray, tol: float, max_iter: int, it: Iteration
         return _solve(data, R0, tol, max_iter, it, restart)
     except SingularCovarianceError as exc:
         raise ValueError(str(exc)) from None
-
-
-def _fisher_point(data, t):
-    """m_a of :func:`~gtsam_rotfit.estimators.cost.fisher_left`."""
-    return 0.5 * (data.rp + t.s)
 
 
 # An axis is reported as poorly determined when its standard deviation is
@@ -276,8 +271,8 @@ def poorly_determined_note(data: PairData, R: np.ndarray, w: np.ndarray, U: np.n
 def rotation_note(data: PairData, R: np.ndarray) -> str:
     """:func:`poorly_determined_note` at R from the Fisher information (for
     estimators that compute their covariance otherwise, e.g. GTSAM)."""
-    t = cost_terms(data, R)
-    F, eig = information_eigh(data, t, _fisher_point(data, t))
+    F = cost_summary(data, R).fisher
+    eig = information_eigh(data, R, F)
     if not np.isfinite(F).all():
         return ""
     w, U, rtol = eig if eig is not None else (*np.linalg.eigh(F), INFO_RTOL)
