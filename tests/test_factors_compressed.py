@@ -190,3 +190,37 @@ def test_fits_give_the_same_answer_with_either_form(pose, monkeypatch):
         xi = gtsam.Rot3.Logmap(gtsam.Rot3(a.R.T @ b.R))
     assert np.sqrt(xi @ np.linalg.solve(C, xi)) < 1e-9
     np.testing.assert_allclose(b.covariance, C, rtol=1e-8, atol=1e-8 * np.abs(C).max())
+
+
+@pytest.mark.parametrize("pose", [False, True])
+def test_the_polish_takes_j_from_linearizations_only_where_that_is_the_error(pose):
+    """factors.lm._polish reads J from the linearizations (one factor
+    evaluation per step) only where that is exact: for the set factors, full
+    and compressed, and with a Gaussian prior, 0.5 |b|^2 of the linearization
+    equals the graph error to round-off (the compressed rows' d and rho carry
+    ~eps |z|^2); with a robust kernel (reweighted linearization) it does not,
+    and the polish must then ask the graph."""
+    from gtsam_rotfit import PointPairFactor
+    from gtsam_rotfit.factors.lm import _linear_error_is_exact, linear_error
+
+    args, x = _problem(pose, 300)
+    for f in _factors(pose, args):
+        g = gtsam.NonlinearFactorGraph()
+        g.add(f)
+        prior = gtsam.PriorFactorPose3(KEY, x, gtsam.noiseModel.Isotropic.Sigma(6, 0.1)) if pose else \
+            gtsam.PriorFactorRot3(KEY, x, gtsam.noiseModel.Isotropic.Sigma(3, 0.1))
+        g.add(prior)
+        v = _values(x.retract(np.full(6 if pose else 3, 1e-3)))
+        assert _linear_error_is_exact(g)
+        J = g.error(v)
+        assert abs(linear_error(g.linearize(v), v) - J) <= 100 * EPS * J
+    if not pose:
+        r, rp, V, Vp = args
+        k = gtsam.noiseModel.mEstimator.Cauchy.Create(1.0)
+        g = gtsam.NonlinearFactorGraph()
+        for a in range(len(r)):
+            g.add(PointPairFactor(KEY, r[a], rp[a], V[a], Vp[a], loss=k))
+        v = _values(x)
+        assert not _linear_error_is_exact(g)
+        J = g.error(v)
+        assert abs(linear_error(g.linearize(v), v) - J) > 1e-6 * J  # why the graph must be asked

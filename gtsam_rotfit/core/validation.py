@@ -335,6 +335,14 @@ def check_not_collinear(P: np.ndarray, centred: bool = False, name: str | None =
         else:
             P_scaled = P / m
             G = la.gram(P_scaled, P_scaled)
+        # lambda_2 / lambda_3 >= c2 / (3 tr^2) (c2: the sum of the principal
+        # 2x2 minors, <= 3 lambda_2 lambda_3; lambda_3 <= tr): a screen
+        # without eigh, whose round-off (~eps) is far below its threshold
+        (xx, xy, xz), (_, yy, yz), (_, _, zz) = G.tolist()
+        tr = xx + yy + zz
+        c2 = xx * yy - xy * xy + xx * zz - xz * xz + yy * zz - yz * yz
+        if tr > 0 and c2 > 3e-10 * tr * tr:
+            return
         w, U = np.linalg.eigh(G)
         if w[-1] > 0 and w[1] > 1e-10 * w[-1]:
             return

@@ -131,6 +131,18 @@ def _stationarity(graph, values):
     return float(np.sqrt(max(-g0.dot(delta), 0.0))) + 0.0, delta, gfg  # + 0.0: no "-0"
 
 
+def _linear_error_is_exact(graph) -> bool:
+    """Whether :func:`linear_error` equals the graph's error: every factor has
+    a Gaussian noise model (whitening is then exact in the linearization); a
+    robust kernel's linearization is reweighted, its error is not."""
+    for i in range(graph.size()):
+        f = graph.at(i)
+        model = f.noiseModel() if hasattr(f, "noiseModel") else None
+        if model is None or isinstance(model, gtsam.noiseModel.Robust):
+            return False
+    return True
+
+
 def _covariance_of(gfg):
     """The marginal covariance of the one key from a linearization at the
     estimate: H^-1 with H = A^T A (what gtsam.Marginals computes for a graph
@@ -154,17 +166,25 @@ def _polish(graph, values, floor_of, trust: float = 0.0):
     s, delta, gfg = _stationarity(graph, values)
     floor, J_slack = floor_of(values)
     steps = 0
-    J0 = None
+    # Gaussian noise models: J from the linearizations, which the next step
+    # needs if the candidate is accepted (one evaluation of the factors per
+    # step, not two); robust kernels: J from the graph (its linearization is
+    # reweighted)
+    exact = _linear_error_is_exact(graph)
+    J0 = linear_error(gfg, values) if exact else graph.error(values)
     while np.isfinite(s) and s > max(_POLISH_TOL, _FLOOR_FACTOR * floor) and steps < _MAX_POLISH:
         cand = values.retract(delta)
-        J0 = graph.error(values) if J0 is None else J0  # (the accepted candidate's J from the last step)
-        J1 = graph.error(cand)
+        if exact:
+            s1, delta1, gfg1 = _stationarity(graph, cand)
+            J1 = linear_error(gfg1, cand)
+        else:
+            J1 = graph.error(cand)
         # accept a decrease, or a change within the round-off of J (at least
         # a few ulps of each of its positive terms), or a step below `trust`
         if not (J1 <= J0 + max(_FLOOR_FACTOR * J_slack, 1e-13 * abs(J0)) or s <= trust):
             break
         values, steps, J0 = cand, steps + 1, J1
-        s, delta, gfg = _stationarity(graph, values)
+        s, delta, gfg = (s1, delta1, gfg1) if exact else _stationarity(graph, values)
         # (the floor is not re-evaluated: the polish moves LM's converged
         # result by a tiny fraction of a standard deviation, which changes
         # the floor by as little, relatively)

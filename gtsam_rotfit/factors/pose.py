@@ -47,7 +47,7 @@ from ._guard import (
 )
 from ..core.validation import PairData
 from ..core.rotation import skew
-from .whitening import commutator_right, commutator_right_dense, whiten, whiten_dense
+from .whitening import commutator_right, commutator_right_dense, cross_columns_matrix, whiten, whiten_dense
 
 __all__ = ["PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor"]
 
@@ -83,9 +83,8 @@ class PosePairsModel:
         if not jacobian:
             return whiten(e, Sigma, None, None, offset)
         e_D_xi = np.empty((6,) + s.shape)
-        for j in range(3):
-            e_D_xi[j] = la.cross(s, R[:, j : j + 1])  # [s]x R
-            e_D_xi[3 + j] = -R[:, j : j + 1]  # -R
+        la.apply(cross_columns_matrix(R), d.r[:, sl], e_D_xi[:3].reshape(9, -1))  # [s]x R = R [r]x
+        e_D_xi[3:] = -R.T[:, :, None]  # e_D_xi[3 + j] = -R_j
         return whiten(e, Sigma, e_D_xi, commutator_right(U, R), offset)
 
     def evaluate(self, states, jacobian):

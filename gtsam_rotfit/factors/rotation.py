@@ -36,7 +36,7 @@ from ._guard import (
 )
 from ..core.validation import PairData
 from ..core.rotation import skew
-from .whitening import commutator_right, commutator_right_dense, whiten, whiten_dense
+from .whitening import commutator_right, commutator_right_dense, cross_columns_matrix, whiten, whiten_dense
 
 __all__ = ["PointPairFactor", "PointSetFactor"]
 
@@ -59,7 +59,7 @@ class RotationPairsModel:
         e = d.rp[:, sl] - s  # eq. (13), rotation form
         if not jacobian:
             return whiten(e, Sigma, None, None, offset)
-        e_D_d = np.stack([la.cross(s, R[:, j : j + 1]) for j in range(3)])  # [s]x R
+        e_D_d = la.apply(cross_columns_matrix(R), d.r[:, sl]).reshape(3, 3, -1)  # [s]x R = R [r]x
         Sigma_D_d = commutator_right(U, R)
         return whiten(e, Sigma, e_D_d, Sigma_D_d, offset)
 

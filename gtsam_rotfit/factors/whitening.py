@@ -67,18 +67,22 @@ def cholesky_inverse(S: np.ndarray, offset: int = 0) -> np.ndarray:
         If some S is not numerically positive definite.
     """
     s00, s11, s22, s01, s02, s12 = S
+    M = np.empty(S.shape)
+    m00, m11, m22, m10, m20, m21 = M  # first l00, l11, l22, l10, l20, l21, then M = L^-1
     scale = PIVOT_RTOL * (s00 + s11 + s22) / 3.0
     with np.errstate(invalid="ignore", divide="ignore"):
-        p0 = s00
-        l00 = np.sqrt(p0)
-        l10 = s01 / l00
-        l20 = s02 / l00
-        p1 = s11 - l10 * l10
-        l11 = np.sqrt(p1)
-        l21 = (s12 - l20 * l10) / l11
-        p2 = s22 - l20 * l20 - l21 * l21
-        l22 = np.sqrt(p2)
-    bad = ~((p0 > scale) & (p1 > scale) & (p2 > scale))
+        np.sqrt(s00, out=m00)
+        np.divide(s01, m00, out=m10)
+        np.divide(s02, m00, out=m20)
+        p1 = s11 - m10 * m10
+        np.sqrt(p1, out=m11)
+        np.multiply(m20, m10, out=m21)
+        np.subtract(s12, m21, out=m21)
+        m21 /= m11
+        p2 = s22 - m20 * m20
+        p2 -= m21 * m21
+        np.sqrt(p2, out=m22)
+        bad = ~((s00 > scale) & (p1 > scale) & (p2 > scale))
     if bad.any():
         i = int(np.argmax(bad)) + offset
         raise SingularCovarianceError(
@@ -86,20 +90,27 @@ def cholesky_inverse(S: np.ndarray, offset: int = 0) -> np.ndarray:
             f"estimate, got a singular one at pair index {i} (both sides of that pair are singular "
             "along the same direction)"
         )
-    m00 = 1.0 / l00
-    m11 = 1.0 / l11
-    m22 = 1.0 / l22
-    m10 = -l10 * m00 * m11
-    m21 = -l21 * m11 * m22
-    m20 = -(m21 * l10 + m22 * l20) * m00
-    return np.stack([m00, m11, m22, m10, m20, m21])
+    # M = L^-1: m_ii = 1 / l_ii, m10 = -l10 m00 m11, m21 = -l21 m11 m22,
+    # m20 = -(m21 l10 + m22 l20) m00 (l10, l20, l21 read before overwritten)
+    np.divide(1.0, M[:3], out=M[:3])
+    l10, l20 = m10.copy(), m20.copy()
+    m21 *= m11
+    m21 *= m22
+    np.negative(m21, out=m21)
+    np.multiply(l10, m00, out=m10)
+    m10 *= m11
+    np.negative(m10, out=m10)
+    np.multiply(m21, l10, out=m20)
+    l20 *= m22
+    m20 += l20
+    m20 *= m00
+    np.negative(m20, out=m20)
+    return M
 
 
 def lower_matvec(M: np.ndarray, v: np.ndarray) -> np.ndarray:
     """M v for lower-triangular M (6, N) and v (3, N) (or (..., 3, N))."""
-    m00, m11, m22, m10, m20, m21 = M
-    v0, v1, v2 = v[..., 0, :], v[..., 1, :], v[..., 2, :]
-    return np.stack([m00 * v0, m10 * v0 + m11 * v1, m20 * v0 + m21 * v1 + m22 * v2], axis=-2)
+    return _lower_matvec_into(M, v, np.empty(v.shape))
 
 
 def phi_congruence_matvec(M: np.ndarray, S: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -148,14 +159,30 @@ def commutator_left(U: np.ndarray) -> np.ndarray:
     )
 
 
+# The 6x6 maps U -> 2 Sym([E_i]x U) of the unit vectors E_i, (3, 36).
+_COMMUTATOR_BASIS = np.stack([2.0 * la.left_multiply_matrix(skew(e)) for e in np.eye(3)]).reshape(3, 36)
+
+
 def commutator_right(U: np.ndarray, R: np.ndarray) -> np.ndarray:
     """dSigma/dd_j for the right (GTSAM) increment R -> R Exp(d), where the
     left increment is w = R d: sum_k D_k R_kj = [R_j]x U - U [R_j]x with R_j
     the j-th column of R (the commutator is linear in the skew matrix), i.e.
     2 Sym([R_j]x U): the three 6x6 maps stacked, one (18, 6) @ (6, N)
-    product. Returns (3, 6, N)."""
-    C = np.concatenate([2.0 * la.left_multiply_matrix(skew(R[:, j])) for j in range(3)])
+    product. The maps are linear in R_j: sum_i R_ij 2 Sym([E_i]x U), one
+    (3, 3) @ (3, 36) product. Returns (3, 6, N)."""
+    C = (R.T @ _COMMUTATOR_BASIS).reshape(18, 6)
     return la.apply(C, U).reshape(3, 6, -1)  # (la.apply: no threaded BLAS)
+
+
+# -[E_j]x for the unit vectors E_j, (3, 3, 3): s x R_j = R (r x E_j) = -R [E_j]x r
+_MINUS_SKEW_BASIS = -np.stack([skew(e) for e in np.eye(3)])
+
+
+def cross_columns_matrix(R: np.ndarray) -> np.ndarray:
+    """The (9, 3) map r -> (s x R_0, s x R_1, s x R_2) with s = R r (the
+    columns of [s]x R = R [r]x, which is de/domega of R -> R Exp(omega)):
+    one (9, 3) @ (3, N) product for the (3, 3, N) stack."""
+    return (R @ _MINUS_SKEW_BASIS).reshape(9, 3)
 
 
 def whiten(e: np.ndarray, Sigma: np.ndarray, e_D_x: np.ndarray | None, Sigma_D_x: np.ndarray | None,
