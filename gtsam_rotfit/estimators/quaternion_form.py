@@ -50,13 +50,28 @@ def V_of_q(a: Anchored, q: np.ndarray) -> np.ndarray:
     q0^2 Vplus - 2 q0 S[[q_l]x Vminus] + [q_l]x Vplus [q_l]x^T.
     The coefficients are the same for every pair, so each term is one
     (6, 6) @ (6, N) product."""
-    q0 = q[0]
-    K = skew(q[1:])
-    T_plus = q0 * q0 * np.eye(6) + la.congruence_matrix(K)
-    T_minus = -2.0 * q0 * la.left_multiply_matrix(K)
-    out = la.apply(T_plus, a.Vplus)
-    out += la.apply(T_minus, a.Vminus)
+    qq = np.outer(q, q).ravel()
+    out = la.apply((qq @ _T_PLUS).reshape(6, 6), a.Vplus)
+    out += la.apply((qq @ _T_MINUS).reshape(6, 6), a.Vminus)
     return out
+
+
+def _probe_V_maps():
+    """The maps of :func:`V_of_q` are quadratic in q: (16, 36) each, row
+    (a, b) the coefficient of q_a q_b (T_plus = q0^2 I + the congruence by
+    [q_l]x, bilinear in q_l; T_minus = -2 q0 S[[q_l]x .], one q0 q_k term
+    split over (0, k) and (k, 0))."""
+    E = [skew(e) for e in np.eye(3)]
+    Tp, Tm = np.zeros((4, 4, 6, 6)), np.zeros((4, 4, 6, 6))
+    Tp[0, 0] = np.eye(6)
+    for i in range(3):
+        for j in range(3):
+            Tp[1 + i, 1 + j] = la.congruence_matrix(E[i], E[j])
+        Tm[0, 1 + i] = Tm[1 + i, 0] = -la.left_multiply_matrix(E[i])
+    return Tp.reshape(16, 36), Tm.reshape(16, 36)
+
+
+_T_PLUS, _T_MINUS = _probe_V_maps()
 
 
 def weights(a: Anchored, q: np.ndarray) -> np.ndarray:

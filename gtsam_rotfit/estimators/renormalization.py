@@ -134,8 +134,7 @@ def renormalization_iterations(data, R0: np.ndarray, tol: float, max_iter: int) 
             q_new = -q_new
         dq = float(np.linalg.norm(q_new - q))
         q = q_new
-        scale = float(np.abs(np.linalg.eigvalsh(M)).max())
-        if it > 1 and dq < tol and abs(lam[0]) <= 1e-10 * scale:
+        if it > 1 and dq < tol and abs(lam[0]) <= 1e-10 * float(np.abs(np.linalg.eigvalsh(M)).max()):
             return IterationOutcome(quat_to_matrix(q) @ a.R0, None, it, "converged")
         c += lam[0] / float(q @ N @ q)  # eq. (57)
         W = weights(a, q)
