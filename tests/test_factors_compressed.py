@@ -224,3 +224,64 @@ def test_the_polish_takes_j_from_linearizations_only_where_that_is_the_error(pos
         assert not _linear_error_is_exact(g)
         J = g.error(v)
         assert abs(linear_error(g.linearize(v), v) - J) > 1e-6 * J  # why the graph must be asked
+
+
+def test_arena_reuses_its_buffer_and_gives_nested_use_fresh_arrays():
+    """core.linalg.Arena: views of one buffer after the first evaluation
+    (nothing allocated), sized by the largest block; a nested (or concurrent)
+    use of the same arena gets fresh arrays, so it cannot overwrite the
+    outer use's views."""
+    from gtsam_rotfit.core.linalg import Arena
+
+    arena = Arena()
+    for _ in range(2):
+        with arena as a:
+            for size in (5, 7, 3):  # blocks of different sizes
+                a.block()
+                x, y = a.take(2, size), a.take(size)
+                x[:] = 1.0
+                y[:] = 2.0
+    with arena as a:
+        a.block()
+        x = a.take(2, 7)
+        assert np.shares_memory(x, a._buf)
+        x[:] = 3.0
+        with arena as inner:
+            inner.block()
+            y = inner.take(2, 7)
+            assert not np.shares_memory(y, arena._buf)
+            y[:] = 4.0
+        assert (x == 3.0).all()
+
+
+@pytest.mark.parametrize("pose", [False, True])
+def test_compressed_evaluation_in_the_arena_equals_fresh_arrays(pose):
+    """The compressed factors evaluate their blocks in the model's arena:
+    repeated linearizations, which reuse it, give the same rows to the bit
+    as the first one, and the blocks' whitened residuals and Jacobians equal
+    those computed in fresh arrays, to the bit."""
+    from gtsam_rotfit.core.linalg import FRESH
+
+    n = 2 * COMPRESS_BLOCK + 300  # three blocks
+    args, x = _problem(pose, n)
+    f = _factors(pose, args)[1]
+    g = gtsam.NonlinearFactorGraph()
+    g.add(f)
+    A1, b1 = g.linearize(_values(x)).jacobian()
+    A2, b2 = g.linearize(_values(x)).jacobian()
+    np.testing.assert_array_equal(A1, A2)
+    np.testing.assert_array_equal(b1, b2)
+    model = f._model
+    R = x.rotation().matrix() if pose else x.matrix()
+    t = np.asarray(x.translation()) if pose else None
+    from gtsam_rotfit.factors._guard import _blocks
+
+    sl = _blocks(n)[1]
+    ev = (lambda arena: model.whitened(R, t, True, sl, sl.start, arena)) if pose else \
+        (lambda arena: model.whitened(R, True, sl, sl.start, arena))
+    z0, J0 = ev(FRESH)
+    with model._arena as arena:
+        z1, J1 = ev(arena)
+        assert np.shares_memory(J1, arena._buf)  # the arena has grown by the linearizations above
+        np.testing.assert_array_equal(z1, z0)
+        np.testing.assert_array_equal(J1, J0)

@@ -414,3 +414,72 @@ def gram(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 def dot(a: np.ndarray, b: np.ndarray) -> float:
     """sum of a * b over all entries (einsum: no threaded BLAS dot)."""
     return float(np.einsum("i,i->", np.ravel(a), np.ravel(b)))
+
+
+class Arena:
+    """Scratch memory reused by the blocks of repeated evaluations (a
+    factor's linearizations): :meth:`take` hands out views of one buffer,
+    in order, and :meth:`block` starts a block (the previous block's views
+    are dead then). The buffer keeps the largest block's size, so after the
+    first evaluation nothing is allocated: fresh arrays of a few hundred kB
+    each cost their page faults on every call once the process's heap is
+    trimmed between calls, 2-3x the arithmetic (measured: one 3334-pair
+    block of the pose factor's Jacobian 1146 us with fresh arrays, ~420 us
+    in reused ones). Used as a context manager: nested or concurrent use of
+    one arena (the same factor in two graphs linearized at once) gets fresh
+    arrays instead (``take`` then allocates)."""
+
+    def __init__(self):
+        self._buf = np.empty(0)
+        self._used = 0
+        self._high = 0
+        self._busy = False
+        self._active = False
+
+    def __enter__(self):
+        self._active = not self._busy
+        self._busy = True
+        return self
+
+    def __exit__(self, *exc):
+        if self._active:
+            self._busy = self._active = False
+            self._grow()
+        return False
+
+    def _grow(self):
+        self._high = max(self._high, self._used)
+        if self._high > self._buf.size:
+            self._buf = np.empty(self._high)
+
+    def block(self) -> None:
+        """Start a block: earlier views may be overwritten from here on."""
+        if self._active:
+            self._grow()
+            self._used = 0
+
+    def take(self, *shape: int) -> np.ndarray:
+        """An uninitialized float64 array of ``shape`` (a view of the buffer
+        while it has room and the arena is active, else a fresh one)."""
+        size = 1
+        for k in shape:
+            size *= k
+        start = self._used
+        self._used += size
+        if not self._active or self._used > self._buf.size:
+            return np.empty(shape)
+        return self._buf[start:self._used].reshape(shape)
+
+
+class _Fresh:
+    """The arena interface with fresh arrays (no reuse)."""
+
+    def block(self) -> None:
+        pass
+
+    def take(self, *shape: int) -> np.ndarray:
+        return np.empty(shape)
+
+
+FRESH = _Fresh()
+

@@ -72,26 +72,33 @@ class PosePairsModel:
         self.sqrt_w = sqrt_w
         self.compressed = compressed
         self.dim = 7 if compressed else 3 * data.n
+        self._arena = la.Arena()  # the compressed blocks' scratch, reused by every evaluation
 
-    def whitened(self, R, t, jacobian, sl: slice = slice(None), offset: int = 0):
-        """z (3, B) and dz/dxi (6, 3, B) of the pairs ``sl`` (all by default)."""
+    def whitened(self, R, t, jacobian, sl: slice = slice(None), offset: int = 0, arena=la.FRESH):
+        """z (3, B) and dz/dxi (6, 3, B) of the pairs ``sl`` (all by default);
+        from ``arena`` (valid until its next block) when given."""
         d = self.data
-        s = la.apply(R, d.r[:, sl])
-        U = la.apply(la.congruence_matrix(R), d.V[:, sl])
-        Sigma = d.Vp[:, sl] + U  # eq. (14), rotation form
-        e = d.rp[:, sl] - s - t[:, None]  # eq. (13) with translation
+        arena.block()
+        r = d.r[:, sl]
+        B = r.shape[1]
+        s = la.apply(R, r, arena.take(3, B))
+        U = la.apply(la.congruence_matrix(R), d.V[:, sl], arena.take(6, B))
+        Sigma = np.add(d.Vp[:, sl], U, out=arena.take(6, B))  # eq. (14), rotation form
+        e = np.subtract(d.rp[:, sl], s, out=arena.take(3, B))
+        e -= t[:, None]  # eq. (13) with translation
         if not jacobian:
-            return whiten(e, Sigma, None, None, offset)
-        e_D_xi = np.empty((6,) + s.shape)
-        la.apply(cross_columns_matrix(R), d.r[:, sl], e_D_xi[:3].reshape(9, -1))  # [s]x R = R [r]x
+            return whiten(e, Sigma, None, None, offset, arena)
+        e_D_xi = arena.take(6, 3, B)
+        la.apply(cross_columns_matrix(R), r, e_D_xi[:3].reshape(9, B))  # [s]x R = R [r]x
         e_D_xi[3:] = -R.T[:, :, None]  # e_D_xi[3 + j] = -R_j
-        return whiten(e, Sigma, e_D_xi, commutator_right(U, R), offset)
+        return whiten(e, Sigma, e_D_xi, commutator_right(U, R, arena), offset, arena)
 
     def evaluate(self, states, jacobian):
         ((R, t),) = states
         if self.compressed:
-            zv, res_D_T = compress(lambda sl, jac, o: self.whitened(R, t, jac, sl, o), self.data.n, self.sqrt_w, 6,
-                                   jacobian)
+            with self._arena as arena:
+                zv, res_D_T = compress(lambda sl, jac, o: self.whitened(R, t, jac, sl, o, arena), self.data.n,
+                                       self.sqrt_w, 6, jacobian)
         else:
             z, z_D_xi = self.whitened(R, t, jacobian)
             zv, res_D_T = flatten(z, z_D_xi, self.sqrt_w)

@@ -49,25 +49,31 @@ class RotationPairsModel:
         self.sqrt_w = sqrt_w
         self.compressed = compressed
         self.dim = 4 if compressed else 3 * data.n
+        self._arena = la.Arena()  # the compressed blocks' scratch, reused by every evaluation
 
-    def whitened(self, R: np.ndarray, jacobian: bool, sl: slice = slice(None), offset: int = 0):
-        """z (3, B) and dz/d (3, 3, B) of the pairs ``sl`` (all by default)."""
+    def whitened(self, R: np.ndarray, jacobian: bool, sl: slice = slice(None), offset: int = 0, arena=la.FRESH):
+        """z (3, B) and dz/d (3, 3, B) of the pairs ``sl`` (all by default);
+        from ``arena`` (valid until its next block) when given."""
         d = self.data
-        s = la.apply(R, d.r[:, sl])
-        U = la.apply(la.congruence_matrix(R), d.V[:, sl])
-        Sigma = d.Vp[:, sl] + U  # eq. (14), rotation form
-        e = d.rp[:, sl] - s  # eq. (13), rotation form
+        arena.block()
+        r = d.r[:, sl]
+        B = r.shape[1]
+        s = la.apply(R, r, arena.take(3, B))
+        U = la.apply(la.congruence_matrix(R), d.V[:, sl], arena.take(6, B))
+        Sigma = np.add(d.Vp[:, sl], U, out=arena.take(6, B))  # eq. (14), rotation form
+        e = np.subtract(d.rp[:, sl], s, out=arena.take(3, B))  # eq. (13), rotation form
         if not jacobian:
-            return whiten(e, Sigma, None, None, offset)
-        e_D_d = la.apply(cross_columns_matrix(R), d.r[:, sl]).reshape(3, 3, -1)  # [s]x R = R [r]x
-        Sigma_D_d = commutator_right(U, R)
-        return whiten(e, Sigma, e_D_d, Sigma_D_d, offset)
+            return whiten(e, Sigma, None, None, offset, arena)
+        e_D_d = la.apply(cross_columns_matrix(R), r, arena.take(9, B)).reshape(3, 3, B)  # [s]x R = R [r]x
+        Sigma_D_d = commutator_right(U, R, arena)
+        return whiten(e, Sigma, e_D_d, Sigma_D_d, offset, arena)
 
     def evaluate(self, states, jacobian: bool):
         (R,) = states
         if self.compressed:
-            zv, res_D_R = compress(lambda sl, jac, o: self.whitened(R, jac, sl, o), self.data.n, self.sqrt_w, 3,
-                                   jacobian)
+            with self._arena as arena:
+                zv, res_D_R = compress(lambda sl, jac, o: self.whitened(R, jac, sl, o, arena), self.data.n,
+                                       self.sqrt_w, 3, jacobian)
         else:
             z, z_D_d = self.whitened(R, jacobian)
             zv, res_D_R = flatten(z, z_D_d, self.sqrt_w)

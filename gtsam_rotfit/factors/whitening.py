@@ -44,7 +44,7 @@ from ..estimators.cost import SingularCovarianceError
 PIVOT_RTOL = 1e-13
 
 
-def cholesky_inverse(S: np.ndarray, offset: int = 0) -> np.ndarray:
+def cholesky_inverse(S: np.ndarray, offset: int = 0, arena=la.FRESH) -> np.ndarray:
     """M = L^-1 for S = L L^T, per point.
 
     Parameters
@@ -60,6 +60,8 @@ def cholesky_inverse(S: np.ndarray, offset: int = 0) -> np.ndarray:
     offset : int
         Index of the first pair of S among all pairs (for the message, when
         S is a block of them).
+    arena : core.linalg.Arena, optional
+        Where M and the scratch rows come from (default: fresh arrays).
 
     Raises
     ------
@@ -67,20 +69,27 @@ def cholesky_inverse(S: np.ndarray, offset: int = 0) -> np.ndarray:
         If some S is not numerically positive definite.
     """
     s00, s11, s22, s01, s02, s12 = S
-    M = np.empty(S.shape)
+    M = arena.take(*S.shape)
     m00, m11, m22, m10, m20, m21 = M  # first l00, l11, l22, l10, l20, l21, then M = L^-1
-    scale = PIVOT_RTOL * (s00 + s11 + s22) / 3.0
+    scale, p1, p2, l10, l20 = arena.take(5, S.shape[1])
     with np.errstate(invalid="ignore", divide="ignore"):
+        np.add(s00, s11, out=scale)
+        scale += s22
+        np.multiply(scale, PIVOT_RTOL, out=scale)
+        scale /= 3.0
         np.sqrt(s00, out=m00)
         np.divide(s01, m00, out=m10)
         np.divide(s02, m00, out=m20)
-        p1 = s11 - m10 * m10
+        np.multiply(m10, m10, out=p1)
+        np.subtract(s11, p1, out=p1)
         np.sqrt(p1, out=m11)
         np.multiply(m20, m10, out=m21)
         np.subtract(s12, m21, out=m21)
         m21 /= m11
-        p2 = s22 - m20 * m20
-        p2 -= m21 * m21
+        np.multiply(m20, m20, out=p2)
+        np.subtract(s22, p2, out=p2)
+        np.multiply(m21, m21, out=l10)
+        p2 -= l10
         np.sqrt(p2, out=m22)
         bad = ~((s00 > scale) & (p1 > scale) & (p2 > scale))
     if bad.any():
@@ -93,7 +102,8 @@ def cholesky_inverse(S: np.ndarray, offset: int = 0) -> np.ndarray:
     # M = L^-1: m_ii = 1 / l_ii, m10 = -l10 m00 m11, m21 = -l21 m11 m22,
     # m20 = -(m21 l10 + m22 l20) m00 (l10, l20, l21 read before overwritten)
     np.divide(1.0, M[:3], out=M[:3])
-    l10, l20 = m10.copy(), m20.copy()
+    np.copyto(l10, m10)
+    np.copyto(l20, m20)
     m21 *= m11
     m21 *= m22
     np.negative(m21, out=m21)
@@ -108,9 +118,9 @@ def cholesky_inverse(S: np.ndarray, offset: int = 0) -> np.ndarray:
     return M
 
 
-def lower_matvec(M: np.ndarray, v: np.ndarray) -> np.ndarray:
+def lower_matvec(M: np.ndarray, v: np.ndarray, arena=la.FRESH) -> np.ndarray:
     """M v for lower-triangular M (6, N) and v (3, N) (or (..., 3, N))."""
-    return _lower_matvec_into(M, v, np.empty(v.shape))
+    return _lower_matvec_into(M, v, arena.take(*v.shape))
 
 
 def phi_congruence_matvec(M: np.ndarray, S: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -163,7 +173,7 @@ def commutator_left(U: np.ndarray) -> np.ndarray:
 _COMMUTATOR_BASIS = np.stack([2.0 * la.left_multiply_matrix(skew(e)) for e in np.eye(3)]).reshape(3, 36)
 
 
-def commutator_right(U: np.ndarray, R: np.ndarray) -> np.ndarray:
+def commutator_right(U: np.ndarray, R: np.ndarray, arena=la.FRESH) -> np.ndarray:
     """dSigma/dd_j for the right (GTSAM) increment R -> R Exp(d), where the
     left increment is w = R d: sum_k D_k R_kj = [R_j]x U - U [R_j]x with R_j
     the j-th column of R (the commutator is linear in the skew matrix), i.e.
@@ -171,7 +181,7 @@ def commutator_right(U: np.ndarray, R: np.ndarray) -> np.ndarray:
     product. The maps are linear in R_j: sum_i R_ij 2 Sym([E_i]x U), one
     (3, 3) @ (3, 36) product. Returns (3, 6, N)."""
     C = (R.T @ _COMMUTATOR_BASIS).reshape(18, 6)
-    return la.apply(C, U).reshape(3, 6, -1)  # (la.apply: no threaded BLAS)
+    return la.apply(C, U, arena.take(18, U.shape[1])).reshape(3, 6, -1)  # (la.apply: no threaded BLAS)
 
 
 # -[E_j]x for the unit vectors E_j, (3, 3, 3): s x R_j = R (r x E_j) = -R [E_j]x r
@@ -186,7 +196,7 @@ def cross_columns_matrix(R: np.ndarray) -> np.ndarray:
 
 
 def whiten(e: np.ndarray, Sigma: np.ndarray, e_D_x: np.ndarray | None, Sigma_D_x: np.ndarray | None,
-           offset: int = 0):
+           offset: int = 0, arena=la.FRESH):
     """Whitened residuals and their exact Jacobians.
 
     Parameters
@@ -202,19 +212,22 @@ def whiten(e: np.ndarray, Sigma: np.ndarray, e_D_x: np.ndarray | None, Sigma_D_x
         Sigma, e.g. translations).
     offset : int
         Index of the first pair among all pairs (messages; for blocks).
+    arena : core.linalg.Arena, optional
+        Where the outputs and scratch come from (default: fresh arrays; with
+        an arena they are valid until its next block).
 
     Returns
     -------
     z : ndarray, shape (3, N)
     z_D_x : ndarray, shape (P, 3, N) or None
     """
-    M = cholesky_inverse(Sigma, offset)
-    z = lower_matvec(M, e)
+    M = cholesky_inverse(Sigma, offset, arena)
+    z = lower_matvec(M, e, arena)
     if e_D_x is None:
         return z, None
-    z_D_x = _lower_matvec_into(M, e_D_x, np.empty(e_D_x.shape))
+    z_D_x = _lower_matvec_into(M, e_D_x, arena.take(*e_D_x.shape))
     if Sigma_D_x is not None:
-        _subtract_phi_congruence_matvec(M, Sigma_D_x, z, z_D_x[: Sigma_D_x.shape[0]])
+        _subtract_phi_congruence_matvec(M, Sigma_D_x, z, z_D_x[: Sigma_D_x.shape[0]], arena)
     return z, z_D_x
 
 
@@ -233,7 +246,8 @@ def _lower_matvec_into(M: np.ndarray, v: np.ndarray, out: np.ndarray) -> np.ndar
     return out
 
 
-def _subtract_phi_congruence_matvec(M: np.ndarray, S: np.ndarray, z: np.ndarray, out: np.ndarray) -> None:
+def _subtract_phi_congruence_matvec(M: np.ndarray, S: np.ndarray, z: np.ndarray, out: np.ndarray,
+                                    arena=la.FRESH) -> None:
     """out -= Phi(M S M^T) z per point (as :func:`phi_congruence_matvec`, for
     S (Q, 6, N) and out (Q, 3, N)).
 
@@ -245,7 +259,10 @@ def _subtract_phi_congruence_matvec(M: np.ndarray, S: np.ndarray, z: np.ndarray,
     instead of 242 at 4096, against the row-by-row products of A = M S)."""
     m00, m11, m22, m10, m20, m21 = M
     z0, z1, z2 = z
-    P = np.zeros((3, 6, z.shape[1]))  # sym6 coefficients (xx, yy, zz, xy, xz, yz) of each row
+    n = z.shape[1]
+    P = arena.take(3, 6, n)  # sym6 coefficients (xx, yy, zz, xy, xz, yz) of each row
+    P[0, 1:] = 0.0
+    P[1, 2] = P[1, 4] = P[1, 5] = 0.0
     h1, h2 = 0.5 * z1, 0.5 * z2
     # row 0: v_0 = z0 M_0 / 2, M_0 = (m00, 0, 0)
     np.multiply(m00 * m00, 0.5 * z0, out=P[0, 0])
@@ -273,7 +290,7 @@ def _subtract_phi_congruence_matvec(M: np.ndarray, S: np.ndarray, z: np.ndarray,
     P[2, 4] += y2 * m20
     np.multiply(y1, m22, out=P[2, 5])
     P[2, 5] += y2 * m21
-    out -= np.einsum("qkn,ikn->qin", S, P)
+    out -= np.einsum("qkn,ikn->qin", S, P, out=arena.take(*out.shape))
 
 
 # --- one pair, dense 3x3 (a Python callback per pair: fewer, larger numpy calls) ---
