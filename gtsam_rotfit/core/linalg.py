@@ -444,18 +444,19 @@ class Arena:
     def __exit__(self, *exc):
         if self._active:
             self._busy = self._active = False
-            self._grow()
+            self._high = max(self._high, self._used)
+            self._used = 0
+            if self._high > self._buf.size:
+                self._buf = np.empty(self._high)
         return False
 
-    def _grow(self):
-        self._high = max(self._high, self._used)
-        if self._high > self._buf.size:
-            self._buf = np.empty(self._high)
-
     def block(self) -> None:
-        """Start a block: earlier views may be overwritten from here on."""
+        """Start a block: earlier views may be overwritten from here on. (The
+        buffer grows only between evaluations: within one, the blocks' fresh
+        arrays recycle each other's memory, and a factor linearized once, as
+        fit_pose's verification, allocates nothing more than before.)"""
         if self._active:
-            self._grow()
+            self._high = max(self._high, self._used)
             self._used = 0
 
     def take(self, *shape: int) -> np.ndarray:

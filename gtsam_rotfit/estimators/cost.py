@@ -88,15 +88,59 @@ class CostSummary:
 
 def cost_summary(data: PairData, R: np.ndarray) -> CostSummary:
     """:func:`cost_terms`' J, :func:`gradient_left` and :func:`fisher_left` at
-    R, summed over blocks of pairs (the same sums; one block, and then the same
-    result to the bit, up to 2 _BLOCK pairs)."""
+    R, summed over blocks of pairs, each block in one preallocated buffer
+    (no (k, N) array; the same sums as those functions, to round-off)."""
     J, g, F = 0.0, np.zeros(3), np.zeros((3, 3))
-    for offset, b in _blocks_of(data):
-        t = cost_terms(b, R, offset)
-        J += t.J
-        g += gradient_left(t)
-        F += fisher_left(b, t)
+    parts = la.blocks(data.n, _BLOCK)
+    buf = np.empty((36, parts[0].stop))
+    maps = la.congruence_matrix(R)
+    for sl in parts:
+        dJ, dg, dF = _summary_block(data, R, maps, sl, buf[:, : sl.stop - sl.start])
+        J += dJ
+        g += dg
+        F += dF
     return CostSummary(J, g, F)
+
+
+def _summary_block(data: PairData, R: np.ndarray, maps: np.ndarray, sl: slice, b: np.ndarray):
+    """J, the left gradient and the left Fisher information of the pairs
+    ``sl``, in the block buffer b (36, B). The singularity test of
+    :func:`cost_terms` (det / (c2 tr) > SINGULAR_RTOL) by a fast accept from
+    the inverse's pivots (det / tr^3, a lower bound: c2 <= tr^2) and the
+    exact test, :func:`cost_terms` itself, for a block with any other pair."""
+    s, U, Sigma, W, tmp = b[0:3], b[3:9], b[9:15], b[15:21], b[21:27]
+    e, p, v = b[27:30], b[30:33], b[33:36]
+    la.apply(R, data.r[:, sl], s)
+    la.apply(maps, data.V[:, sl], U)
+    np.add(data.Vp[:, sl], U, out=Sigma)
+    positive = la.inv_into(Sigma, W, tmp)
+    # after inv_into: tmp[2] = 1 / d2 and W[2] = 1 / d3; det / tr^3 =
+    # (xx / tr) (1 / (tr tmp[2])) (1 / (tr W[2])), scale-free
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore", under="ignore"):
+        tr = tmp[0]
+        np.add(Sigma[0], Sigma[1], out=tr)
+        tr += Sigma[2]
+        q = tmp[1]
+        np.multiply(tmp[2], tr, out=q)
+        np.multiply(W[2], tr, out=tmp[3])
+        q *= tmp[3]
+        np.divide(Sigma[0], tr, out=tmp[3])
+        tmp[3] /= q
+        ok = positive and bool((tmp[3] > SINGULAR_RTOL).all())
+    if not ok:  # the exact test (and its message), on this block only
+        t = cost_terms(PairData(data.r[:, sl], data.rp[:, sl], data.V[:, sl], data.Vp[:, sl]), R, sl.start)
+        return t.J, gradient_left(t), information_left(t, 0.5 * (data.rp[:, sl] + t.s))
+    np.subtract(data.rp[:, sl], s, out=e)
+    la.matvec_into(W, e, p, tmp[0])
+    J = 0.5 * la.dot(p, e)
+    la.matvec_into(U, p, v, tmp[0])  # v = s + U p
+    v += s
+    g = la.cross_sum(p, v)
+    m = e  # e is dead: m = (r' + R r) / 2
+    np.add(data.rp[:, sl], s, out=m)
+    m *= 0.5
+    F = la.skew_congruence_sum(m, W, tmp)
+    return J, g, F
 
 
 def cost(data: PairData, R: np.ndarray) -> float:

@@ -88,13 +88,16 @@ class _Frame:
     def __init__(self, data: PairData, R0: np.ndarray):
         n = data.n
         self.R0 = R0
-        self.z = np.empty((6, n))
+        # one (18, N) allocation (as core.validation's stacks: huge pages
+        # where the OS offers them, a third of the page faults at N = 1e5)
+        buf = np.empty((18, n))
+        self.z, self.Vs, self.cc = buf[0:6], buf[6:12], buf[12:18]
         d, c = self.z[:3], self.z[3:]
         la.apply(R0, data.r, c)  # s = R0 r
         np.subtract(data.rp, c, out=d)  # d = r' - s (eq. 16)
         c += data.rp  # c = r' + s
-        self.Vs = la.apply(la.congruence_matrix(R0), data.V)
-        self.cc = la.outer6(c)
+        la.apply(la.congruence_matrix(R0), data.V, self.Vs)
+        la.outer6(c, self.cc)
 
 
 # Pairs per block of an iteration: the block's ~24 temporary rows stay in the
