@@ -47,7 +47,9 @@ from ._guard import (
 )
 from ..core.validation import PairData
 from ..core.rotation import skew
-from .whitening import commutator_right, commutator_right_dense, cross_columns_matrix, whiten, whiten_dense
+from .whitening import (
+    commutator_right, commutator_right_dense, cross_columns_matrix, rotated_residuals, whiten, whiten_dense,
+)
 
 __all__ = ["PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor"]
 
@@ -77,17 +79,11 @@ class PosePairsModel:
     def whitened(self, R, t, jacobian, sl: slice = slice(None), offset: int = 0, arena=la.FRESH):
         """z (3, B) and dz/dxi (6, 3, B) of the pairs ``sl`` (all by default);
         from ``arena`` (valid until its next block) when given."""
-        d = self.data
-        arena.block()
-        r = d.r[:, sl]
-        B = r.shape[1]
-        s = la.apply(R, r, arena.take(3, B))
-        U = la.apply(la.congruence_matrix(R), d.V[:, sl], arena.take(6, B))
-        Sigma = np.add(d.Vp[:, sl], U, out=arena.take(6, B))  # eq. (14), rotation form
-        e = np.subtract(d.rp[:, sl], s, out=arena.take(3, B))
+        r, s, U, Sigma, e = rotated_residuals(self.data, R, sl, arena)  # eq. (13)-(14), rotation form
         e -= t[:, None]  # eq. (13) with translation
         if not jacobian:
             return whiten(e, Sigma, None, None, offset, arena)
+        B = r.shape[1]
         e_D_xi = arena.take(6, 3, B)
         la.apply(cross_columns_matrix(R), r, e_D_xi[:3].reshape(9, B))  # [s]x R = R [r]x
         e_D_xi[3:] = -R.T[:, :, None]  # e_D_xi[3 + j] = -R_j

@@ -36,7 +36,9 @@ from ._guard import (
 )
 from ..core.validation import PairData
 from ..core.rotation import skew
-from .whitening import commutator_right, commutator_right_dense, cross_columns_matrix, whiten, whiten_dense
+from .whitening import (
+    commutator_right, commutator_right_dense, cross_columns_matrix, rotated_residuals, whiten, whiten_dense,
+)
 
 __all__ = ["PointPairFactor", "PointSetFactor"]
 
@@ -54,16 +56,10 @@ class RotationPairsModel:
     def whitened(self, R: np.ndarray, jacobian: bool, sl: slice = slice(None), offset: int = 0, arena=la.FRESH):
         """z (3, B) and dz/d (3, 3, B) of the pairs ``sl`` (all by default);
         from ``arena`` (valid until its next block) when given."""
-        d = self.data
-        arena.block()
-        r = d.r[:, sl]
-        B = r.shape[1]
-        s = la.apply(R, r, arena.take(3, B))
-        U = la.apply(la.congruence_matrix(R), d.V[:, sl], arena.take(6, B))
-        Sigma = np.add(d.Vp[:, sl], U, out=arena.take(6, B))  # eq. (14), rotation form
-        e = np.subtract(d.rp[:, sl], s, out=arena.take(3, B))  # eq. (13), rotation form
+        r, s, U, Sigma, e = rotated_residuals(self.data, R, sl, arena)  # eq. (13)-(14), rotation form
         if not jacobian:
             return whiten(e, Sigma, None, None, offset, arena)
+        B = r.shape[1]
         e_D_d = la.apply(cross_columns_matrix(R), r, arena.take(9, B)).reshape(3, 3, B)  # [s]x R = R [r]x
         Sigma_D_d = commutator_right(U, R, arena)
         return whiten(e, Sigma, e_D_d, Sigma_D_d, offset, arena)

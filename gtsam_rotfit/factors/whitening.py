@@ -195,6 +195,22 @@ def cross_columns_matrix(R: np.ndarray) -> np.ndarray:
     return (R @ _MINUS_SKEW_BASIS).reshape(9, 3)
 
 
+def rotated_residuals(data, R: np.ndarray, sl: slice, arena=la.FRESH):
+    """The terms of one rotation shared by the one-key factors, for the
+    pairs ``sl`` of ``data`` (PairData): (r, s, U, Sigma, e) with s = R r,
+    U = R V0 R^T, Sigma = V0' + U (eq. 14, rotation form) and e = r' - s
+    (eq. 13, rotation form), from ``arena`` when given (its block started
+    here)."""
+    arena.block()
+    r = data.r[:, sl]
+    B = r.shape[1]
+    s = la.apply(R, r, arena.take(3, B))
+    U = la.apply(la.congruence_matrix(R), data.V[:, sl], arena.take(6, B))
+    Sigma = np.add(data.Vp[:, sl], U, out=arena.take(6, B))
+    e = np.subtract(data.rp[:, sl], s, out=arena.take(3, B))
+    return r, s, U, Sigma, e
+
+
 def whiten(e: np.ndarray, Sigma: np.ndarray, e_D_x: np.ndarray | None, Sigma_D_x: np.ndarray | None,
            offset: int = 0, arena=la.FRESH):
     """Whitened residuals and their exact Jacobians.
