@@ -229,29 +229,40 @@ def test_the_polish_takes_j_from_linearizations_only_where_that_is_the_error(pos
 def test_arena_reuses_its_buffer_and_gives_nested_use_fresh_arrays():
     """core.linalg.Arena: views of one buffer after the first evaluation
     (nothing allocated), sized by the largest block; a nested (or concurrent)
-    use of the same arena gets fresh arrays, so it cannot overwrite the
-    outer use's views."""
-    from gtsam_rotfit.core.linalg import Arena
+    lease of the same arena gets fresh arrays, so it cannot overwrite the
+    outer lease's views; after either, and after an exception inside a lease,
+    the arena is free and reused again."""
+    from gtsam_rotfit.core.linalg import FRESH, Arena
 
     arena = Arena()
     for _ in range(2):
-        with arena as a:
+        with arena.lease() as a:
             for size in (5, 7, 3):  # blocks of different sizes
                 a.block()
                 x, y = a.take(2, size), a.take(size)
                 x[:] = 1.0
                 y[:] = 2.0
-    with arena as a:
-        a.block()
-        x = a.take(2, 7)
-        assert np.shares_memory(x, a._buf)
-        x[:] = 3.0
-        with arena as inner:
-            inner.block()
-            y = inner.take(2, 7)
-            assert not np.shares_memory(y, arena._buf)
-            y[:] = 4.0
-        assert (x == 3.0).all()
+    for _ in range(2):  # the nested lease leaves the arena usable
+        with arena.lease() as a:
+            assert a is arena
+            a.block()
+            x = a.take(2, 7)
+            assert np.shares_memory(x, arena._buf)
+            x[:] = 3.0
+            with arena.lease() as inner:
+                assert inner is FRESH
+                inner.block()
+                y = inner.take(2, 7)
+                assert not np.shares_memory(y, arena._buf)
+                y[:] = 4.0
+            assert (x == 3.0).all()
+    with pytest.raises(ZeroDivisionError):
+        with arena.lease() as a:
+            a.block()
+            a.take(3)
+            raise ZeroDivisionError
+    with arena.lease() as a:
+        assert a is arena
 
 
 @pytest.mark.parametrize("pose", [False, True])
@@ -280,7 +291,7 @@ def test_compressed_evaluation_in_the_arena_equals_fresh_arrays(pose):
     ev = (lambda arena: model.whitened(R, t, True, sl, sl.start, arena)) if pose else \
         (lambda arena: model.whitened(R, True, sl, sl.start, arena))
     z0, J0 = ev(FRESH)
-    with model._arena as arena:
+    with model._arena.lease() as arena:
         z1, J1 = ev(arena)
         assert np.shares_memory(J1, arena._buf)  # the arena has grown by the linearizations above
         np.testing.assert_array_equal(z1, z0)

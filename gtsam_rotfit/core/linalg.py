@@ -10,6 +10,9 @@ element-wise op vs 40 ms for ``inv`` at N = 1e5).
 
 from __future__ import annotations
 
+import contextlib
+import threading
+
 import numpy as np
 
 # (row, col) of each of the 6 stored components
@@ -420,54 +423,62 @@ class Arena:
     """Scratch memory reused by the blocks of repeated evaluations (a
     factor's linearizations): :meth:`take` hands out views of one buffer,
     in order, and :meth:`block` starts a block (the previous block's views
-    are dead then). The buffer keeps the largest block's size, so after the
-    first evaluation nothing is allocated: fresh arrays of a few hundred kB
-    each cost their page faults on every call once the process's heap is
-    trimmed between calls, 2-3x the arithmetic (measured: one 3334-pair
-    block of the pose factor's Jacobian 1146 us with fresh arrays, ~420 us
-    in reused ones). Used as a context manager: nested or concurrent use of
-    one arena (the same factor in two graphs linearized at once) gets fresh
-    arrays instead (``take`` then allocates)."""
+    are dead then). The buffer takes the largest block's size after the
+    first evaluation, and from the second on nothing is allocated: fresh
+    arrays of a few hundred kB each cost their page faults on every call
+    once the process's heap is trimmed between calls, 2-3x the arithmetic
+    (measured: one 3334-pair block of the pose factor's Jacobian 1146 us
+    with fresh arrays, ~420 us in reused ones).
+
+    An evaluation takes the arena by :meth:`lease` (``with arena.lease() as
+    a``); a nested or concurrent lease of the same arena (the same factor in
+    two graphs linearized at once) gets :data:`FRESH` instead, whose arrays
+    are fresh, so no two evaluations share its buffer."""
 
     def __init__(self):
         self._buf = np.empty(0)
         self._used = 0
         self._high = 0
         self._busy = False
-        self._active = False
+        self._lock = threading.Lock()
 
-    def __enter__(self):
-        self._active = not self._busy
-        self._busy = True
-        return self
-
-    def __exit__(self, *exc):
-        if self._active:
-            self._busy = self._active = False
+    @contextlib.contextmanager
+    def lease(self):
+        """This arena for one evaluation, or FRESH while it is leased."""
+        with self._lock:
+            mine = not self._busy
+            self._busy = True
+        if not mine:
+            yield FRESH
+            return
+        try:
+            self._used = 0
+            yield self
+        finally:
             self._high = max(self._high, self._used)
             self._used = 0
             if self._high > self._buf.size:
                 self._buf = np.empty(self._high)
-        return False
+            with self._lock:
+                self._busy = False
 
     def block(self) -> None:
         """Start a block: earlier views may be overwritten from here on. (The
         buffer grows only between evaluations: within one, the blocks' fresh
         arrays recycle each other's memory, and a factor linearized once, as
         fit_pose's verification, allocates nothing more than before.)"""
-        if self._active:
-            self._high = max(self._high, self._used)
-            self._used = 0
+        self._high = max(self._high, self._used)
+        self._used = 0
 
     def take(self, *shape: int) -> np.ndarray:
         """An uninitialized float64 array of ``shape`` (a view of the buffer
-        while it has room and the arena is active, else a fresh one)."""
+        while it has room, else a fresh one)."""
         size = 1
         for k in shape:
             size *= k
         start = self._used
         self._used += size
-        if not self._active or self._used > self._buf.size:
+        if self._used > self._buf.size:
             return np.empty(shape)
         return self._buf[start:self._used].reshape(shape)
 
@@ -483,4 +494,3 @@ class _Fresh:
 
 
 FRESH = _Fresh()
-

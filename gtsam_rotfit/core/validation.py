@@ -42,6 +42,12 @@ def points_rows(x, name: str, n: int | None = None, out: np.ndarray | None = Non
     """:func:`as_points` in the internal layout: a (3, N) float64 copy (one
     blockwise transposing copy of the input, then one finiteness pass), into
     ``out`` (3, N) when given."""
+    return _finite_rows(_point_array(x, name, n), name, out)
+
+
+def _point_array(x, name: str, n: int | None = None) -> np.ndarray:
+    """``x`` as a float64 (N, 3) array (no copy where it is one), with the
+    messages for anything else."""
     if x is None:
         raise ValueError(f"Expected `{name}` to be a numeric array of shape (N, 3), got None")
     try:
@@ -52,6 +58,12 @@ def points_rows(x, name: str, n: int | None = None, out: np.ndarray | None = Non
         raise ValueError(f"Expected `{name}` to have shape (N, 3), got {shape_of(a)}")
     if n is not None and a.shape[0] != n:
         raise ValueError(f"Expected `{name}` to have shape ({n}, 3) to match `r`, got {shape_of(a)}")
+    return a
+
+
+def _finite_rows(a: np.ndarray, name: str, out: np.ndarray | None = None) -> np.ndarray:
+    """The (N, 3) array ``a`` transposed into (3, N) (``out`` when given),
+    checked finite."""
     P = la.transposed(a, out)
     if not np.isfinite(P).all():
         i = int(np.argmin(np.isfinite(P).all(axis=0)))
@@ -240,18 +252,6 @@ class PairData:
         return self.r.shape[1]
 
 
-def _n_rows(x, name: str) -> int:
-    """The number of rows N of the (N, 3) points ``x``, with the messages of
-    :func:`points_rows` for input that has none."""
-    try:
-        shape = np.shape(x) if x is not None else None
-    except ValueError:  # ragged nested sequences
-        shape = None
-    if shape is not None and len(shape) == 2 and shape[1] == 3:
-        return int(shape[0])
-    return points_rows(x, name).shape[1]  # raises with the message for this input
-
-
 def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geometry: bool = True) -> PairData:
     """Validate the common inputs of every estimator.
 
@@ -264,13 +264,14 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
     DegenerateGeometryError
         When all points lie on one line through the origin.
     """
-    n = _n_rows(r, "r")
+    a = _point_array(r, "r")
+    n = a.shape[0]
     # The four stacks in one (18, N) allocation: numpy backs arrays of 4 MB
     # and more with transparent huge pages where the OS offers them (Linux),
     # one page fault per 2 MB instead of 512; at N = 1e5 the fresh pages of
     # four separate stacks cost ~3 ms, as much as their checks.
     out = np.empty((18, n))
-    r = points_rows(r, "r", out=out[0:3])
+    r = _finite_rows(a, "r", out[0:3])
     rp = points_rows(r_prime, "r_prime", n, out=out[3:6])
     if n < min_points:
         raise ValueError(f"Expected at least {min_points} point pairs, got {n}")

@@ -171,20 +171,23 @@ def _polish(graph, values, floor_of, trust: float = 0.0):
     # step, not two); robust kernels: J from the graph (its linearization is
     # reweighted)
     exact = _linear_error_is_exact(graph)
-    J0 = linear_error(gfg, values) if exact else graph.error(values)
+    J0 = linear_error(gfg, values) if exact else None
     while np.isfinite(s) and s > max(_POLISH_TOL, _FLOOR_FACTOR * floor) and steps < _MAX_POLISH:
         cand = values.retract(delta)
+        lin = None
         if exact:
-            s1, delta1, gfg1 = _stationarity(graph, cand)
-            J1 = linear_error(gfg1, cand)
-        else:
-            J1 = graph.error(cand)
+            try:
+                lin = _stationarity(graph, cand)
+            except (RuntimeError, ValueError, ArithmeticError):
+                lin = None  # (e.g. a non-finite Jacobian there) judged by its error alone, as below
+        J0 = graph.error(values) if J0 is None else J0  # (the accepted candidate's J from the last step)
+        J1 = linear_error(lin[2], cand) if lin is not None else graph.error(cand)
         # accept a decrease, or a change within the round-off of J (at least
         # a few ulps of each of its positive terms), or a step below `trust`
         if not (J1 <= J0 + max(_FLOOR_FACTOR * J_slack, 1e-13 * abs(J0)) or s <= trust):
             break
         values, steps, J0 = cand, steps + 1, J1
-        s, delta, gfg = (s1, delta1, gfg1) if exact else _stationarity(graph, values)
+        s, delta, gfg = lin if lin is not None else _stationarity(graph, values)
         # (the floor is not re-evaluated: the polish moves LM's converged
         # result by a tiny fraction of a standard deviation, which changes
         # the floor by as little, relatively)

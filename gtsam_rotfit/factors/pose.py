@@ -92,7 +92,7 @@ class PosePairsModel:
     def evaluate(self, states, jacobian):
         ((R, t),) = states
         if self.compressed:
-            with self._arena as arena:
+            with self._arena.lease() as arena:
                 zv, res_D_T = compress(lambda sl, jac, o: self.whitened(R, t, jac, sl, o, arena), self.data.n,
                                        self.sqrt_w, 6, jacobian)
         else:

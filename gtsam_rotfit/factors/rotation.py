@@ -67,7 +67,7 @@ class RotationPairsModel:
     def evaluate(self, states, jacobian: bool):
         (R,) = states
         if self.compressed:
-            with self._arena as arena:
+            with self._arena.lease() as arena:
                 zv, res_D_R = compress(lambda sl, jac, o: self.whitened(R, jac, sl, o, arena), self.data.n,
                                        self.sqrt_w, 3, jacobian)
         else:
