@@ -296,3 +296,42 @@ def test_compressed_evaluation_in_the_arena_equals_fresh_arrays(pose):
         assert np.shares_memory(J1, arena._buf)  # the arena has grown by the linearizations above
         np.testing.assert_array_equal(z1, z0)
         np.testing.assert_array_equal(J1, J0)
+
+
+@pytest.mark.parametrize("compressed", [False, True])
+def test_factors_reuse_their_last_evaluation_at_the_same_state_only(compressed):
+    """factors._guard.GuardedFactor keeps its last evaluation: a second
+    linearization at the same state does not evaluate the model again, nor
+    does an error there after a linearization when the residual is the same
+    either way (full rows); the compressed rows' error-only residual
+    (0, ..., |z|) differs from the linearization's [d; rho], so there the
+    model is evaluated again. Every answer equals a fresh factor's to the
+    bit, and a different state is evaluated anew."""
+    args, x = _problem(False, 300)
+    f = PointSetFactor(KEY, *args, compressed=compressed)
+    calls = []
+    real = f._model.evaluate
+
+    def counting(states, jacobian):
+        calls.append(jacobian)
+        return real(states, jacobian)
+
+    f._model.evaluate = counting
+    g = gtsam.NonlinearFactorGraph()
+    g.add(f)
+    fresh = gtsam.NonlinearFactorGraph()
+    fresh.add(PointSetFactor(KEY, *args, compressed=compressed))
+    v = _values(x)
+    A1, b1 = g.linearize(v).jacobian()
+    A2, b2 = g.linearize(v).jacobian()
+    assert calls == [True]
+    A0, b0 = fresh.linearize(v).jacobian()
+    np.testing.assert_array_equal(A1, A0)
+    np.testing.assert_array_equal(b1, b0)
+    np.testing.assert_array_equal(A2, A0)
+    e = g.error(v)
+    assert e == fresh.error(v)
+    assert calls == ([True, False] if compressed else [True])
+    v2 = _values(x.retract(np.array([1e-6, 0.0, 0.0])))
+    assert g.error(v2) == fresh.error(v2)
+    assert calls[-1] is False and len(calls) == (3 if compressed else 2)

@@ -268,6 +268,16 @@ def _weighted(zs, sqrt_w):
     return z * sqrt_w, (None if z_D_x is None else z_D_x * sqrt_w)
 
 
+def _states_key(states) -> bytes:
+    """The exact value of the fetched states (rotation matrices, (R, t)
+    pairs) as bytes: equal keys, equal inputs to the model."""
+    parts = []
+    for st in states:
+        for a in (st if isinstance(st, tuple) else (st,)):
+            parts.append(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    return b"".join(parts)
+
+
 class GuardedFactor(gtsam.CustomFactor):
     """A CustomFactor whose residual comes from a numpy model.
 
@@ -280,15 +290,33 @@ class GuardedFactor(gtsam.CustomFactor):
         keys = [int(k) for k in keys]
         m = int(model.dim)
         dims = tuple(int(d) for d in dims)
+        # The last evaluation, (states' bytes, residual, Jacobians or None):
+        # the model is a pure function of the states, and GTSAM asks for the
+        # same point twice in a row (LM's first linearization at the start
+        # that fit's solver check has just linearized, an error after a
+        # linearization there). A residual computed with the Jacobians serves
+        # an error-only call only where the model's residual is the same
+        # either way (not the compressed rows: [d; rho] against (0, |z|)).
+        same_residual = not getattr(model, "compressed", False)
+        memo = [None]
 
         def error_func(this, values, H):
             states = [fetch(values, k, owner) for fetch, k in zip(fetchers, keys)]
-            z, Js = model.evaluate(states, H is not None)
-            z = check_output(z, m, owner)
+            key = _states_key(states)
+            last = memo[0]  # (one read: a concurrent evaluation replaces the whole entry)
+            if last is not None and last[0] == key and (
+                    (H is None and (same_residual or last[2] is None)) or (H is not None and last[2] is not None)):
+                z, checked = last[1], last[2]
+            else:
+                z, Js = model.evaluate(states, H is not None)
+                z = check_output(z, m, owner)
+                checked = None
+                if H is not None:
+                    if len(Js) != len(keys) or len(H) != len(keys):
+                        raise RuntimeError(f"internal error in {owner}: {len(Js)} Jacobians for {len(keys)} keys")
+                    checked = [check_jacobian(J, m, d, owner, i) for i, (J, d) in enumerate(zip(Js, dims))]
+                memo[0] = (key, z, checked)
             if H is not None:
-                if len(Js) != len(keys) or len(H) != len(keys):
-                    raise RuntimeError(f"internal error in {owner}: {len(Js)} Jacobians for {len(keys)} keys")
-                checked = [check_jacobian(J, m, d, owner, i) for i, (J, d) in enumerate(zip(Js, dims))]
                 for i, J in enumerate(checked):
                     H[i] = J
             return z
