@@ -224,3 +224,25 @@ def test_covariance_fast_path_decides_and_words_as_the_exact_tests():
         fast, _ = outcome(lambda: as_covariances(block, "cov", len(block)))
         exact, _ = outcome(lambda: _covariance_exact(block.reshape(-1, 9), "cov", np.arange(len(block))))
         assert fast == exact != "ok"
+
+
+@pytest.mark.parametrize("scale", [1e-150, 1e-60, 1.0, 1e60, 1e150])
+def test_collinearity_decision_does_not_depend_on_the_scale(scale):
+    """core.validation.check_not_collinear screens from the scatter P P^T
+    itself where its trace stays between 1e-200 and 1e200, else from the
+    scaled points: at every scale, points off a line by 1e-6 of their extent
+    pass, and points off it by 1e-13 (below COLLINEAR_RTOL = 1e-10 of the
+    singular values) are collinear, with the line's axis."""
+    from gtsam_rotfit.core.validation import check_not_collinear
+
+    rng = np.random.default_rng(5)
+    u = np.array([1.0, 2.0, 2.0]) / 3.0
+    s = rng.uniform(-1, 1, 40)
+    for off, collinear in ((1e-6, False), (1e-13, True)):
+        P = scale * (np.outer(u, s) + off * rng.normal(size=(3, 40)))
+        if collinear:
+            with pytest.raises(gr.DegenerateGeometryError) as exc:
+                check_not_collinear(P, centred=True)
+            assert abs(abs(exc.value.axis @ u) - 1.0) < 1e-9
+        else:
+            check_not_collinear(P, centred=True)

@@ -326,6 +326,16 @@ def check_not_collinear(P: np.ndarray, centred: bool = False, name: str | None =
     The 3x3 scatter P P^T screens cheaply; only when it is nearly rank one
     (its eigenvalues carry errors ~eps s_max^2, so they cannot resolve ratios
     below ~1e-8 of the singular values) is the SVD of P computed."""
+    if P.size:
+        # the screen below from the scatter itself, without the two passes
+        # for max |P|, where its trace can neither over- nor underflow
+        # (entries between ~1e-100 and ~1e100, as the scaled test's)
+        G = la.gram(P, P)
+        tr = float(G[0, 0] + G[1, 1] + G[2, 2])
+        if 1e-200 < tr < 1e200:
+            (xx, xy, xz), (_, yy, yz), (_, _, zz) = (G / tr).tolist()
+            if xx * yy - xy * xy + xx * zz - xz * xz + yy * zz - yz * yz > 3e-10:
+                return
     m = max(float(P.max()), -float(P.min())) if P.size else 0.0
     if m > 0:
         # a relative test: P P^T / m^2, from the scatter of P itself where that
