@@ -28,7 +28,7 @@ from ..core import linalg as la
 from ..core.validation import PairData
 from .cost import DENSE_INFO_RTOL, FACTOR_INFO_RTOL, far_from_origin
 
-__all__ = ["FLOOR_FACTOR", "roundoff_floor", "residual_roundoff_bound", "step_floor"]
+__all__ = ["FLOOR_FACTOR", "roundoff_floor", "residual_roundoff_bound", "step_floor", "step_floor_from"]
 
 # The floor is an RMS value; the step's round-off is a sum of many terms, so
 # nearly Gaussian: 10 RMS is never exceeded in practice (and covers the unit
@@ -138,8 +138,16 @@ def step_floor(data: PairData, R: np.ndarray, t=None, weights=None) -> tuple[flo
     :func:`roundoff_floor`, or for a rotation :func:`residual_roundoff_bound`
     where larger. Returns (that step, the round-off bound of J)."""
     floor, J_slack = roundoff_floor(data, R, t, weights)
-    bound = residual_roundoff_bound(data, R) if t is None else 0.0
-    return max(FLOOR_FACTOR * floor, bound), J_slack
+    return step_floor_from(data, R, floor, pose=t is not None), J_slack
+
+
+def step_floor_from(data: PairData, R: np.ndarray, floor: float, pose: bool) -> float:
+    """:func:`step_floor`'s step from an already evaluated
+    :func:`roundoff_floor` (e.g. with a robust option's weights):
+    FLOOR_FACTOR times it, or for a rotation :func:`residual_roundoff_bound`
+    where larger."""
+    bound = 0.0 if pose else residual_roundoff_bound(data, R)
+    return max(FLOOR_FACTOR * floor, bound)
 
 
 def _lam_max(S: np.ndarray) -> np.ndarray:

@@ -257,6 +257,20 @@ def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bo
     return r, A
 
 
+def set_rows(model, whitened, dim: int, jacobian: bool):
+    """The residual rows and Jacobian of a set model over N pairs: compressed
+    (:func:`compress`, the blocks' arrays from the model's arena) when
+    ``model.compressed``, else the 3N whitened rows (:func:`flatten`).
+    ``whitened(jacobian, sl, offset, arena)`` gives the model's (3, B)
+    residuals and (dim, 3, B) Jacobians of the pairs ``sl``."""
+    if model.compressed:
+        with model._arena.lease() as arena:
+            return compress(lambda sl, jac, o: whitened(jac, sl, o, arena), model.data.n, model.sqrt_w, dim,
+                            jacobian)
+    z, z_D_x = whitened(jacobian, slice(None), 0, la.FRESH)
+    return flatten(z, z_D_x, model.sqrt_w)
+
+
 def _blocks(n: int):
     return la.blocks(n, COMPRESS_BLOCK)
 

@@ -55,9 +55,9 @@ from ..core.results import PoseEstimate, RotationEstimate
 from ..core.rotation import matrix_to_quat, skew
 from ..core.validation import PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
 from ..estimators.cost import far_from_origin
-from ..estimators.roundoff import residual_roundoff_bound
+from ..estimators.roundoff import FLOOR_FACTOR, step_floor_from
 from .lm import (
-    LM, _FAR_POLISH_TRUST, _FLOOR_FACTOR, _KEY, _POLISH_TOL, STATIONARITY_TOL,
+    LM, _FAR_POLISH_TRUST, _KEY, _POLISH_TOL, STATIONARITY_TOL,
     _graph, _lm_params, _marginal, _optimize, default_lm_params, linear_error, roundoff_floor, stationarity,
 )
 from .pose import PosePointPairFactor, PosePointSetFactor
@@ -251,15 +251,15 @@ def _solve_with(problem: _Problem, x0, robust, lm: LM, min_pairs: int, at_optimu
             )
     # (for GNC, iters sums the inner solves and says nothing about the budget)
     hit_max = iters >= lm.params.getMaxIterations() and not isinstance(mode, GncTlsParams)
-    floor_tol = _FLOOR_FACTOR * floor
+    floor_tol = FLOOR_FACTOR * floor
     at_floor = np.isfinite(s) and _POLISH_TOL < s <= floor_tol
     notes.insert(0, f"LM: {iters} iterations{' (the maximum)' if hit_max else ''}, "
                     f"{steps} Gauss-Newton polish steps, remaining step {s:.2g} standard deviations"
                     + (f" (at the round-off floor {floor_tol:.2g} of these data: stopped there)" if at_floor else ""))
-    # (for a rotation far from the origin, residual_roundoff_bound bounds the
-    # step's round-off from the residuals' error, as FNS's Newton stop does)
-    far = 0.0 if problem.pose else residual_roundoff_bound(problem.data, problem.get(values).matrix())
-    tol = max(STATIONARITY_TOL, floor_tol, far)
+    # (the rule of FNS's Newton stop, estimators.roundoff.step_floor, from the
+    # floor already evaluated with this fit's weights)
+    R_est = problem.get(values).rotation() if problem.pose else problem.get(values)
+    tol = max(STATIONARITY_TOL, step_floor_from(problem.data, R_est.matrix(), floor, problem.pose))
     # (the linearization at the estimate has the error already, for the set
     # factor's unit noise model; a robust kernel's cost is not 0.5 |b|^2)
     J = linear_error(gfg, values) if gfg is not None and not robust_kernel else graph.error(values)

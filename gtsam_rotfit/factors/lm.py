@@ -32,7 +32,6 @@ STATIONARITY_TOL = 1e-6
 # or below the round-off floor, whichever is larger.
 _POLISH_TOL = 1e-10
 _MAX_POLISH = 20  # plain LS needs 1-2; IRLS (robust kernels) converges only linearly
-_FLOOR_FACTOR = FLOOR_FACTOR  # (estimators.roundoff: 10 RMS of the floor)
 _KEY = gtsam.symbol("x", 0)
 
 
@@ -172,7 +171,7 @@ def _polish(graph, values, floor_of, trust: float = 0.0):
     # reweighted)
     exact = _linear_error_is_exact(graph)
     J0 = linear_error(gfg, values) if exact else None
-    while np.isfinite(s) and s > max(_POLISH_TOL, _FLOOR_FACTOR * floor) and steps < _MAX_POLISH:
+    while np.isfinite(s) and s > max(_POLISH_TOL, FLOOR_FACTOR * floor) and steps < _MAX_POLISH:
         cand = values.retract(delta)
         lin = None
         if exact:
@@ -184,7 +183,7 @@ def _polish(graph, values, floor_of, trust: float = 0.0):
         J1 = linear_error(lin[2], cand) if lin is not None else graph.error(cand)
         # accept a decrease, or a change within the round-off of J (at least
         # a few ulps of each of its positive terms), or a step below `trust`
-        if not (J1 <= J0 + max(_FLOOR_FACTOR * J_slack, 1e-13 * abs(J0)) or s <= trust):
+        if not (J1 <= J0 + max(FLOOR_FACTOR * J_slack, 1e-13 * abs(J0)) or s <= trust):
             break
         values, steps, J0 = cand, steps + 1, J1
         s, delta, gfg = lin if lin is not None else _stationarity(graph, values)
@@ -244,7 +243,7 @@ def _optimize(graph, initial_value, lm: LM, floor_of, trust: float = 0.0, at_opt
         # (the round-off floor only matters above STATIONARITY_TOL: not
         # evaluated below it, and reported as 0 there)
         floor = 0.0 if s <= STATIONARITY_TOL else floor_of(values)[0]
-        if s <= max(STATIONARITY_TOL, _FLOOR_FACTOR * floor):
+        if s <= max(STATIONARITY_TOL, FLOOR_FACTOR * floor):
             return values, 0, s, 0, floor, gfg
     values, iters = lm.run(graph, initial_value)
     if iters >= lm.params.getMaxIterations():  # respect the iteration budget: no polish

@@ -42,7 +42,7 @@ import numpy as np
 
 from ..core import linalg as la
 from ._guard import (
-    GuardedFactor, SetFactorMixin, check_key, check_weights, compress, flatten, pair_inputs, pose3_at, set_inputs,
+    GuardedFactor, SetFactorMixin, check_key, check_weights, flatten, pair_inputs, pose3_at, set_inputs, set_rows,
     unit_or_robust_noise,
 )
 from ..core.validation import PairData
@@ -91,13 +91,7 @@ class PosePairsModel:
 
     def evaluate(self, states, jacobian):
         ((R, t),) = states
-        if self.compressed:
-            with self._arena.lease() as arena:
-                zv, res_D_T = compress(lambda sl, jac, o: self.whitened(R, t, jac, sl, o, arena), self.data.n,
-                                       self.sqrt_w, 6, jacobian)
-        else:
-            z, z_D_xi = self.whitened(R, t, jacobian)
-            zv, res_D_T = flatten(z, z_D_xi, self.sqrt_w)
+        zv, res_D_T = set_rows(self, lambda jac, sl, o, arena: self.whitened(R, t, jac, sl, o, arena), 6, jacobian)
         return zv, ([res_D_T] if jacobian else None)
 
     def pair_errors(self, R, t):

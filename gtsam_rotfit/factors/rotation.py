@@ -31,7 +31,7 @@ import numpy as np
 
 from ..core import linalg as la
 from ._guard import (
-    GuardedFactor, SetFactorMixin, check_key, check_weights, compress, flatten, pair_inputs, rot3_at, set_inputs,
+    GuardedFactor, SetFactorMixin, check_key, check_weights, pair_inputs, rot3_at, set_inputs, set_rows,
     unit_or_robust_noise,
 )
 from ..core.validation import PairData
@@ -66,13 +66,7 @@ class RotationPairsModel:
 
     def evaluate(self, states, jacobian: bool):
         (R,) = states
-        if self.compressed:
-            with self._arena.lease() as arena:
-                zv, res_D_R = compress(lambda sl, jac, o: self.whitened(R, jac, sl, o, arena), self.data.n,
-                                       self.sqrt_w, 3, jacobian)
-        else:
-            z, z_D_d = self.whitened(R, jacobian)
-            zv, res_D_R = flatten(z, z_D_d, self.sqrt_w)
+        zv, res_D_R = set_rows(self, lambda jac, sl, o, arena: self.whitened(R, jac, sl, o, arena), 3, jacobian)
         return zv, ([res_D_R] if jacobian else None)
 
     def pair_errors(self, R) -> np.ndarray:
