@@ -37,7 +37,7 @@ from ..core.results import RotationEstimate
 from ..core.rotation import quat_to_matrix, skew
 from ..core.validation import PairData, validate_pairs
 from .iteration import Iteration, IterationOutcome, check_params, initial_rotation, run
-from .quaternion_form import moment
+from .quaternion_form import V_maps, moment
 from .renormalization import RENORMALIZATION
 
 __all__ = ["fns", "fns_from_data", "fns_iterations"]
@@ -143,32 +143,18 @@ def fns_iterations(data: PairData, R0: np.ndarray, tol: float, max_iter: int) ->
     return IterationOutcome(quat_to_matrix(q) @ f.R0, J_best, max_iter, "max_iter")
 
 
-def _quaternion_basis(sign: float) -> np.ndarray:
-    """E_0 = I, E_k = sign [e_k]x: A(q) = q0 I + sign [q_l]x = sum_a q_a E_a, (4, 3, 3)."""
-    return np.stack([np.eye(3)] + [sign * skew(e) for e in np.eye(3)])
-
-
-def _congruence_of_quaternion(sign: float) -> np.ndarray:
-    """(16, 36): row (a, b) the 6x6 map S -> Sym(E_a S E_b^T) of
-    :func:`_quaternion_basis`; the congruence map of A(q) is bilinear in q,
-    sum_ab q_a q_b of these (la.congruence_matrix(A, B) is bilinear)."""
-    E = _quaternion_basis(sign)
-    return np.stack([la.congruence_matrix(Ea, Eb).ravel() for Ea in E for Eb in E])
-
-
-_CONGRUENCE_A = _congruence_of_quaternion(-1.0)  # A = q0 I - [q_l]x
-_CONGRUENCE_B = _congruence_of_quaternion(1.0)  # B = q0 I + [q_l]x
 # X(q) = [q0 I, -[q_l]x] (3x6), linear in q: (4, 18)
-_X_OF_Q = np.stack([np.hstack([Ea, np.zeros((3, 3))]) if a == 0 else np.hstack([np.zeros((3, 3)), Ea])
-                    for a, Ea in enumerate(_quaternion_basis(-1.0))]).reshape(4, 18)
+_X_OF_Q = np.concatenate([np.hstack([np.eye(3), np.zeros((3, 3))])[None]]
+                         + [np.hstack([np.zeros((3, 3)), -skew(e)])[None] for e in np.eye(3)]).reshape(4, 18)
 
 
 def _maps(q: np.ndarray):
-    """The 6x6 maps of eq. (14) for V0' and V0[s] (congruences by A = q0 I -
-    [q_l]x and B = q0 I + [q_l]x) and the 3x6 map z -> X_a q, from the
-    quaternion by three small products (no 3x3 algebra per iteration)."""
-    qq = np.outer(q, q).ravel()
-    return (qq @ _CONGRUENCE_A).reshape(6, 6), (qq @ _CONGRUENCE_B).reshape(6, 6), (q @ _X_OF_Q).reshape(3, 6)
+    """The 6x6 maps of eq. (14) for V0' and V0[s] (the congruences by
+    A = q0 I - [q_l]x and B = q0 I + [q_l]x: the sum and difference of
+    :func:`.quaternion_form.V_maps`) and the 3x6 map z -> X_a q, from the
+    quaternion by small products (no 3x3 algebra per iteration)."""
+    T_plus, T_minus = V_maps(q)
+    return T_plus + T_minus, T_plus - T_minus, (q @ _X_OF_Q).reshape(3, 6)
 
 
 def _block_weights(data: PairData, f: _Frame, maps, sl: slice, b: np.ndarray):

@@ -50,10 +50,18 @@ def V_of_q(a: Anchored, q: np.ndarray) -> np.ndarray:
     q0^2 Vplus - 2 q0 S[[q_l]x Vminus] + [q_l]x Vplus [q_l]x^T.
     The coefficients are the same for every pair, so each term is one
     (6, 6) @ (6, N) product."""
-    qq = np.outer(q, q).ravel()
-    out = la.apply((qq @ _T_PLUS).reshape(6, 6), a.Vplus)
-    out += la.apply((qq @ _T_MINUS).reshape(6, 6), a.Vminus)
+    T_plus, T_minus = V_maps(q)
+    out = la.apply(T_plus, a.Vplus)
+    out += la.apply(T_minus, a.Vminus)
     return out
+
+
+def V_maps(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 6x6 maps of :func:`V_of_q` on Vplus and Vminus, from the quaternion
+    by two small products (they are quadratic in q). On V0' and V0[s]
+    themselves the maps are their sum and difference."""
+    qq = np.outer(q, q).ravel()
+    return (qq @ _T_PLUS).reshape(6, 6), (qq @ _T_MINUS).reshape(6, 6)
 
 
 def _probe_V_maps():
