@@ -351,3 +351,22 @@ def test_singular_summed_covariance_at_the_estimate_is_an_error():
     Vp = np.broadcast_to(np.diag([0.0, 1e-4, 1e-4]), (20, 3, 3))
     with pytest.raises(ValueError, match="singular"):
         pose_ml(X, X @ R.T + 1.0, V, Vp)
+    # fit_pose: its numpy start leaves the test at the estimate to the
+    # factor's whitening there (the same Sigma_a), which names the pair
+    with pytest.raises(ValueError, match="singular one at pair index 0"):
+        gr.fit_pose(X, X @ R.T + 1.0, V, Vp)
+
+
+def test_fit_pose_start_reports_a_singular_pair_as_a_value_error(monkeypatch):
+    """A pair singular during the start's Newton iteration reaches the
+    caller of fit_pose as a ValueError (not the estimator's private type)."""
+    def singular(*args, **kwargs):
+        raise pm._SingularPair("Expected V0[r'_a] + R V0[r_a] R^T to be positive definite, got a singular one")
+
+    monkeypatch.setattr(pm, "_newton", singular)
+    rng = np.random.default_rng(17)
+    X = rng.uniform(-1, 1, (20, 3))
+    V = np.broadcast_to(1e-4 * np.eye(3), (20, 3, 3))
+    with pytest.raises(ValueError, match="positive definite") as info:
+        gr.fit_pose(X, X + 1.0, V, V)
+    assert type(info.value) is ValueError

@@ -433,8 +433,17 @@ def pose_ml(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-10, max
 def solve_centred(centred: PairData, *, tol: float = 1e-10, max_iter: int = 100):
     """The exact ML pose of validated pairs already centred on their
     centroids (the collinearity check done): (R, t_c, converged) with
-    r'_a - c' = R (r_a - c) + t_c. For :func:`gtsam_rotfit.fit_pose`'s start."""
-    est = _solve(centred, np.zeros(3), np.zeros(3), _svd_start(centred), "svd", tol, max_iter, covariance=False)
+    r'_a - c' = R (r_a - c) + t_c. For :func:`gtsam_rotfit.fit_pose`'s start:
+    the condition-number test of the summed covariances at the estimate is
+    left to the factor, whose whitening
+    (:func:`gtsam_rotfit.factors.whitening.cholesky_inverse`) tests every
+    Sigma_a at that same rotation when GTSAM linearizes there. Raises
+    ValueError where a pair's summed covariance is singular during the
+    iteration."""
+    try:
+        est = _solve(centred, np.zeros(3), np.zeros(3), _svd_start(centred), "svd", tol, max_iter, covariance=False)
+    except _SingularPair as exc:
+        raise ValueError(str(exc)) from None
     return np.array(est.R), np.array(est.t), est.converged
 
 
@@ -453,7 +462,8 @@ def _solve(centred, c, cp, R0, how, tol, max_iter, covariance: bool = True) -> P
             R, terms, converged = R2, terms2, True
         else:
             terms = pose_terms(centred, R, ws)  # ws back at the first result
-    _raise_if_singular(centred.Vp + la.apply(la.congruence_matrix(R), centred.V, np.empty(centred.V.shape)))  # at the estimate
+    if covariance:  # at the estimate (solve_centred leaves this test to fit_pose's factor)
+        _raise_if_singular(centred.Vp + la.apply(la.congruence_matrix(R), centred.V, np.empty(centred.V.shape)))
     cov, note = _covariance(terms, ws, R, c) if covariance else (None, "")
     if note:
         notes.append(note)
