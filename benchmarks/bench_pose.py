@@ -27,7 +27,10 @@ without building its PointClouds):
   as ``registration_generalized_icp`` does internally but without its
   nearest-neighbour search (which would re-estimate the correspondences);
 - ``fns`` (rotation only) on the centred points against the straightforward
-  (N, 3, 3) einsum transcription ``einsum_fns.py`` (no validation, no guards).
+  (N, 3, 3) einsum transcription ``einsum_fns.py`` (no validation, no guards);
+- fns's input validation (``validate_pairs``) on the same pairs, with the
+  compiled pass (gtsam_rotfit/core/_fastcheck.c) where it is installed and
+  with the numpy tests alone, as a share of ``fns``.
 
 Accuracy: over ``--trials`` fresh noise draws (same true pose and points), the
 RMS rotation error (angle, rad) and translation error (m) of each pose
@@ -52,6 +55,7 @@ from scipy.spatial.transform import Rotation
 
 import gtsam_rotfit as gr
 from gtsam_rotfit import pose_ml
+from gtsam_rotfit.core import validation
 
 sys.path.insert(0, os.path.dirname(__file__))
 from einsum_fns import einsum_fns  # noqa: E402
@@ -201,6 +205,15 @@ def main(argv=None):
         row["fns_it"] = gr.fns(*c).iterations
         row["einsum"] = median_time(lambda: einsum_fns(*c), max(3, args.repeats // 2))
         row["dR einsum"] = angle(gr.fns(*c).R, einsum_fns(*c)[0])
+        # fns's input validation (validate_pairs, as fns calls it): the
+        # compiled pass where installed, and the numpy tests alone
+        row["validate"] = median_time(lambda: validation.validate_pairs(*c), args.repeats)
+        fused = validation.FUSED
+        try:
+            validation.FUSED = False
+            row["validate numpy"] = median_time(lambda: validation.validate_pairs(*c), args.repeats)
+        finally:
+            validation.FUSED = fused
         timing.append(row)
 
         kr, kt = kcr_pose(sc)
@@ -231,6 +244,13 @@ def main(argv=None):
             gi = f"{1e3 * row['gicp'][k]:9.2f} {row['gicp'][k] / pm:5.2f}" if "gicp" in row else f"{'-':>9} {'-':>5}"
             print(f"{row['N']:>7} {1e3 * pm:9.2f} {1e3 * row['fit_pose'][k]:9.2f} {row['fit_pose'][k] / pm:5.2f} {gi} "
                   f"{1e3 * row['fns'][k]:8.2f} {1e3 * row['einsum'][k]:8.2f} {row['einsum'][k] / row['fns'][k]:5.1f}")
+    compiled = "installed" if validation.FUSED else "NOT installed (no C compiler at install?): numpy both times"
+    print(f"\nValidation inside fns, wall (median ms; compiled pass {compiled}, used from "
+          f"{validation.FUSED_MIN_PAIRS} pairs on)")
+    print(f"{'N':>7} {'validate':>9} {'% fns':>6} {'numpy':>9} {'% fns':>6} {'x':>5}")
+    for row in timing:
+        f, vc, vn = row["fns"][0], row["validate"][0], row["validate numpy"][0]
+        print(f"{row['N']:>7} {1e3 * vc:9.3f} {100 * vc / f:6.1f} {1e3 * vn:9.3f} {100 * vn / f:6.1f} {vn / vc:5.1f}")
     print("\nIterations and agreement with pose_ml (rad)")
     for row in timing:
         gi = f", GICP {row['gicp_it']} (|dR| {row['dR gicp']:.1e})" if "gicp" in row else ""

@@ -1,4 +1,8 @@
-"""Bad input raises ValueError naming what was expected and what was given."""
+"""Bad input raises ValueError naming what was expected and what was given.
+
+Every test runs twice: with validate_pairs' numpy tests, and with its
+compiled pass (core/_fastcheck.c) from the first pair on (skipped where it
+is not installed); tests/test_validation_fused.py compares the two."""
 
 from __future__ import annotations
 
@@ -6,10 +10,23 @@ import numpy as np
 import pytest
 
 import gtsam_rotfit as gr
+from gtsam_rotfit.core import validation as validation_mod
 
 from helpers import make_problem
 
 FUNCS = [gr.fns, gr.renormalization, gr.svd_rotation]
+
+
+@pytest.fixture(autouse=True, params=["numpy", "compiled"])
+def validation_path(request, monkeypatch):
+    if request.param == "compiled":
+        if validation_mod._fastcheck is None:
+            pytest.skip("the compiled validation pass (gtsam_rotfit/core/_fastcheck.c) is not built")
+        monkeypatch.setattr(validation_mod, "FUSED", True)
+        monkeypatch.setattr(validation_mod, "FUSED_MIN_PAIRS", 0)
+    else:
+        monkeypatch.setattr(validation_mod, "FUSED", False)
+    return request.param
 
 
 @pytest.fixture

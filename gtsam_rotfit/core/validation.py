@@ -12,25 +12,32 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import linalg as la
+from .covariance_checks import (  # noqa: F401 (the tolerances and shape_of: this module's interface too)
+    _BLOCK,
+    PSD_RTOL,
+    SINGULAR_RTOL,
+    SYMMETRY_RTOL,
+    _check_sums,
+    _covariance_exact,
+    as_covariances,
+    shape_of,
+)
 from .exceptions import DegenerateGeometryError
 
-# Relative tolerances. Symmetry: a covariance computed in floating point (e.g.
-# J V J^T) is symmetric to a few ulps of its largest entry; 1e-8 leaves room
-# for user-side round-off while catching transposition mistakes.
-SYMMETRY_RTOL = 1e-8
-# Positive semidefiniteness: principal minors may be negative by round-off,
-# of the order of eps times the matrix scale to the minor's power.
-PSD_RTOL = 1e-10
-# A summed covariance V0' + V0 is treated as singular when its condition
-# number exceeds ~1e13 (between 1.1e12 and 1e13: the test is
-# det / (c2 tr) <= SINGULAR_RTOL, see _linalg.relative_min_eigenvalue), beyond
-# which its inverse (accurate to ~eps * cond) keeps fewer than 2 digits.
-SINGULAR_RTOL = 1e-13
+try:  # the optional compiled pass (setup.py; absent where no C compiler built it)
+    from . import _fastcheck
+except ImportError:  # pragma: no cover - depends on the install
+    _fastcheck = None
 
-
-def shape_of(a) -> str:
-    """The shape of ``a`` as text, e.g. "(4, 2)", for "Expected ..., got ..." messages."""
-    return str(tuple(np.shape(a)))
+# validate_pairs runs its fast-accept tests in one compiled pass
+# (core/_fastcheck.c) from this many pairs on, where that is installed. The
+# numpy tests cost ~20 passes over the (9, N) component rows, and the
+# collinearity screen two more; the compiled pass reads each pair once, and
+# sums the scatters on the way (measured at N = 1e5, this 2-core machine:
+# validate_pairs 2.7 ms against 8.3 with the numpy tests, fns 36-43 ms).
+# Below, numpy's ~100 us of call overhead is what either costs.
+FUSED_MIN_PAIRS = 2048
+FUSED = _fastcheck is not None  # whether the compiled pass is installed (set False to force numpy)
 
 
 def as_points(x, name: str, n: int | None = None) -> np.ndarray:
@@ -71,169 +78,6 @@ def _finite_rows(a: np.ndarray, name: str, out: np.ndarray | None = None) -> np.
     return P
 
 
-def as_covariances(c, name: str, n: int, scratch: np.ndarray | None = None,
-                   out: np.ndarray | None = None) -> np.ndarray:
-    """Validate (N, 3, 3) or (3, 3) symmetric PSD covariances; returns (6, N)
-    (written into ``out`` when given).
-
-    Works on the nine component rows (no (N, 3, 3) temporaries), in place
-    in them, in blocks of _BLOCK pairs that stay in cache (``scratch``: an
-    optional (>= 9, >= the first block's length) buffer for them), so that validation
-    costs about one pass over the input even at N = 1e5; a shared (3, 3)
-    matrix is validated once.
-    """
-    if c is None:  # np.asarray(None, float) is a 0-d NaN: say None, not "got ()"
-        raise ValueError(f"Expected `{name}` to be a numeric array of shape ({n}, 3, 3) or (3, 3), got None")
-    try:
-        a = np.asarray(c, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(
-            f"Expected `{name}` to be a numeric array of shape ({n}, 3, 3) or (3, 3), got {type(c).__name__}"
-        ) from exc
-    shared = a.shape == (3, 3)
-    if shared:
-        a = a[None]
-    elif a.shape != (n, 3, 3):
-        raise ValueError(f"Expected `{name}` to have shape ({n}, 3, 3) or (3, 3), got {shape_of(a)}")
-    m = a.shape[0]
-    S = np.empty((6, m)) if out is None or shared else out
-    flat = a.reshape(-1, 9)
-    parts = la.blocks(m, _BLOCK)
-    B = parts[0].stop
-    C = scratch[:9, :B] if scratch is not None and scratch.shape[1] >= B else np.empty((9, B))
-    for sl in parts:
-        _covariance_block(flat[sl], S[:, sl], C[:, : sl.stop - sl.start], name, sl.start)
-    if shared:
-        if out is None:
-            return np.repeat(S, n, axis=1)
-        np.copyto(out, S)
-        return out
-    return S
-
-
-# Pairs per block of the covariance checks: the block's nine component rows
-# and its temporaries stay in the CPU caches (one pass over the input).
-_BLOCK = 8192
-
-
-def _covariance_block(a: np.ndarray, S: np.ndarray, C: np.ndarray, name: str, offset: int) -> None:
-    """:func:`as_covariances` on the (B, 9) rows ``a`` of pairs offset..:
-    their sym6 form into S (6, B), with C (9, B) as scratch; messages name
-    the pair's index among all pairs.
-
-    A fast test accepts the usual pairs in ~20 array operations: finite,
-    symmetric to SYMMETRY_RTOL relative to the largest diagonal entry (which,
-    for a PSD matrix, is its largest entry: a stricter test than the exact
-    one's), and all LDL^T pivots positive. Non-finite entries cannot pass it:
-    they make the largest diagonal entry non-finite or the asymmetry NaN or
-    infinite. The other pairs (singular covariances such as a noise-free
-    side, and all bad ones) take the exact tests of :func:`_covariance_exact`,
-    which decide and word the error as if every pair had taken them."""
-    # one blockwise pass to contiguous component rows
-    la.transposed(a, C)
-    np.copyto(S[:3], C[0::4])  # xx, yy, zz
-    C *= 0.5  # halves first: (u + l) / 2 and u - l overflow for entries near the float maximum
-    for k, (u, l) in enumerate(((1, 3), (2, 6), (5, 7))):  # (xy, yx), (xz, zx), (yz, zy)
-        np.add(C[u], C[l], out=S[3 + k])
-        C[u] -= C[l]  # half the asymmetry
-    half_asym, top = C[1], C[0]
-    np.abs(C[1:3], out=C[1:3])
-    np.abs(C[5], out=C[5])
-    np.maximum(C[1], C[2], out=half_asym)
-    np.maximum(half_asym, C[5], out=half_asym)
-    np.maximum(S[0], S[1], out=top)
-    np.maximum(top, S[2], out=top)
-    ok = np.isfinite(top)
-    np.maximum(top, np.finfo(float).tiny, out=top)
-    top *= 0.5 * SYMMETRY_RTOL
-    with np.errstate(invalid="ignore"):
-        ok &= half_asym <= top
-        la.ldl_pivots_into(S, C[:4])
-        ok &= np.minimum(np.minimum(C[1], C[2]), S[0]) > 0.0
-    if not ok.all():
-        rest = np.flatnonzero(~ok)
-        _covariance_exact(a[rest], name, rest + offset)
-
-
-def _covariance_exact(a: np.ndarray, name: str, index: np.ndarray) -> None:
-    """The exact tests of :func:`_covariance_block` on the (K, 9) rows ``a``
-    of the pairs ``index``: finite, symmetric to SYMMETRY_RTOL of the largest
-    entry, positive semidefinite up to PSD_RTOL (by principal minors where
-    a pivot is not positive); raises for the first failing pair (the first
-    non-finite one, else the first asymmetric one, else the first that is not
-    PSD)."""
-    C = la.transposed(a)
-    if not np.isfinite(C).all():
-        i = int(np.argmin(np.isfinite(C).all(axis=0)))
-        raise ValueError(f"Expected finite values in `{name}`, got non-finite entries at index {index[i]}")
-    S = np.empty((6, C.shape[1]))
-    np.copyto(S[:3], C[[0, 4, 8]])
-    half_asym = C[[1, 2, 5]]  # (xy, xz, yz); C[3], C[6], C[7] are (yx, zx, zy)
-    for k, (u, l) in enumerate(((1, 3), (2, 6), (5, 7))):
-        C[l] *= 0.5
-        np.multiply(C[u], 0.5, out=S[3 + k])
-        S[3 + k] += C[l]
-        half_asym[k] *= 0.5
-        half_asym[k] -= C[l]
-    np.abs(half_asym, out=half_asym)
-    asym = 2.0 * half_asym.max(axis=0)
-    scale = np.abs(S).max(axis=0)
-    bad = asym > SYMMETRY_RTOL * np.maximum(scale, np.finfo(float).tiny)
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise ValueError(
-            f"Expected `{name}` to hold symmetric matrices, got an asymmetric one at index {index[i]} "
-            f"(max |C - C^T| = {asym[i]:.3g}, max |C| = {scale[i]:.3g})"
-        )
-    # PSD. Fast accept: all LDL^T pivots positive -- such a matrix is positive
-    # definite up to the factorization's backward error (~eps max|S|), far
-    # inside the principal-minor test below; the others (singular ones such as
-    # a noise-free side, and any not positive definite) take that exact test.
-    w = np.empty((4, S.shape[1]))
-    la.ldl_pivots_into(S, w)
-    with np.errstate(invalid="ignore"):
-        ok = np.minimum(np.minimum(w[1], w[2]), S[0]) > 0.0
-    if not ok.all():
-        rest = np.flatnonzero(~ok)
-        Sr = S[:, rest]
-        # minors of S / max|S|, which are O(1): those of S itself under- or
-        # overflow beyond entries of ~1e-100 or ~1e100 (as s^3)
-        d1, d2, d3 = la.min_principal_minors(Sr / np.maximum(scale[rest], np.finfo(float).tiny))
-        ok[rest] = (d1 >= -PSD_RTOL) & (d2 >= -PSD_RTOL) & (d3 >= -PSD_RTOL)
-    if not ok.all():
-        i = int(np.argmin(ok))
-        ev = np.linalg.eigvalsh(la.from_sym6(S[:, i : i + 1])[0])
-        raise ValueError(
-            f"Expected `{name}` to hold positive semidefinite matrices, got one with eigenvalues "
-            f"{np.array2string(ev, precision=3)} at index {index[i]}"
-        )
-
-
-def _regular(Vs: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Per pair: V0 + V0' regular, det / (c2 tr) > SINGULAR_RTOL
-    (:func:`..linalg.relative_min_eigenvalue`). Fast accept from the LDL^T
-    pivots: det / tr^3 is a lower bound of det / (c2 tr) (c2 <= tr^2),
-    computed scale-free as the product of d_k / tr; the others by the exact
-    test. ``w``: a (4, N) scratch."""
-    la.ldl_pivots_into(Vs, w)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore", under="ignore"):
-        inv_tr = w[0]
-        np.add(Vs[0], Vs[1], out=inv_tr)
-        inv_tr += Vs[2]
-        np.divide(1.0, inv_tr, out=inv_tr)
-        prod = w[3]
-        np.multiply(Vs[0], inv_tr, out=prod)
-        w[1] *= inv_tr
-        prod *= w[1]
-        w[2] *= inv_tr
-        prod *= w[2]
-        ok = prod > SINGULAR_RTOL
-    if not ok.all():
-        rest = np.flatnonzero(~ok)
-        ok[rest] = la.relative_min_eigenvalue(Vs[:, rest]) > SINGULAR_RTOL
-    return ok
-
-
 @dataclass(frozen=True)
 class PairData:
     """Validated point pairs in the internal layout.
@@ -255,6 +99,11 @@ class PairData:
 def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geometry: bool = True) -> PairData:
     """Validate the common inputs of every estimator.
 
+    From FUSED_MIN_PAIRS pairs on, where the compiled pass is installed
+    (FUSED), its fast-accept tests run in one pass over the pairs and only
+    the pairs it flags take the exact numpy tests; the result, and the error
+    raised for bad input, are those of the numpy tests.
+
     Raises
     ------
     ValueError
@@ -271,8 +120,27 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
     # one page fault per 2 MB instead of 512; at N = 1e5 the fresh pages of
     # four separate stacks cost ~3 ms, as much as their checks.
     out = np.empty((18, n))
-    r = _finite_rows(a, "r", out[0:3])
-    rp = points_rows(r_prime, "r_prime", n, out=out[3:6])
+    fused = _fused_inputs(a, r_prime, cov, cov_prime, n) if FUSED and n >= max(FUSED_MIN_PAIRS, min_points) else None
+    scatter = np.empty((2, 6))  # the compiled pass's sum r r^T and sum r' r'^T (sym6)
+    if fused is None or not _validate_fused(*fused, out, scatter):
+        _validate_numpy(a, r_prime, cov, cov_prime, min_points, out)
+        scatter = None
+    data = PairData(out[0:3], out[3:6], out[6:12], out[12:18])
+    if check_geometry:
+        if scatter is None:
+            check_observable(data)
+        else:
+            G, Gp = la.from_sym6(scatter.T)  # (as check_observable, from the pass's scatters)
+            check_not_collinear(data.r, name="`r`", scatter=G)
+            check_not_collinear(data.rp, name="`r_prime`", scatter=Gp)
+    return data
+
+
+def _validate_numpy(a, r_prime, cov, cov_prime, min_points: int, out: np.ndarray) -> None:
+    """validate_pairs' tests in numpy, into ``out`` (18, N)."""
+    n = a.shape[0]
+    _finite_rows(a, "r", out[0:3])
+    points_rows(r_prime, "r_prime", n, out=out[3:6])
     if n < min_points:
         raise ValueError(f"Expected at least {min_points} point pairs, got {n}")
     # one block-sized buffer for both sides' component rows and the sum's test
@@ -291,24 +159,55 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
         Vs = scratch[:6, : stop - start]
         with np.errstate(over="ignore"):
             np.add(V[:, start:stop], Vp[:, start:stop], out=Vs)
-        if not np.isfinite(Vs).all():
-            i = int(np.argmin(np.isfinite(Vs).all(axis=0))) + start
-            raise ValueError(
-                f"Expected covariances whose sum cov[a] + cov_prime[a] is finite, got an overflow at index {i}"
-            )
-        bad = ~_regular(Vs, scratch[6:, : stop - start])
-        if bad.any():
-            i = int(np.argmax(bad))
-            ev = np.linalg.eigvalsh(la.from_sym6(Vs[:, i : i + 1])[0])
-            raise ValueError(
-                "Expected the summed covariance cov[a] + cov_prime[a] of every pair to be positive definite "
-                f"(condition number below ~1e13), got a singular one at index {i + start} (eigenvalues "
-                f"{np.array2string(ev, precision=3)}); at most one side of a pair may be noise-free"
-            )
-    data = PairData(r, rp, V, Vp)
-    if check_geometry:
-        check_observable(data)
-    return data
+        _check_sums(Vs, scratch[6:, : stop - start], start)
+
+
+def _fused_inputs(a, r_prime, cov, cov_prime, n: int):
+    """(r, r', cov, cov') as C-ordered float64 arrays for the compiled pass,
+    or None where one is not of a shape it takes (the numpy tests then word
+    the error)."""
+    try:
+        b = np.asarray(r_prime, dtype=np.float64)
+        C = np.asarray(cov, dtype=np.float64)
+        Cp = np.asarray(cov_prime, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    if b.shape != (n, 3) or C.shape not in ((n, 3, 3), (3, 3)) or Cp.shape not in ((n, 3, 3), (3, 3)):
+        return None
+    return tuple(np.ascontiguousarray(x) for x in (a, b, C, Cp))
+
+
+def _validate_fused(a, b, C, Cp, out: np.ndarray, scatter: np.ndarray) -> bool:
+    """The compiled pass (core/_fastcheck.c: numpy's fast tests, operation
+    for operation) into ``out`` and ``scatter`` (2, 6), then the exact tests
+    of the pairs it flags, in the numpy path's order (each block's
+    covariances, then their sums), which raise as that path does. False
+    where a point is not finite: the numpy path then words that error."""
+    n = a.shape[0]
+    flags = np.empty(n, np.uint8)
+    if not _fastcheck.accept_pairs(a, b, C, Cp, out, flags, scatter, 0.5 * SYMMETRY_RTOL, SINGULAR_RTOL):
+        return True
+    if (flags & 1).any():
+        return False
+    starts = [sl.start for sl in la.blocks(n, _BLOCK)] + [n]
+    for bit, c, name in ((2, C, "cov"), (4, Cp, "cov_prime")):
+        rest = np.flatnonzero(flags & bit)
+        if not rest.size:
+            continue
+        if c.ndim == 2:  # one matrix for all pairs: tested once, as the numpy path does
+            _covariance_exact(c.reshape(1, 9), name, np.zeros(1, dtype=int))
+            continue
+        flat = c.reshape(-1, 9)
+        for sub in np.split(rest, np.searchsorted(rest, starts[1:-1])):
+            if sub.size:
+                _covariance_exact(flat[sub], name, sub)
+    rest = np.flatnonzero(flags & 8)
+    for sub in np.split(rest, np.searchsorted(rest, starts[1:-1])):
+        if sub.size:
+            with np.errstate(over="ignore"):
+                Vs = out[6:12, sub] + out[12:18, sub]
+            _check_sums(Vs, np.empty((4, sub.size)), sub)
+    return True
 
 
 # A rotation about a line is unobservable when all points lie on it. Test: the
@@ -318,10 +217,12 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
 COLLINEAR_RTOL = 1e-10
 
 
-def check_not_collinear(P: np.ndarray, centred: bool = False, name: str | None = None) -> None:
+def check_not_collinear(P: np.ndarray, centred: bool = False, name: str | None = None,
+                        scatter: np.ndarray | None = None) -> None:
     """Raise DegenerateGeometryError when the (3, M) points P lie on one line
     (through the origin, or through their centroid when ``centred``).
-    ``name`` (e.g. "`r`") is the side the points come from, for the message.
+    ``name`` (e.g. "`r`") is the side the points come from, for the message;
+    ``scatter``: P P^T where already summed (the compiled validation pass).
 
     The 3x3 scatter P P^T screens cheaply; only when it is nearly rank one
     (its eigenvalues carry errors ~eps s_max^2, so they cannot resolve ratios
@@ -329,8 +230,9 @@ def check_not_collinear(P: np.ndarray, centred: bool = False, name: str | None =
     if P.size:
         # the screen below from the scatter itself, without the two passes
         # for max |P|, where its trace can neither over- nor underflow
-        # (entries between ~1e-100 and ~1e100, as the scaled test's)
-        G = la.gram(P, P)
+        # (entries between ~1e-100 and ~1e100, as the scaled test's); its
+        # threshold is ~1e3 times the round-off of any summation order
+        G = la.gram(P, P) if scatter is None else scatter
         tr = float(G[0, 0] + G[1, 1] + G[2, 2])
         if 1e-200 < tr < 1e200:
             (xx, xy, xz), (_, yy, yz), (_, _, zz) = (G / tr).tolist()

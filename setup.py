@@ -1,0 +1,21 @@
+"""The one compiled part, optional: the fused validation pass
+(gtsam_rotfit/core/_fastcheck.c). Where it cannot be built (no C compiler),
+the install goes on and validation runs the same tests in numpy
+(gtsam_rotfit.core.validation.FUSED says which). Everything else is in
+pyproject.toml."""
+
+import sys
+
+from setuptools import Extension, setup
+
+# no contraction of a * b + c into fused multiply-adds (GCC and Clang
+# contract by default where the target has FMA, e.g. aarch64): the kernel
+# must round as numpy's elementwise operations do
+_FLAGS = [] if sys.platform == "win32" else ["-ffp-contract=off"]
+
+setup(
+    ext_modules=[
+        Extension("gtsam_rotfit.core._fastcheck", ["gtsam_rotfit/core/_fastcheck.c"], optional=True,
+                  extra_compile_args=_FLAGS)
+    ]
+)
