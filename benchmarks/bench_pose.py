@@ -245,8 +245,7 @@ def main(argv=None):
             print(f"{row['N']:>7} {1e3 * pm:9.2f} {1e3 * row['fit_pose'][k]:9.2f} {row['fit_pose'][k] / pm:5.2f} {gi} "
                   f"{1e3 * row['fns'][k]:8.2f} {1e3 * row['einsum'][k]:8.2f} {row['einsum'][k] / row['fns'][k]:5.1f}")
     compiled = "installed" if validation.FUSED else "NOT installed (no C compiler at install?): numpy both times"
-    print(f"\nValidation inside fns, wall (median ms; compiled pass {compiled}, used from "
-          f"{validation.FUSED_MIN_PAIRS} pairs on)")
+    print(f"\nValidation inside fns, wall (median ms; compiled pass {compiled})")
     print(f"{'N':>7} {'validate':>9} {'% fns':>6} {'numpy':>9} {'% fns':>6} {'x':>5}")
     for row in timing:
         f, vc, vn = row["fns"][0], row["validate"][0], row["validate numpy"][0]

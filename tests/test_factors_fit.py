@@ -226,22 +226,32 @@ def test_fit_pose_rotation_part_equals_fit_rotation_when_t_is_zero_and_known():
     assert f.error(v) == pytest.approx(est.cost, rel=1e-12)
 
 
+@pytest.mark.parametrize("fused", [False, True])
 @pytest.mark.parametrize("fit", ["fit_rotation", "fit_pose"])
-def test_fits_validate_their_input_once(fit, monkeypatch):
-    """Each covariance array goes through validation once (fit_pose used to
-    validate again inside its FNS start)."""
+def test_fits_validate_their_input_once(fit, fused, monkeypatch):
+    """The input goes through validation once (fit_pose used to validate
+    again inside its FNS start): one pass of the numpy tests (each covariance
+    array once) or of the compiled one."""
     from gtsam_rotfit.core import validation
 
+    if fused and validation._fastcheck is None:
+        pytest.skip("the compiled validation pass is not built")
+    monkeypatch.setattr(validation, "FUSED", fused)
     calls = []
-    real = validation.as_covariances
+    real_cov, real_fused = validation.as_covariances, validation._validate_fused
 
     def counting(c, name, n, *scratch, **out):
         calls.append(name)
-        return real(c, name, n, *scratch, **out)
+        return real_cov(c, name, n, *scratch, **out)
+
+    def counting_fused(*args):
+        calls.append("compiled")
+        return real_fused(*args)
 
     monkeypatch.setattr(validation, "as_covariances", counting)
+    monkeypatch.setattr(validation, "_validate_fused", counting_fused)
     rng = np.random.default_rng(11)
     r, rp, V, Vp = Scene(rng, 20).data(rng)
     est = getattr(gr, fit)(r, rp, V, Vp)
     assert est.converged
-    assert calls == ["cov", "cov_prime"]
+    assert calls == (["compiled"] if fused else ["cov", "cov_prime"])

@@ -1,8 +1,8 @@
 """Bad input raises ValueError naming what was expected and what was given.
 
 Every test runs twice: with validate_pairs' numpy tests, and with its
-compiled pass (core/_fastcheck.c) from the first pair on (skipped where it
-is not installed); tests/test_validation_fused.py compares the two."""
+compiled pass (core/_fastcheck.c; skipped where it is not installed);
+tests/test_validation_fused.py compares the two."""
 
 from __future__ import annotations
 
@@ -23,7 +23,6 @@ def validation_path(request, monkeypatch):
         if validation_mod._fastcheck is None:
             pytest.skip("the compiled validation pass (gtsam_rotfit/core/_fastcheck.c) is not built")
         monkeypatch.setattr(validation_mod, "FUSED", True)
-        monkeypatch.setattr(validation_mod, "FUSED_MIN_PAIRS", 0)
     else:
         monkeypatch.setattr(validation_mod, "FUSED", False)
     return request.param

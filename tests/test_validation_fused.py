@@ -180,7 +180,6 @@ def test_validate_pairs_gives_the_same_result_or_error_either_way(name, monkeypa
     outcomes = []
     for fused in (False, True):
         monkeypatch.setattr(v, "FUSED", fused)
-        monkeypatch.setattr(v, "FUSED_MIN_PAIRS", 0)
         try:
             with np.errstate(all="ignore"):
                 d = v.validate_pairs(*args)
@@ -204,7 +203,7 @@ def test_validate_pairs_gives_the_same_result_or_error_either_way(name, monkeypa
         assert f"singular one at index {v._BLOCK + 3}" in a
 
 
-def test_the_compiled_pass_is_used_from_fused_min_pairs_on(monkeypatch):
+def test_the_compiled_pass_is_used_when_installed_and_not_when_switched_off(monkeypatch):
     calls = []
     real = v._fastcheck.accept_pairs
 
@@ -216,7 +215,10 @@ def test_the_compiled_pass_is_used_from_fused_min_pairs_on(monkeypatch):
 
     monkeypatch.setattr(v, "_fastcheck", Spy)
     rng = np.random.default_rng(2)
-    for n in (v.FUSED_MIN_PAIRS - 1, v.FUSED_MIN_PAIRS):
+    for n, fused in ((3, True), (50, True), (50, False)):
+        monkeypatch.setattr(v, "FUSED", fused)
         r = rng.normal(size=(n, 3))
         v.validate_pairs(r, r, 1e-4 * np.eye(3), 1e-4 * np.eye(3))
-    assert calls == [v.FUSED_MIN_PAIRS]
+    assert calls == [3, 50]
+    with pytest.raises(ValueError, match="Expected at least 4 point pairs, got 3"):  # before the pass
+        v.validate_pairs(r[:3], r[:3], 1e-4 * np.eye(3), 1e-4 * np.eye(3), min_points=4)

@@ -30,13 +30,12 @@ except ImportError:  # pragma: no cover - depends on the install
     _fastcheck = None
 
 # validate_pairs runs its fast-accept tests in one compiled pass
-# (core/_fastcheck.c) from this many pairs on, where that is installed. The
-# numpy tests cost ~20 passes over the (9, N) component rows, and the
-# collinearity screen two more; the compiled pass reads each pair once, and
-# sums the scatters on the way (measured at N = 1e5, this 2-core machine:
-# validate_pairs 2.7 ms against 8.3 with the numpy tests, fns 36-43 ms).
-# Below, numpy's ~100 us of call overhead is what either costs.
-FUSED_MIN_PAIRS = 2048
+# (core/_fastcheck.c) where that is installed. The numpy tests cost ~20
+# passes over the (9, N) component rows, the collinearity screen two more,
+# and ~80 us of fixed costs; the compiled pass reads each pair once and sums
+# the scatters on the way. Measured (this 2-core machine, median): N = 3:
+# 14 us against 84; 1e3: 40 against 144; 1e5: 2.7 ms against 8.3 (fns there
+# 36-43 ms).
 FUSED = _fastcheck is not None  # whether the compiled pass is installed (set False to force numpy)
 
 
@@ -99,8 +98,8 @@ class PairData:
 def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geometry: bool = True) -> PairData:
     """Validate the common inputs of every estimator.
 
-    From FUSED_MIN_PAIRS pairs on, where the compiled pass is installed
-    (FUSED), its fast-accept tests run in one pass over the pairs and only
+    Where the compiled pass is installed (FUSED), the fast-accept tests run
+    in one pass over the pairs (core/_fastcheck.c), and only
     the pairs it flags take the exact numpy tests; the result, and the error
     raised for bad input, are those of the numpy tests.
 
@@ -120,7 +119,7 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
     # one page fault per 2 MB instead of 512; at N = 1e5 the fresh pages of
     # four separate stacks cost ~3 ms, as much as their checks.
     out = np.empty((18, n))
-    fused = _fused_inputs(a, r_prime, cov, cov_prime, n) if FUSED and n >= max(FUSED_MIN_PAIRS, min_points) else None
+    fused = _fused_inputs(a, r_prime, cov, cov_prime, n) if FUSED and n >= min_points else None
     scatter = np.empty((2, 6))  # the compiled pass's sum r r^T and sum r' r'^T (sym6)
     if fused is None or not _validate_fused(*fused, out, scatter):
         _validate_numpy(a, r_prime, cov, cov_prime, min_points, out)
