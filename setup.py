@@ -10,8 +10,9 @@ from setuptools import Extension, setup
 
 # no contraction of a * b + c into fused multiply-adds (GCC and Clang
 # contract by default where the target has FMA, e.g. aarch64): the kernel
-# must round as numpy's elementwise operations do
-_FLAGS = [] if sys.platform == "win32" else ["-ffp-contract=off"]
+# must round as numpy's elementwise operations do; and no -ffast-math from
+# the environment's CFLAGS (it would drop the NaN and infinity tests)
+_FLAGS = [] if sys.platform == "win32" else ["-ffp-contract=off", "-fno-fast-math"]
 
 setup(
     ext_modules=[

@@ -174,19 +174,28 @@ CASES = ["clean", "noise-free side, one matrix", "noise-free side, per pair", "r
          "nearly collinear r'"]
 
 
-@pytest.mark.parametrize("name", CASES)
-def test_validate_pairs_gives_the_same_result_or_error_either_way(name, monkeypatch):
-    args = _case(name, np.random.default_rng(11))
+def _both(monkeypatch, args, **kwargs):
+    """validate_pairs' outcome (("ok", data) or (error text, None)) with the
+    numpy tests and with the compiled pass, warnings raised as errors."""
+    import warnings
+
     outcomes = []
     for fused in (False, True):
         monkeypatch.setattr(v, "FUSED", fused)
         try:
-            with np.errstate(all="ignore"):
-                d = v.validate_pairs(*args)
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")
+                d = v.validate_pairs(*args, **kwargs)
             outcomes.append(("ok", d))
-        except (ValueError, gr.DegenerateGeometryError) as exc:
+        except Exception as exc:  # noqa: BLE001 - any difference counts
             outcomes.append((f"{type(exc).__name__}: {exc}", None))
-    (a, da), (b, db) = outcomes
+    return outcomes
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_validate_pairs_gives_the_same_result_or_error_either_way(name, monkeypatch):
+    args = _case(name, np.random.default_rng(11))
+    (a, da), (b, db) = _both(monkeypatch, args)
     assert a == b
     if da is not None:
         for x, y in zip((da.r, da.rp, da.V, da.Vp), (db.r, db.rp, db.V, db.Vp)):
@@ -222,3 +231,59 @@ def test_the_compiled_pass_is_used_when_installed_and_not_when_switched_off(monk
     assert calls == [3, 50]
     with pytest.raises(ValueError, match="Expected at least 4 point pairs, got 3"):  # before the pass
         v.validate_pairs(r[:3], r[:3], 1e-4 * np.eye(3), 1e-4 * np.eye(3), min_points=4)
+
+
+def _inputs_the_pass_does_not_take(name, rng):
+    """Inputs that the compiled pass leaves to the numpy path (lists,
+    objects, complex numbers, odd min_points), each with an error that comes
+    earlier in the numpy path's order, and misaligned arrays, which it copies."""
+    n = 300
+    r = rng.normal(size=(n, 3))
+    rp = r.copy()
+    C = np.broadcast_to(1e-4 * np.eye(3), (n, 3, 3)).copy()
+    if name == "huge integer in a list, NaN in r_prime":
+        rp[5, 0] = np.nan
+        Cl = C.tolist()
+        Cl[3][0][0] = 10**400
+        return (r, rp, Cl, C), {}
+    if name == "huge integer in a list, r_prime of the wrong shape":
+        Cl = C.tolist()
+        Cl[3][0][0] = 10**400
+        return (r, rp[:-1], Cl, C), {}
+    if name == "complex cov, NaN in r_prime":
+        rp[5, 0] = np.nan
+        return (r, rp, C.astype(complex), C), {}
+    if name == "infinite off-diagonal pair":  # inf - inf in the fast test: no warning, the exact error
+        C[10, 0, 1] = C[10, 1, 0] = np.inf
+        return (r, rp, C, C), {}
+    if name == "min_points None":
+        return (r, rp, C, C), {"min_points": None}
+    if name == "min_points None, r_prime of the wrong shape":
+        return (r, rp[:-1], C, C), {"min_points": None}
+    if name == "no pairs, min_points 0":
+        return (r[:0], rp[:0], C[:0], C[:0]), {"min_points": 0}
+    if name == "misaligned arrays":
+        raw = np.zeros(n * 9 * 8 + 1, np.uint8)
+        Cm = np.ndarray((n, 3, 3), np.float64, raw.data, offset=1)
+        Cm[...] = C
+        assert not Cm.flags.aligned
+        return (r, rp, Cm, C), {}
+    raise AssertionError(name)
+
+
+@pytest.mark.parametrize("name", [
+    "huge integer in a list, NaN in r_prime", "huge integer in a list, r_prime of the wrong shape",
+    "complex cov, NaN in r_prime", "infinite off-diagonal pair", "min_points None",
+    "min_points None, r_prime of the wrong shape", "no pairs, min_points 0", "misaligned arrays"])
+def test_inputs_the_pass_does_not_take_get_the_numpy_outcome(name, monkeypatch):
+    args, kwargs = _inputs_the_pass_does_not_take(name, np.random.default_rng(12))
+    (a, da), (b, db) = _both(monkeypatch, args, **kwargs)
+    assert a == b
+    if da is not None:
+        for x, y in zip((da.r, da.rp, da.V, da.Vp), (db.r, db.rp, db.V, db.Vp)):
+            np.testing.assert_array_equal(x.view(np.uint64), y.view(np.uint64))
+    assert (a == "ok") == (name == "misaligned arrays"), a
+    if name == "no pairs, min_points 0":
+        assert a == "ValueError: Expected at least 1 point pairs, got 0"
+    if name == "infinite off-diagonal pair":
+        assert a.startswith("ValueError: Expected finite values in `cov`") and "index 10" in a

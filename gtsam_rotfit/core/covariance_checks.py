@@ -102,21 +102,22 @@ def _fast_accept(a: np.ndarray, S: np.ndarray, C: np.ndarray) -> np.ndarray:
     # one blockwise pass to contiguous component rows
     la.transposed(a, C)
     np.copyto(S[:3], C[0::4])  # xx, yy, zz
-    C *= 0.5  # halves first: (u + l) / 2 and u - l overflow for entries near the float maximum
-    for k, (u, l) in enumerate(((1, 3), (2, 6), (5, 7))):  # (xy, yx), (xz, zx), (yz, zy)
-        np.add(C[u], C[l], out=S[3 + k])
-        C[u] -= C[l]  # half the asymmetry
-    half_asym, top = C[1], C[0]
-    np.abs(C[1:3], out=C[1:3])
-    np.abs(C[5], out=C[5])
-    np.maximum(C[1], C[2], out=half_asym)
-    np.maximum(half_asym, C[5], out=half_asym)
-    np.maximum(S[0], S[1], out=top)
-    np.maximum(top, S[2], out=top)
-    ok = np.isfinite(top)
-    np.maximum(top, np.finfo(float).tiny, out=top)
-    top *= 0.5 * SYMMETRY_RTOL
+    # (non-finite entries make NaNs here silently: the exact tests word them)
     with np.errstate(invalid="ignore"):
+        C *= 0.5  # halves first: (u + l) / 2 and u - l overflow for entries near the float maximum
+        for k, (u, l) in enumerate(((1, 3), (2, 6), (5, 7))):  # (xy, yx), (xz, zx), (yz, zy)
+            np.add(C[u], C[l], out=S[3 + k])
+            C[u] -= C[l]  # half the asymmetry
+        half_asym, top = C[1], C[0]
+        np.abs(C[1:3], out=C[1:3])
+        np.abs(C[5], out=C[5])
+        np.maximum(C[1], C[2], out=half_asym)
+        np.maximum(half_asym, C[5], out=half_asym)
+        np.maximum(S[0], S[1], out=top)
+        np.maximum(top, S[2], out=top)
+        ok = np.isfinite(top)
+        np.maximum(top, np.finfo(float).tiny, out=top)
+        top *= 0.5 * SYMMETRY_RTOL
         ok &= half_asym <= top
         la.ldl_pivots_into(S, C[:4])
         ok &= np.minimum(np.minimum(C[1], C[2]), S[0]) > 0.0

@@ -119,7 +119,7 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
     # one page fault per 2 MB instead of 512; at N = 1e5 the fresh pages of
     # four separate stacks cost ~3 ms, as much as their checks.
     out = np.empty((18, n))
-    fused = _fused_inputs(a, r_prime, cov, cov_prime, n) if FUSED and n >= min_points else None
+    fused = _fused_inputs(a, r_prime, cov, cov_prime, n) if FUSED and _at_least(n, min_points) else None
     scatter = np.empty((2, 6))  # the compiled pass's sum r r^T and sum r' r'^T (sym6)
     if fused is None or not _validate_fused(*fused, out, scatter):
         _validate_numpy(a, r_prime, cov, cov_prime, min_points, out)
@@ -135,13 +135,19 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
     return data
 
 
+def _at_least(n: int, min_points) -> bool:
+    """n >= max(1, min_points) for an integer min_points (else False: the
+    numpy path then raises what it raises for it, in its order)."""
+    return isinstance(min_points, (int, np.integer)) and n >= max(1, int(min_points))
+
+
 def _validate_numpy(a, r_prime, cov, cov_prime, min_points: int, out: np.ndarray) -> None:
     """validate_pairs' tests in numpy, into ``out`` (18, N)."""
     n = a.shape[0]
     _finite_rows(a, "r", out[0:3])
     points_rows(r_prime, "r_prime", n, out=out[3:6])
-    if n < min_points:
-        raise ValueError(f"Expected at least {min_points} point pairs, got {n}")
+    if n < min_points or n == 0:
+        raise ValueError(f"Expected at least {max(min_points, 1)} point pairs, got {n}")
     # one block-sized buffer for both sides' component rows and the sum's test
     # (a fresh (10, N) one costs its page faults: ~2 ms at N = 1e5)
     parts = la.blocks(n, _BLOCK)
@@ -162,18 +168,18 @@ def _validate_numpy(a, r_prime, cov, cov_prime, min_points: int, out: np.ndarray
 
 
 def _fused_inputs(a, r_prime, cov, cov_prime, n: int):
-    """(r, r', cov, cov') as C-ordered float64 arrays for the compiled pass,
-    or None where one is not of a shape it takes (the numpy tests then word
-    the error)."""
-    try:
-        b = np.asarray(r_prime, dtype=np.float64)
-        C = np.asarray(cov, dtype=np.float64)
-        Cp = np.asarray(cov_prime, dtype=np.float64)
-    except (TypeError, ValueError):
+    """(r, r', cov, cov') as aligned C-ordered float64 arrays for the
+    compiled pass, or None unless the other three are numpy arrays of real
+    numbers (whose conversion can neither fail nor warn) of the shapes it
+    takes: anything else takes the numpy path, which converts and words any
+    error in its own order."""
+    others = (r_prime, cov, cov_prime)
+    if not all(isinstance(x, np.ndarray) and x.dtype.kind in "fiub" for x in others):
         return None
+    b, C, Cp = others
     if b.shape != (n, 3) or C.shape not in ((n, 3, 3), (3, 3)) or Cp.shape not in ((n, 3, 3), (3, 3)):
         return None
-    return tuple(np.ascontiguousarray(x) for x in (a, b, C, Cp))
+    return tuple(np.require(x, np.float64, ("C", "A")) for x in (a, b, C, Cp))
 
 
 def _validate_fused(a, b, C, Cp, out: np.ndarray, scatter: np.ndarray) -> bool:
