@@ -1,8 +1,9 @@
-"""The one compiled part, optional: the fused validation pass
-(gtsam_rotfit/core/_fastcheck.c). Where it cannot be built (no C compiler),
-the install goes on and validation runs the same tests in numpy
-(gtsam_rotfit.core.validation.FUSED says which). Everything else is in
-pyproject.toml."""
+"""The compiled parts, both optional: the fused validation pass
+(gtsam_rotfit/core/_fastcheck.c) and the compressed set factors' normal
+equations (gtsam_rotfit/factors/_fastnormal.c). Where they cannot be built
+(no C compiler), the install goes on and the same work runs in numpy
+(gtsam_rotfit.core.validation.FUSED and gtsam_rotfit.factors.whitening.COMPILED
+say which). Everything else is in pyproject.toml."""
 
 import sys
 
@@ -17,6 +18,8 @@ _FLAGS = [] if sys.platform == "win32" else ["-ffp-contract=off", "-fno-fast-mat
 setup(
     ext_modules=[
         Extension("gtsam_rotfit.core._fastcheck", ["gtsam_rotfit/core/_fastcheck.c"], optional=True,
-                  extra_compile_args=_FLAGS)
+                  extra_compile_args=_FLAGS),
+        Extension("gtsam_rotfit.factors._fastnormal", ["gtsam_rotfit/factors/_fastnormal.c"], optional=True,
+                  extra_compile_args=_FLAGS),
     ]
 )

@@ -132,9 +132,11 @@ def _module_name(path: Path) -> str:
 
 
 def _is_module(name: str) -> bool:
+    """A module of the package: a .py file, a package, or a compiled
+    extension (its C source, built by setup.py)."""
     rel = name.split(".")[1:]
     base = PACKAGE.joinpath(*rel)
-    return base.with_suffix(".py").is_file() or (base / "__init__.py").is_file()
+    return any(base.with_suffix(ext).is_file() for ext in (".py", ".c")) or (base / "__init__.py").is_file()
 
 
 def _imports(path: Path):

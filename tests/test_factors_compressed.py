@@ -7,6 +7,11 @@ order and through a Cholesky (or QR) factor of the 3x3 / 6x6 Gauss-Newton
 matrix H, so they agree to a few eps times sqrt(N) relative in the error and
 to eps cond(H) (Cholesky, cond(H) < 1e8 there) in the step measured in
 standard deviations; the bounds below carry a factor 10-100 on those.
+
+Every test runs twice: with the compressed rows' sums from the numpy blocks
+(factors.whitening) and from the compiled pass (factors/_fastnormal.c,
+skipped where it is not built), which sums per pair in blocks of 256 pairs:
+round-off ~(256 + N / 256) eps at worst, within the bounds above.
 """
 
 from __future__ import annotations
@@ -21,6 +26,16 @@ from test_factors_common import Scene
 
 EPS = np.finfo(float).eps
 KEY = gtsam.symbol("x", 0)
+
+
+@pytest.fixture(autouse=True, params=["numpy", "compiled"])
+def sums_path(request, monkeypatch):
+    from gtsam_rotfit.factors import whitening
+
+    if request.param == "compiled" and whitening._fastnormal is None:
+        pytest.skip("the compiled normal equations (gtsam_rotfit/factors/_fastnormal.c) are not built")
+    monkeypatch.setattr(whitening, "COMPILED", request.param == "compiled")
+    return request.param
 
 
 def _values(x):
@@ -272,7 +287,9 @@ def test_compressed_evaluation_in_the_arena_equals_fresh_arrays(pose):
     as the first one, and the blocks' whitened residuals and Jacobians equal
     those computed in fresh arrays, to the bit."""
     from gtsam_rotfit.core.linalg import FRESH
+    from gtsam_rotfit.factors import whitening
 
+    whitening.COMPILED = False  # (the fixture restores it) the arena serves the numpy blocks
     n = 2 * COMPRESS_BLOCK + 300  # three blocks
     args, x = _problem(pose, n)
     f = _factors(pose, args)[1]
@@ -335,3 +352,46 @@ def test_factors_reuse_their_last_evaluation_at_the_same_state_only(compressed):
     v2 = _values(x.retract(np.array([1e-6, 0.0, 0.0])))
     assert g.error(v2) == fresh.error(v2)
     assert calls[-1] is False and len(calls) == (3 if compressed else 2)
+
+
+@pytest.mark.parametrize("pose", [False, True])
+@pytest.mark.parametrize("where", ["near the optimum", "half a turn", "far from the origin", "weighted"])
+def test_compiled_sums_equal_the_numpy_blocks(pose, where, monkeypatch):
+    """factors/_fastnormal.c's |z|^2, J^T J and J^T z against the numpy
+    blocks' (two orders of the same sums: ~(256 + N / 256) eps of the
+    largest entry at worst; the bound carries a factor ~30 on it)."""
+    from gtsam_rotfit.factors import whitening
+
+    if whitening._fastnormal is None:
+        pytest.skip("the compiled normal equations are not built")
+    monkeypatch.setattr(whitening, "COMPILED", True)
+    n = COMPRESS_BLOCK + 777
+    args, x = _problem(pose, n, seed=21, offset=1e4 if where == "far from the origin" else 0.0)
+    if where == "half a turn":
+        x = (gtsam.Pose3(x.rotation().compose(gtsam.Rot3.Rx(np.pi - 1e-3)), x.translation()) if pose
+             else x.compose(gtsam.Rot3.Rx(np.pi - 1e-3)))
+    weights = np.random.default_rng(3).uniform(0.0, 2.0, n) if where == "weighted" else None
+    model = _factors(pose, args, weights)[1]._model
+    state = [(x.rotation().matrix(), np.asarray(x.translation()))] if pose else [x.matrix()]
+    R, t = (state[0] if pose else (state[0], None))
+    got = whitening.compiled_normal_sums(model.data, R, t, model.sqrt_w, True)
+    assert got is not None
+    H = np.zeros((model_dim := 6 if pose else 3, model_dim))
+    g = np.zeros(model_dim)
+    zz = 0.0
+    ev = (lambda sl: model.whitened(R, t, True, sl)) if pose else (lambda sl: model.whitened(R, True, sl))
+    from gtsam_rotfit.factors._guard import _blocks, _weighted
+
+    for sl in _blocks(n):
+        z, J = _weighted(ev(sl), None if model.sqrt_w is None else model.sqrt_w[sl])
+        Jr = J.reshape(model_dim, -1)
+        zz += float(z.ravel() @ z.ravel())
+        H += Jr @ Jr.T
+        g += Jr @ z.ravel()
+    tol = 30 * (256 + n / 256) * EPS
+    assert abs(got[0] - zz) <= tol * zz
+    np.testing.assert_allclose(got[1], H, rtol=0, atol=tol * np.abs(H).max())
+    np.testing.assert_allclose(got[2], g, rtol=0, atol=tol * np.sqrt(zz * np.abs(H).max()))
+    # without the Jacobian: the error alone
+    zz_only, none_H, none_g = whitening.compiled_normal_sums(model.data, R, t, model.sqrt_w, False)
+    assert none_H is None and none_g is None and abs(zz_only - zz) <= tol * zz

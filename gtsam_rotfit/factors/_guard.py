@@ -207,7 +207,7 @@ _COMPRESS_CHOLESKY_RTOL = 1e-8
 COMPRESS_BLOCK = 4096
 
 
-def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bool):
+def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bool, sums=None):
     """The whitened residuals of N pairs, in blocks, -> the same Gauss-Newton
     model in P + 1 rows: (P + 1,) and (P + 1, P) (P = ``dim``).
 
@@ -220,18 +220,22 @@ def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bo
     and LM steps and the marginal covariance are those of the full rows,
     while GTSAM copies and eliminates P + 1 rows instead of 3N, and the
     blocks' temporaries stay in cache. Without a Jacobian, the residual is
-    (0, ..., 0, |z|) (the same error)."""
+    (0, ..., 0, |z|) (the same error). ``sums``: (|z|^2, J^T J, J^T z)
+    computed already (whitening.compiled_normal_sums), or None."""
     P = dim
-    zz = 0.0
-    H = np.zeros((P, P))
-    g = np.zeros(P)
-    for sl in _blocks(n):
-        z, z_D_x = _weighted(whitened(sl, jacobian, sl.start), None if sqrt_w is None else sqrt_w[sl])
-        zz += la.dot(z, z)
-        if jacobian:
-            Jr = z_D_x.reshape(P, -1)  # row p: dz / dx_p over (component, pair)
-            H += la.gram(Jr, Jr)
-            g += la.gram(Jr, z.reshape(1, -1))[:, 0]
+    if sums is not None:
+        zz, H, g = sums
+    else:
+        zz = 0.0
+        H = np.zeros((P, P))
+        g = np.zeros(P)
+        for sl in _blocks(n):
+            z, z_D_x = _weighted(whitened(sl, jacobian, sl.start), None if sqrt_w is None else sqrt_w[sl])
+            zz += la.dot(z, z)
+            if jacobian:
+                Jr = z_D_x.reshape(P, -1)  # row p: dz / dx_p over (component, pair)
+                H += la.gram(Jr, Jr)
+                g += la.gram(Jr, z.reshape(1, -1))[:, 0]
     r = np.zeros(P + 1)
     if not jacobian:
         r[P] = np.sqrt(zz)
@@ -257,16 +261,18 @@ def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bo
     return r, A
 
 
-def set_rows(model, whitened, dim: int, jacobian: bool):
+def set_rows(model, whitened, dim: int, jacobian: bool, sums=None):
     """The residual rows and Jacobian of a set model over N pairs: compressed
     (:func:`compress`, the blocks' arrays from the model's arena) when
     ``model.compressed``, else the 3N whitened rows (:func:`flatten`).
     ``whitened(jacobian, sl, offset, arena)`` gives the model's (3, B)
-    residuals and (dim, 3, B) Jacobians of the pairs ``sl``."""
+    residuals and (dim, 3, B) Jacobians of the pairs ``sl``; ``sums()``, where
+    given, the compressed rows' sums by the compiled pass (or None)."""
     if model.compressed:
+        pre = sums() if sums is not None else None
         with model._arena.lease() as arena:
             return compress(lambda sl, jac, o: whitened(jac, sl, o, arena), model.data.n, model.sqrt_w, dim,
-                            jacobian)
+                            jacobian, pre)
     z, z_D_x = whitened(jacobian, slice(None), 0, la.FRESH)
     return flatten(z, z_D_x, model.sqrt_w)
 

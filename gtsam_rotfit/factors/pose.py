@@ -48,7 +48,8 @@ from ._guard import (
 from ..core.validation import PairData
 from ..core.rotation import skew
 from .whitening import (
-    commutator_right, commutator_right_dense, cross_columns_matrix, rotated_residuals, whiten, whiten_dense,
+    commutator_right, commutator_right_dense, compiled_normal_sums, cross_columns_matrix, rotated_residuals, whiten,
+    whiten_dense,
 )
 
 __all__ = ["PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor"]
@@ -91,7 +92,8 @@ class PosePairsModel:
 
     def evaluate(self, states, jacobian):
         ((R, t),) = states
-        zv, res_D_T = set_rows(self, lambda jac, sl, o, arena: self.whitened(R, t, jac, sl, o, arena), 6, jacobian)
+        zv, res_D_T = set_rows(self, lambda jac, sl, o, arena: self.whitened(R, t, jac, sl, o, arena), 6, jacobian,
+                               lambda: compiled_normal_sums(self.data, R, t, self.sqrt_w, jacobian))
         return zv, ([res_D_T] if jacobian else None)
 
     def pair_errors(self, R, t):

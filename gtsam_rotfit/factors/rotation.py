@@ -37,7 +37,8 @@ from ._guard import (
 from ..core.validation import PairData
 from ..core.rotation import skew
 from .whitening import (
-    commutator_right, commutator_right_dense, cross_columns_matrix, rotated_residuals, whiten, whiten_dense,
+    commutator_right, commutator_right_dense, compiled_normal_sums, cross_columns_matrix, rotated_residuals, whiten,
+    whiten_dense,
 )
 
 __all__ = ["PointPairFactor", "PointSetFactor"]
@@ -66,7 +67,8 @@ class RotationPairsModel:
 
     def evaluate(self, states, jacobian: bool):
         (R,) = states
-        zv, res_D_R = set_rows(self, lambda jac, sl, o, arena: self.whitened(R, jac, sl, o, arena), 3, jacobian)
+        zv, res_D_R = set_rows(self, lambda jac, sl, o, arena: self.whitened(R, jac, sl, o, arena), 3, jacobian,
+                               lambda: compiled_normal_sums(self.data, R, None, self.sqrt_w, jacobian))
         return zv, ([res_D_R] if jacobian else None)
 
     def pair_errors(self, R) -> np.ndarray:

@@ -37,6 +37,14 @@ from ..core import linalg as la
 from ..core.rotation import skew
 from ..estimators.cost import SingularCovarianceError
 
+try:  # the optional compiled normal equations of the compressed rows (setup.py)
+    from . import _fastnormal
+except ImportError:  # pragma: no cover - depends on the install
+    _fastnormal = None
+
+# whether compiled_normal_sums computes (set False to force the numpy blocks)
+COMPILED = _fastnormal is not None
+
 # Sigma_a is treated as singular when a Cholesky pivot squared falls below
 # this fraction of trace/3: its condition number would exceed ~1e13, beyond
 # which the weights have no correct digits (same rule as _validation and
@@ -193,6 +201,27 @@ def cross_columns_matrix(R: np.ndarray) -> np.ndarray:
     columns of [s]x R = R [r]x, which is de/domega of R -> R Exp(omega)):
     one (9, 3) @ (3, N) product for the (3, 3, N) stack."""
     return (R @ _MINUS_SKEW_BASIS).reshape(9, 3)
+
+
+def compiled_normal_sums(data, R: np.ndarray, t: np.ndarray | None, sqrt_w: np.ndarray | None, jacobian: bool):
+    """(|z|^2, J^T J, J^T z) of all whitened residuals of ``data`` (PairData)
+    at R (and t: the pose model r' = R r + t, tangent (omega, v); None: the
+    rotation model, tangent omega), pair weights sqrt_w^2, in one compiled
+    pass (factors/_fastnormal.c: :func:`whiten` on the models' terms, per
+    pair); None where it is not installed or switched off (COMPILED), or a
+    pair fails :func:`cholesky_inverse`'s pivot test (the numpy blocks then
+    raise, naming it). H and g are None without ``jacobian``."""
+    if not COMPILED:
+        return None
+    P = 3 if t is None else 6
+    H, g = np.empty((P, P)), np.empty(P)
+    arrays = [np.require(x, np.float64, ("C", "A")) for x in (data.r, data.rp, data.V, data.Vp, R)]
+    tv = np.zeros(3) if t is None else np.require(t, np.float64, ("C", "A"))
+    w = np.empty(0) if sqrt_w is None else np.require(sqrt_w, np.float64, ("C", "A"))
+    zz, bad = _fastnormal.normal_sums(*arrays, tv, w, t is not None, jacobian, H, g, PIVOT_RTOL)
+    if bad >= 0:
+        return None
+    return (zz, H, g) if jacobian else (zz, None, None)
 
 
 def rotated_residuals(data, R: np.ndarray, sl: slice, arena=la.FRESH):
