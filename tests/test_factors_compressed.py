@@ -180,9 +180,10 @@ def test_compressed_singular_pair_in_a_later_block_names_its_index():
 
 @pytest.mark.parametrize("pose", [False, True])
 def test_fits_give_the_same_answer_with_either_form(pose, monkeypatch):
-    """fit_rotation / fit_pose use the compressed rows from
-    factors.fit._COMPRESS_MIN_PAIRS pairs on: with the threshold forced to 0
-    and to infinity, the same estimate (to 1e-9 sd: both stop at a
+    """fit_rotation / fit_pose use the compressed rows where they are the
+    cheaper (factors.fit._compressed: always with the compiled sums, else
+    from _COMPRESS_MIN_PAIRS pairs on): with either form forced, the same
+    estimate (to 1e-9 sd: both stop at a
     Gauss-Newton step below 1e-10 sd, the polish's tolerance, or at the
     round-off floor) and covariance (to 1e-8 relative: eps cond(H) of the two
     Cholesky routes)."""
@@ -192,8 +193,8 @@ def test_fits_give_the_same_answer_with_either_form(pose, monkeypatch):
     n = 300
     args, _ = _problem(pose, n, seed=11)
     out = []
-    for threshold in (0, 10**9):
-        monkeypatch.setattr(fit_mod, "_COMPRESS_MIN_PAIRS", threshold)
+    for compressed in (True, False):
+        monkeypatch.setattr(fit_mod, "_compressed", lambda n, c=compressed: c)
         est = (gr.fit_pose if pose else gr.fit_rotation)(*args, robust="gnc-tls" if not pose else None)
         assert est.converged, est.message
         out.append(est)
@@ -395,3 +396,13 @@ def test_compiled_sums_equal_the_numpy_blocks(pose, where, monkeypatch):
     # without the Jacobian: the error alone
     zz_only, none_H, none_g = whitening.compiled_normal_sums(model.data, R, t, model.sqrt_w, False)
     assert none_H is None and none_g is None and abs(zz_only - zz) <= tol * zz
+
+
+def test_fits_choose_the_compressed_rows_where_they_are_the_cheaper(monkeypatch):
+    from gtsam_rotfit.factors import fit as fit_mod
+    from gtsam_rotfit.factors import whitening
+
+    monkeypatch.setattr(whitening, "COMPILED", True)
+    assert fit_mod._compressed(3) and fit_mod._compressed(10**5)
+    monkeypatch.setattr(whitening, "COMPILED", False)
+    assert not fit_mod._compressed(fit_mod._COMPRESS_MIN_PAIRS - 1) and fit_mod._compressed(fit_mod._COMPRESS_MIN_PAIRS)

@@ -63,6 +63,7 @@ from .lm import (
 from .pose import PosePointPairFactor, PosePointSetFactor
 from .robust import _KEPT_CHI2_ALPHA, GncTlsParams, gnc_tls, kept_chi_square_range
 from .rotation import PointPairFactor, PointSetFactor
+from . import whitening
 
 # (default_lm_params, roundoff_floor, stationarity and STATIONARITY_TOL live in
 # .lm; they are named here too, where the fits' callers have found them)
@@ -91,13 +92,21 @@ def _robust_mode(robust):
     )
 
 
-# Pairs from which fit_rotation / fit_pose use the compressed set factor:
-# its rows cost ~40 us more to form (a 3x3 / 6x6 eigenvalue test, Cholesky
-# and solve) and save GTSAM's work on 3N rows. Measured, one linearization
-# and Gauss-Newton solve (Rot3 / Pose3, full -> compressed, us): N = 121:
-# 208 -> 254 / 225 -> 266; 1000: 395 -> 432 / 469 -> 493; 3000: 1204 -> 1110 /
-# 1698 -> 1285; 1e4: 3740 -> 2364 / 5441 -> 2696.
+# Pairs from which fit_rotation / fit_pose use the compressed set factor
+# when its sums come from the numpy blocks: its rows cost ~40 us more to form
+# (a 3x3 / 6x6 eigenvalue test, Cholesky and solve) and save GTSAM's work on
+# 3N rows; with the compiled sums (whitening.COMPILED) they are the cheaper
+# at every N. Measured, one linearization and Gauss-Newton solve at a new
+# state (Rot3 / Pose3; full, compressed with numpy sums, compressed with
+# compiled sums; us): N = 10: 109, 160, 49 / 118, 173, 55; 121: 124, 173, 62 /
+# 142, 187, 65; 1000: 256, 302, 123 / 344, 381, 139; 3000: 1120, 634, 275 /
+# 818, 744, 304; 1e4: 3505, 1837, 843 / 3287, 2240, 958.
 _COMPRESS_MIN_PAIRS = 2048
+
+
+def _compressed(n: int) -> bool:
+    """Whether the fits use the compressed set factor for n pairs."""
+    return whitening.COMPILED or n >= _COMPRESS_MIN_PAIRS
 
 
 class _Problem:
@@ -110,9 +119,9 @@ class _Problem:
         self.set_cls = PosePointSetFactor if pose else PointSetFactor
         self.pair_cls = PosePointPairFactor if pose else PointPairFactor
         # compressed rows (the same error, steps and marginals as the 3N
-        # whitened rows; GTSAM copies and eliminates dim + 1 rows) from
-        # _COMPRESS_MIN_PAIRS on, below which their fixed cost is the larger
-        self.base = self.set_cls._from_data(_KEY, data, compressed=data.n >= _COMPRESS_MIN_PAIRS)
+        # whitened rows; GTSAM copies and eliminates dim + 1 rows) where they
+        # are the cheaper (_compressed)
+        self.base = self.set_cls._from_data(_KEY, data, compressed=_compressed(data.n))
 
     def get(self, values):
         return values.atPose3(_KEY) if self.pose else values.atRot3(_KEY)
