@@ -406,3 +406,85 @@ def test_fits_choose_the_compressed_rows_where_they_are_the_cheaper(monkeypatch)
     assert fit_mod._compressed(3) and fit_mod._compressed(10**5)
     monkeypatch.setattr(whitening, "COMPILED", False)
     assert not fit_mod._compressed(fit_mod._COMPRESS_MIN_PAIRS - 1) and fit_mod._compressed(fit_mod._COMPRESS_MIN_PAIRS)
+
+
+def test_pairs_near_the_singularity_threshold_are_decided_by_the_numpy_blocks(monkeypatch):
+    """Sigma = V0' + R V0 R^T nearly singular: V0 and V0' singular along
+    directions that R brings together, R moved across the numpy blocks'
+    threshold (bisection along a random direction). Where the compiled
+    pass's Sigma and the numpy blocks' round differently (pivots within a
+    factor ~2 of whitening.PIVOT_RTOL tr / 3), the compiled pass must defer
+    (return None): it never accepts a pair that the numpy blocks reject, so
+    the factor's error and linearization raise, or succeed, together."""
+    from gtsam_rotfit.factors import whitening
+    from gtsam_rotfit.estimators.cost import SingularCovarianceError
+
+    if whitening._fastnormal is None:
+        pytest.skip("the compiled normal equations are not built")
+    monkeypatch.setattr(whitening, "COMPILED", True)
+    rng = np.random.default_rng(6)
+    Vp = np.diag([2e-2, 0.0, 1e-2])  # singular along y
+    probes = deferred = 0
+    for _ in range(12):
+        Q = gtsam.Rot3.Expmap(rng.normal(size=3)).matrix()
+        V = Q @ np.diag([1e-2, 3e-2, 0.0]) @ Q.T  # singular along Q z
+        R0 = gtsam.Rot3(gtsam.Rot3.Rx(-np.pi / 2).matrix() @ Q.T)  # Q z -> y: Sigma singular at R0
+        u = rng.normal(size=3)
+        u /= np.linalg.norm(u)
+        f = PointSetFactor(KEY, rng.normal(size=(1, 3)), rng.normal(size=(1, 3)), [V], [Vp], compressed=True)
+        m = f._model
+
+        def numpy_rejects(step):
+            try:
+                m.whitened(R0.retract(step * u).matrix(), False)
+                return False
+            except SingularCovarianceError:
+                return True
+
+        lo, hi = 1e-9, 1e-4
+        assert numpy_rejects(lo) and not numpy_rejects(hi)
+        for _ in range(50):
+            mid = np.sqrt(lo * hi)
+            lo, hi = (mid, hi) if numpy_rejects(mid) else (lo, mid)
+        for step in np.linspace(lo * 0.5, lo * 2.0, 25):
+            R = R0.retract(step * u)
+            sums = whitening.compiled_normal_sums(m.data, R.matrix(), None, None, False)
+            probes += 1
+            deferred += sums is None
+            if numpy_rejects(step):
+                assert sums is None, step / lo
+            outcome = []
+            for call in (lambda: f.error(_values(R)), lambda: f.linearize(_values(R))):
+                try:
+                    call()
+                    outcome.append("ok")
+                except SingularCovarianceError:
+                    outcome.append("singular")
+            assert outcome[0] == outcome[1], (step / lo, outcome)
+    assert 0 < deferred < probes  # the scan crosses the threshold and its margin
+
+
+def test_rotations_that_are_not_orthonormal_take_the_numpy_blocks(monkeypatch):
+    """The compiled Jacobian uses [R r]x R = R [r]x: where R^T R - I exceeds
+    whitening._ORTHONORMAL_TOL (callers may pass rotations orthonormal to
+    1e-6), the numpy blocks compute, and a fit from such a start gives what
+    the numpy blocks give."""
+    import gtsam_rotfit as gr
+    from gtsam_rotfit.factors import whitening
+
+    if whitening._fastnormal is None:
+        pytest.skip("the compiled normal equations are not built")
+    monkeypatch.setattr(whitening, "COMPILED", True)
+    args, x = _problem(False, 200, seed=4)
+    model = _factors(False, args)[1]._model
+    R = x.matrix()
+    assert whitening.compiled_normal_sums(model.data, R, None, None, True) is not None
+    R_defect = R @ (np.eye(3) + 1e-7 * np.diag([1.0, -1.0, 0.5]))
+    assert whitening.compiled_normal_sums(model.data, R_defect, None, None, True) is None
+    fits = []
+    for compiled in (True, False):
+        monkeypatch.setattr(whitening, "COMPILED", compiled)
+        fits.append(gr.fit_rotation(*args, initial=R_defect))
+    a, b = fits
+    xi = gtsam.Rot3.Logmap(gtsam.Rot3(a.R.T @ b.R))
+    assert np.sqrt(xi @ np.linalg.solve(a.covariance, xi)) < 1e-9

@@ -203,22 +203,38 @@ def cross_columns_matrix(R: np.ndarray) -> np.ndarray:
     return (R @ _MINUS_SKEW_BASIS).reshape(9, 3)
 
 
+# compiled_normal_sums leaves to the numpy blocks: rotations whose
+# orthonormality defect max |R^T R - I| exceeds this (its Jacobian's
+# relative error is of the order of the defect; products of GTSAM's
+# exponentials stay within a few eps per product, and the 1e-6 that
+# as_rotation_matrix admits from callers takes the numpy path) ...
+_ORTHONORMAL_TOL = 1e-10
+# ... and pairs whose pivots are below this many times PIVOT_RTOL tr / 3
+# (the pivots' round-off, ~eps tr, is ~1e3 below the threshold's 1e-13 tr)
+_PIVOT_MARGIN = 2.0
+
+
 def compiled_normal_sums(data, R: np.ndarray, t: np.ndarray | None, sqrt_w: np.ndarray | None, jacobian: bool):
     """(|z|^2, J^T J, J^T z) of all whitened residuals of ``data`` (PairData)
     at R (and t: the pose model r' = R r + t, tangent (omega, v); None: the
     rotation model, tangent omega), pair weights sqrt_w^2, in one compiled
     pass (factors/_fastnormal.c: :func:`whiten` on the models' terms, per
-    pair); None where it is not installed or switched off (COMPILED), or a
-    pair fails :func:`cholesky_inverse`'s pivot test (the numpy blocks then
-    raise, naming it). H and g are None without ``jacobian``."""
-    if not COMPILED:
+    pair); H and g are None without ``jacobian``. None, for the numpy blocks
+    to compute, where the pass is not installed or switched off (COMPILED);
+    where R is not orthonormal to _ORTHONORMAL_TOL (the pass's Jacobian
+    uses [R r]x R = R [r]x, exact only for a rotation; the numpy terms do
+    not); or where a pair's pivot is within a factor _PIVOT_MARGIN of
+    :func:`cholesky_inverse`'s threshold (the two computations of Sigma
+    round differently, by ~eps tr Sigma, so only the numpy blocks decide
+    there, and raise, naming the pair)."""
+    if not COMPILED or np.abs(R.T @ R - np.eye(3)).max() > _ORTHONORMAL_TOL:
         return None
     P = 3 if t is None else 6
     H, g = np.empty((P, P)), np.empty(P)
     arrays = [np.require(x, np.float64, ("C", "A")) for x in (data.r, data.rp, data.V, data.Vp, R)]
     tv = np.zeros(3) if t is None else np.require(t, np.float64, ("C", "A"))
     w = np.empty(0) if sqrt_w is None else np.require(sqrt_w, np.float64, ("C", "A"))
-    zz, bad = _fastnormal.normal_sums(*arrays, tv, w, t is not None, jacobian, H, g, PIVOT_RTOL)
+    zz, bad = _fastnormal.normal_sums(*arrays, tv, w, t is not None, jacobian, H, g, _PIVOT_MARGIN * PIVOT_RTOL)
     if bad >= 0:
         return None
     return (zz, H, g) if jacobian else (zz, None, None)
