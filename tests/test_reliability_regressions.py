@@ -531,3 +531,44 @@ def test_ml_references_reach_the_procrustes_optimum_of_isotropic_equal_covarianc
     # t* carries R*'s error through R c, and c, c' their sums' round-off
     t_err = (err + d) * np.linalg.norm(c) + 4 * EPS * (np.abs(r).max() + np.abs(rp).max())
     assert np.linalg.norm(t_ref - t_star) <= 10 * floor_t + t_err
+
+
+# -- found by the review of the compiled normal equations: a rank-deficient
+# information matrix whose round-off eigenvalues came out positive was
+# inverted into a "covariance" (eigenvalues up to 1e13, some negative after
+# the centring adjoint)
+@pytest.mark.parametrize("form", ["full rows", "compressed, numpy sums", "compressed, compiled sums"])
+def test_rank_deficient_information_gives_no_covariance(form, monkeypatch):
+    """A pose from 1 or 2 pairs with non-zero weight (the rotation about
+    their line is free): H = A^T A has eigenvalues ~eps |H| of either sign,
+    so the decision is the Jacobian's (its singular values keep their
+    digits): no covariance, in every form of the set factor, while 3 pairs
+    do give one."""
+    import gtsam
+    from gtsam_rotfit.factors import whitening
+    from gtsam_rotfit.factors.lm import _covariance_of
+
+    compiled = form.endswith("compiled sums")
+    if compiled and whitening._fastnormal is None:
+        pytest.skip("the compiled normal equations are not built")
+    monkeypatch.setattr(whitening, "COMPILED", compiled)
+    rng = np.random.default_rng(1)
+    n = 12
+    for trial in range(40):
+        k = 1 + trial % 3  # 1, 2 (singular) or 3 (regular) pairs with weight
+        r = rng.normal(size=(n, 3))
+        rp = r + 0.01 * rng.normal(size=(n, 3))
+        w = np.zeros(n)
+        w[rng.choice(n, k, replace=False)] = 1.0
+        x = gtsam.Pose3(gtsam.Rot3.Expmap(0.01 * rng.normal(size=3)), 0.01 * rng.normal(size=3))
+        v = gtsam.Values()
+        v.insert(0, x)
+        f = gr.PosePointSetFactor(0, r, rp, 1e-4 * np.eye(3), 1e-4 * np.eye(3), weights=w,
+                                  compressed=form != "full rows")
+        g = gtsam.NonlinearFactorGraph()
+        g.add(f)
+        C = _covariance_of(g.linearize(v))
+        if k < 3:
+            assert C is None, (k, None if C is None else np.linalg.eigvalsh(C))
+        else:
+            assert C is not None and np.linalg.eigvalsh(C)[0] > 0

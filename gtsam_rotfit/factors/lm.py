@@ -144,16 +144,32 @@ def _linear_error_is_exact(graph) -> bool:
 
 def _covariance_of(gfg):
     """The marginal covariance of the one key from a linearization at the
-    estimate: H^-1 with H = A^T A (what gtsam.Marginals computes for a graph
-    of one variable, to round-off), or None where H is not safely positive
-    definite (eigenvalue ratio below _JACOBIAN_RTOL^2: Marginals' own
-    Cholesky, or the Jacobian's SVD, decides then)."""
+    estimate, or None where the information is numerically singular.
+
+    H^-1 with H = A^T A (what gtsam.Marginals computes for a graph of one
+    variable, to round-off) where H's eigenvalue ratio is above
+    _HESSIAN_RTOL: its smallest eigenvalue then keeps ~8 digits (H carries
+    errors ~eps |H|). Below, H has lost the small singular values' digits
+    (a rank-deficient A gives eigenvalues ~eps |H|, of either sign), and the
+    SVD of the Jacobian A itself decides: (V diag(sigma^-2) V^T) where
+    sigma_min / sigma_max > _JACOBIAN_RTOL, else None."""
     H, _ = gfg.hessian()
     w, U = np.linalg.eigh(H)
-    if not (np.isfinite(w).all() and w[0] > _JACOBIAN_RTOL**2 * w[-1]):
+    if np.isfinite(w).all() and w[0] > _HESSIAN_RTOL * w[-1]:
+        C = (U / w) @ U.T
+        return 0.5 * (C + C.T)
+    A, _ = gfg.jacobian()
+    if not np.isfinite(A).all():
         return None
-    C = (U / w) @ U.T
+    _, sv, Vt = np.linalg.svd(A, full_matrices=False)
+    if not (sv.size == A.shape[1] and sv[-1] > _JACOBIAN_RTOL * sv[0]):
+        return None
+    C = (Vt.T / sv**2) @ Vt
     return 0.5 * (C + C.T)
+
+
+# _covariance_of inverts H = A^T A directly above this eigenvalue ratio
+_HESSIAN_RTOL = 1e-8
 
 
 def _polish(graph, values, floor_of, trust: float = 0.0):
@@ -270,23 +286,20 @@ _JACOBIAN_RTOL = 1e-13
 
 
 def _marginal(graph, values, gfg=None):
-    """The marginal covariance of the key at ``values`` and a note; from
-    ``gfg`` (a linearization at ``values``) when given and well-conditioned,
-    else by gtsam.Marginals (one more linearization)."""
-    if gfg is not None:
-        C = _covariance_of(gfg)
-        if C is not None:
-            return C, ""
-    try:
-        return gtsam.Marginals(graph, values).marginalCovariance(_KEY), ""
-    except RuntimeError as exc:
-        # GTSAM's Marginals factor the information (condition squared); the
-        # Jacobian of the one key keeps the digits (see _gaussian_optimize)
-        A, _ = graph.linearize(values).jacobian()
-        _, sv, Vt = np.linalg.svd(A, full_matrices=False)
-        if not (sv.size and sv[-1] > _JACOBIAN_RTOL * sv[0]):
+    """The marginal covariance of the key at ``values`` and a note, from
+    ``gfg`` (a linearization at ``values``; one is made when not given) by
+    :func:`_covariance_of`. (gtsam.Marginals is not asked: for one key it is
+    H^-1 by Cholesky, which succeeds on a rank-deficient H whose round-off
+    eigenvalues came out positive, and returns that noise inverted.)"""
+    if gfg is None:
+        try:
+            gfg = graph.linearize(values)
+        except RuntimeError as exc:
             return None, f"; no covariance: {_gtsam_failure(exc)}"
-        C = (Vt.T / sv**2) @ Vt
-        return 0.5 * (C + C.T), ""
+    C = _covariance_of(gfg)
+    if C is None:
+        return None, ("; no covariance: the information matrix is numerically singular (the Jacobian's "
+                      f"smallest singular value is at most {_JACOBIAN_RTOL:g} of its largest)")
+    return C, ""
 
 
