@@ -126,12 +126,7 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
         scatter = None
     data = PairData(out[0:3], out[3:6], out[6:12], out[12:18])
     if check_geometry:
-        if scatter is None:
-            check_observable(data)
-        else:
-            G, Gp = la.from_sym6(scatter.T)  # (as check_observable, from the pass's scatters)
-            check_not_collinear(data.r, name="`r`", scatter=G)
-            check_not_collinear(data.rp, name="`r_prime`", scatter=Gp)
+        check_observable(data, None if scatter is None else la.from_sym6(scatter.T))
     return data
 
 
@@ -281,7 +276,8 @@ def check_not_collinear(P: np.ndarray, centred: bool = False, name: str | None =
     )
 
 
-def check_sides_not_collinear(r: np.ndarray, rp: np.ndarray, centred: bool = False) -> None:
+def check_sides_not_collinear(r: np.ndarray, rp: np.ndarray, centred: bool = False,
+                              scatters: np.ndarray | None = None) -> None:
     """Each side's (3, N) points must not lie on one line (through the origin,
     or through their centroid when ``centred``).
 
@@ -292,13 +288,15 @@ def check_sides_not_collinear(r: np.ndarray, rp: np.ndarray, centred: bool = Fal
     about it (the information matrix is singular at the true values). Testing
     the two sides stacked together misses this whenever R moves the line, as
     r on u and r' on R u span a plane. The axis reported is that of the first
-    collinear side, in its own frame."""
-    check_not_collinear(r, centred, "`r`")
-    check_not_collinear(rp, centred, "`r_prime`")
+    collinear side, in its own frame. ``scatters``: (2, 3, 3), r r^T and
+    r' r'^T summed already (the compiled validation pass), or None."""
+    G, Gp = (None, None) if scatters is None else scatters
+    check_not_collinear(r, centred, "`r`", G)
+    check_not_collinear(rp, centred, "`r_prime`", Gp)
 
 
-def check_observable(data: PairData) -> None:
-    check_sides_not_collinear(data.r, data.rp)
+def check_observable(data: PairData, scatters: np.ndarray | None = None) -> None:
+    check_sides_not_collinear(data.r, data.rp, scatters=scatters)
 
 
 def as_rotation_matrix(R, name: str = "R") -> np.ndarray:
