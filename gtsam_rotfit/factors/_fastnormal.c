@@ -70,7 +70,7 @@ static PyObject *normal_sums(PyObject *self, PyObject *args) {
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t j = 0; j < n; j++) {
         double x[3] = {pr[j], pr[n + j], pr[2 * n + j]};
-        double v[3][3], S[3][3], s[3], e[3], U[3][3], A[3][3];
+        double v[3][3], S[3][3], s[3], e[3], U[3][3], RV[3][3];
         /* V0 as a full matrix */
         v[0][0] = pV[j];
         v[1][1] = pV[n + j];
@@ -81,11 +81,11 @@ static PyObject *normal_sums(PyObject *self, PyObject *args) {
         for (int i = 0; i < 3; i++) {
             s[i] = R[i][0] * x[0] + R[i][1] * x[1] + R[i][2] * x[2];
             for (int k = 0; k < 3; k++)
-                A[i][k] = R[i][0] * v[0][k] + R[i][1] * v[1][k] + R[i][2] * v[2][k];
+                RV[i][k] = R[i][0] * v[0][k] + R[i][1] * v[1][k] + R[i][2] * v[2][k];
         }
         for (int i = 0; i < 3; i++)
             for (int k = 0; k < 3; k++)
-                U[i][k] = A[i][0] * R[k][0] + A[i][1] * R[k][1] + A[i][2] * R[k][2];
+                U[i][k] = RV[i][0] * R[k][0] + RV[i][1] * R[k][1] + RV[i][2] * R[k][2];
         /* U symmetric (its two triangles agree to round-off: take the mean) */
         for (int i = 0; i < 3; i++)
             for (int k = 0; k < i; k++)
