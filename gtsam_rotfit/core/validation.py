@@ -12,9 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import linalg as la
-from .covariance_checks import (  # noqa: F401 (the tolerances and shape_of: this module's interface too)
+from .covariance_checks import (  # noqa: F401 (SINGULAR_RTOL and shape_of: this module's interface too)
     _BLOCK,
-    PSD_RTOL,
     SINGULAR_RTOL,
     SYMMETRY_RTOL,
     _check_sums,
@@ -93,6 +92,10 @@ class PairData:
     @property
     def n(self) -> int:
         return self.r.shape[1]
+
+    def pairs(self, sl: slice) -> "PairData":
+        """The pairs ``sl`` (views, no copy)."""
+        return PairData(self.r[:, sl], self.rp[:, sl], self.V[:, sl], self.Vp[:, sl])
 
 
 def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geometry: bool = True) -> PairData:
@@ -189,24 +192,24 @@ def _validate_fused(a, b, C, Cp, out: np.ndarray, scatter: np.ndarray) -> bool:
         return True
     if (flags & 1).any():
         return False
-    starts = [sl.start for sl in la.blocks(n, _BLOCK)] + [n]
-    for bit, c, name in ((2, C, "cov"), (4, Cp, "cov_prime")):
+    inner = [sl.start for sl in la.blocks(n, _BLOCK)][1:]  # where the numpy path's blocks begin
+
+    def flagged(bit):
+        """The pairs flagged ``bit``, block by block (the numpy path's order)."""
         rest = np.flatnonzero(flags & bit)
-        if not rest.size:
-            continue
-        if c.ndim == 2:  # one matrix for all pairs: tested once, as the numpy path does
+        return [sub for sub in np.split(rest, np.searchsorted(rest, inner)) if sub.size]
+
+    for bit, c, name in ((2, C, "cov"), (4, Cp, "cov_prime")):
+        subs = flagged(bit)
+        if subs and c.ndim == 2:  # one matrix for all pairs: tested once, as the numpy path does
             _covariance_exact(c.reshape(1, 9), name, np.zeros(1, dtype=int))
             continue
-        flat = c.reshape(-1, 9)
-        for sub in np.split(rest, np.searchsorted(rest, starts[1:-1])):
-            if sub.size:
-                _covariance_exact(flat[sub], name, sub)
-    rest = np.flatnonzero(flags & 8)
-    for sub in np.split(rest, np.searchsorted(rest, starts[1:-1])):
-        if sub.size:
-            with np.errstate(over="ignore"):
-                Vs = out[6:12, sub] + out[12:18, sub]
-            _check_sums(Vs, np.empty((4, sub.size)), sub)
+        for sub in subs:
+            _covariance_exact(c.reshape(-1, 9)[sub], name, sub)
+    for sub in flagged(8):
+        with np.errstate(over="ignore"):
+            Vs = out[6:12, sub] + out[12:18, sub]
+        _check_sums(Vs, np.empty((4, sub.size)), sub)
     return True
 
 

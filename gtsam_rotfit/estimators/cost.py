@@ -73,7 +73,7 @@ _BLOCK = 8192
 def _blocks_of(data: PairData):
     """(offset, the pairs of one block as PairData views) over la.blocks."""
     for sl in la.blocks(data.n, _BLOCK):
-        yield sl.start, PairData(data.r[:, sl], data.rp[:, sl], data.V[:, sl], data.Vp[:, sl])
+        yield sl.start, data.pairs(sl)
 
 
 @dataclass(frozen=True)
@@ -128,7 +128,7 @@ def _summary_block(data: PairData, R: np.ndarray, maps: np.ndarray, sl: slice, b
         tmp[3] /= q
         ok = positive and bool((tmp[3] > SINGULAR_RTOL).all())
     if not ok:  # the exact test (and its message), on this block only
-        t = cost_terms(PairData(data.r[:, sl], data.rp[:, sl], data.V[:, sl], data.Vp[:, sl]), R, sl.start)
+        t = cost_terms(data.pairs(sl), R, sl.start)
         return t.J, gradient_left(t), information_left(t, 0.5 * (data.rp[:, sl] + t.s))
     np.subtract(data.rp[:, sl], s, out=e)
     la.matvec_into(W, e, p, tmp[0])

@@ -145,9 +145,7 @@ class _Problem:
     def pair_factors(self, loss):
         d = self.data
         return [
-            self.pair_cls._from_data(
-                _KEY, PairData(d.r[:, a : a + 1], d.rp[:, a : a + 1], d.V[:, a : a + 1], d.Vp[:, a : a + 1]), loss
-            )
+            self.pair_cls._from_data(_KEY, d.pairs(slice(a, a + 1)), loss)
             for a in range(d.n)
         ]
 

@@ -421,7 +421,7 @@ class _SimilarityProblem:
         d = self.data
         return [
             SimilarityPointPairFactor._from_data(
-                _KEY, PairData(d.r[:, a : a + 1], d.rp[:, a : a + 1], d.V[:, a : a + 1], d.Vp[:, a : a + 1]), loss
+                _KEY, d.pairs(slice(a, a + 1)), loss
             )
             for a in range(d.n)
         ]
