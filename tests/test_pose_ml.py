@@ -163,7 +163,7 @@ def _reduced_cost_and_derivatives(seed=7, n=60):
     rng = np.random.default_rng(seed)
     p = _problem(rng, n=n)
     data = validate_pairs(p["r"], p["rp"], p["V"], p["Vp"], check_geometry=False)
-    centred, c, cp = pm._centred(data)
+    centred, c, cp = pm.centre_pose_data(data)
     ws = pm._Workspace(centred.n)
     # away from the optimum, so that the gradient and the weight-derivative terms are not small
     R = p["R"] @ rotation_about((0.3, -1.0, 0.5), 2.0)

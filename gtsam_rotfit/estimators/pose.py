@@ -299,10 +299,24 @@ def _newton(data: PairData, R: np.ndarray, tol: float, max_iter: int, ws: _Works
     return R, terms, max_iter, False, "maximum number of iterations reached"
 
 
-def _centred(data: PairData):
-    c = data.r.mean(axis=1)
-    cp = data.rp.mean(axis=1)
-    return PairData(data.r - c[:, None], data.rp - cp[:, None], data.V, data.Vp), c, cp
+def centre_pose_data(data: PairData) -> tuple[PairData, np.ndarray, np.ndarray]:
+    """The pairs in a well-conditioned frame for the pose problem.
+
+    Returns (centred data, c, c') with u_a = r_a - c, u'_a = r'_a - c' and c,
+    c' the plain centroids. The pose cost depends on the origin only through
+    the parameterization: r' = R r + t is u' = R u + t_c with
+    t_c = R c + t - c' (mapped back by pose_ml itself and by
+    :func:`gtsam_rotfit.factors.fit.pose_from_centred`), and the covariances
+    do not move. Shared by :func:`pose_ml` and ``fit_pose``. Far from the origin (georeferenced data, |c| ~ 1e5..1e7 m for a
+    cloud of metres) the information in GTSAM's tangent (omega, v) has a
+    condition number ~ (|c| / spread)^2, beyond what GTSAM's Cholesky
+    accepts; around the centroid it is ~ spread^2 in the units of the
+    points. Subtracting c costs at most eps/2 |u_a| per coordinate, below the
+    eps/2 |r_a| with which r_a itself is stored.
+    """
+    c = data.r.mean(axis=1, keepdims=True)
+    cp = data.rp.mean(axis=1, keepdims=True)
+    return PairData(data.r - c, data.rp - cp, data.V, data.Vp), c[:, 0], cp[:, 0]
 
 
 def _initial_rotation(centred: PairData, initial):
@@ -421,7 +435,7 @@ def pose_ml(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-10, max
     """
     data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
     check_params(tol, max_iter)
-    centred, c, cp = _centred(data)
+    centred, c, cp = centre_pose_data(data)
     check_sides_not_collinear(centred.r, centred.rp, centred=True)
     R0, how = _initial_rotation(centred, initial)
     try:

@@ -55,6 +55,7 @@ from ..core.results import PoseEstimate, RotationEstimate
 from ..core.rotation import matrix_to_quat, skew
 from ..core.validation import PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
 from ..estimators.cost import far_from_origin
+from ..estimators.pose import centre_pose_data
 from ..estimators.roundoff import FLOOR_FACTOR, step_floor_from
 from .lm import (
     LM, _FAR_POLISH_TRUST, _KEY, _POLISH_TOL, STATIONARITY_TOL,
@@ -379,25 +380,6 @@ def centroid_pose(r, r_prime, cov, cov_prime):
         warnings.simplefilter("ignore", ConvergenceWarning)
         R = np.array(fns(r - c, rp - cp, cov, cov_prime).R)
     return R, cp - R @ c
-
-
-def centre_pose_data(data: PairData) -> tuple[PairData, np.ndarray, np.ndarray]:
-    """The pairs in a well-conditioned frame for the pose problem.
-
-    Returns (centred data, c, c') with u_a = r_a - c, u'_a = r'_a - c' and c,
-    c' the plain centroids. The pose cost depends on the origin only through
-    the parameterization: r' = R r + t is u' = R u + t_c with
-    t_c = R c + t - c' (:func:`pose_from_centred`), and the covariances do not
-    move. Far from the origin (georeferenced data, |c| ~ 1e5..1e7 m for a
-    cloud of metres) the information in GTSAM's tangent (omega, v) has a
-    condition number ~ (|c| / spread)^2, beyond what GTSAM's Cholesky
-    accepts; around the centroid it is ~ spread^2 in the units of the
-    points. Subtracting c costs at most eps/2 |u_a| per coordinate, below the
-    eps/2 |r_a| with which r_a itself is stored.
-    """
-    c = data.r.mean(axis=1, keepdims=True)
-    cp = data.rp.mean(axis=1, keepdims=True)
-    return PairData(data.r - c, data.rp - cp, data.V, data.Vp), c[:, 0], cp[:, 0]
 
 
 def pose_to_centred(R: np.ndarray, t: np.ndarray, c: np.ndarray, cp: np.ndarray) -> np.ndarray:
