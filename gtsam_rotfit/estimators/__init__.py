@@ -18,6 +18,9 @@
 :mod:`.newton`              the safeguarded Newton iteration on SO(3)
 :mod:`.cost`                J(R) in its rotation form, gradient, information
 :mod:`.quaternion_form`     eq. (13)-(19) in the frame of an anchor rotation
+:mod:`.batch`               many problems at once: the estimators above on
+                            stacks (B, N, 3), one RotationBatch
+:mod:`.batch_kernels`       their batched plain iterations and final checks
 ==========================  ==================================================
 
 The modules are imported by name (``from gtsam_rotfit.estimators import fns``

@@ -167,6 +167,11 @@ def information_left(t: CostTerms, m: np.ndarray) -> np.ndarray:
 # covariance can be computed.
 INFO_RTOL = 1e-14
 
+# An axis is reported as poorly determined when its standard deviation is
+# this many times that of the best determined axis (and always when the
+# information is numerically singular).
+_POOR_AXIS_RATIO = 1e5
+
 # Below this eigenvalue ratio the dense 3x3 information is not trusted: its
 # entries carry round-off ~eps lambda_max, i.e. a relative error
 # eps / ratio > 2e-4 in lambda_min, and its eigenvalues are recomputed from

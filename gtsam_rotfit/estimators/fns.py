@@ -34,50 +34,15 @@ import numpy as np
 
 from ..core import linalg as la
 from ..core.results import RotationEstimate
-from ..core.rotation import quat_to_matrix, skew
+from ..core.rotation import quat_to_matrix
 from ..core.validation import PairData, validate_pairs
 from .iteration import Iteration, IterationOutcome, check_params, initial_rotation, run
-from .quaternion_form import V_maps, moment
+from .quaternion_form import _L_OF_GRAM, _REANCHOR, _X_OF_Q, V_maps, _L_matrix, moment  # noqa: F401
 from .renormalization import RENORMALIZATION
 
 __all__ = ["fns", "fns_from_data", "fns_iterations"]
 
 _IDENTITY_Q = np.array([1.0, 0.0, 0.0, 0.0])
-# Re-anchor when |q_l| = sin(Omega/2) exceeds sin(30 deg): residual rotation > 60 deg.
-_REANCHOR = 0.5
-
-
-def _L_matrix(a, W, p) -> np.ndarray:
-    """L of eq. (31)."""
-    L = np.empty((4, 4))
-    L[0, 0] = la.quad_sum(a.Vplus, p)
-    b = la.cross_sum(p, la.matvec(a.Vminus, p))
-    L[0, 1:] = b
-    L[1:, 0] = b
-    L[1:, 1:] = la.skew_congruence_sum(p, a.Vplus)
-    return L
-
-
-def _probe_L() -> np.ndarray:
-    """L of eq. (31) is quadratic in p and linear in (Vplus, Vminus): its
-    16 x (6 x 12) matrix on the Gram matrix G[(i, j), q] = sum_a p_i p_j V_q
-    (sym6 products of p; q over [Vplus; Vminus]), read off the one-point
-    formula :func:`_L_matrix` by polarization."""
-    K = np.zeros((16, 6, 12))
-
-    def L1(p, q):
-        V = np.zeros((12, 1))
-        V[q] = 1.0
-        return _L_matrix(SimpleNamespace(Vplus=V[:6], Vminus=V[6:]), None, p[:, None]).ravel()
-
-    E = np.eye(3)
-    for k, (i, j) in enumerate(la.SYM_INDEX):
-        for q in range(12):
-            K[:, k, q] = L1(E[i], q) if i == j else L1(E[i] + E[j], q) - L1(E[i], q) - L1(E[j], q)
-    return K.reshape(16, -1)
-
-
-_L_OF_GRAM = _probe_L()
 
 
 class _Frame:
@@ -141,11 +106,6 @@ def fns_iterations(data: PairData, R0: np.ndarray, tol: float, max_iter: int) ->
             f = _Frame(data, quat_to_matrix(q) @ f.R0)
             q = _IDENTITY_Q.copy()
     return IterationOutcome(quat_to_matrix(q) @ f.R0, J_best, max_iter, "max_iter")
-
-
-# X(q) = [q0 I, -[q_l]x] (3x6), linear in q: (4, 18)
-_X_OF_Q = np.concatenate([np.hstack([np.eye(3), np.zeros((3, 3))])[None]]
-                         + [np.hstack([np.zeros((3, 3)), -skew(e)])[None] for e in np.eye(3)]).reshape(4, 18)
 
 
 def _maps(q: np.ndarray):
@@ -230,6 +190,10 @@ def fns(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-10, max_ite
         Points before and after the rotation, r' = R r, N >= 3.
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
         Covariances of r and r' (absolute units; one side may be zero).
+        With a leading batch axis, r, r_prime (B, N, 3) and covariances
+        (B, N, 3, 3) or (3, 3), B problems are solved at once and the
+        result is a :class:`~gtsam_rotfit.core.batch_results.RotationBatch`
+        (:mod:`gtsam_rotfit.estimators.batch`).
     initial : None, 'svd', 'unweighted', (3, 3) array, gtsam.Rot3 or quaternion
         Start. Default (None, 'svd'): the SVD estimate. 'unweighted' is the
         paper's eq. (34), which can be far off for very unequal covariances.
@@ -254,6 +218,12 @@ def fns(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-10, max_ite
     DegenerateGeometryError
         All points on one line through the origin.
     """
+    if np.ndim(r) == 3:  # B problems at once (estimators.batch)
+        from .batch import solve_batch
+
+        check_params(tol, max_iter)
+        return solve_batch("fns", r, r_prime, cov, cov_prime, initial=initial, tol=tol, max_iter=max_iter,
+                           single=lambda pairs, R0: fns_from_data(pairs, initial=R0, tol=tol, max_iter=max_iter))
     return fns_from_data(validate_pairs(r, r_prime, cov, cov_prime), initial=initial, tol=tol, max_iter=max_iter)
 
 

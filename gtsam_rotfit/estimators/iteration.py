@@ -34,7 +34,7 @@ from ..core.results import RotationEstimate
 from ..core.rotation import matrix_to_quat, quat_to_matrix
 from ..core.validation import PairData, as_rotation_matrix
 from . import newton
-from .cost import INFO_RTOL, SingularCovarianceError, cost, cost_summary, far_from_origin, information_eigh, right_covariance
+from .cost import _POOR_AXIS_RATIO, INFO_RTOL, SingularCovarianceError, cost, cost_summary, far_from_origin, information_eigh, right_covariance
 from .quaternion_form import anchor, moment_unweighted
 from .roundoff import FLOOR_FACTOR, roundoff_floor
 from .svd import svd_rotation_matrix
@@ -231,12 +231,6 @@ def run(data: PairData, R0: np.ndarray, tol: float, max_iter: int, it: Iteration
         return _solve(data, R0, tol, max_iter, it, restart)
     except SingularCovarianceError as exc:
         raise ValueError(str(exc)) from None
-
-
-# An axis is reported as poorly determined when its standard deviation is
-# this many times that of the best determined axis (and always when the
-# information is numerically singular).
-_POOR_AXIS_RATIO = 1e5
 
 
 def poorly_determined_note(data: PairData, R: np.ndarray, w: np.ndarray, U: np.ndarray, singular: bool) -> str:

@@ -27,6 +27,9 @@ def kcr_bound(r, r_prime, cov, cov_prime, R) -> KCRBound:
         Absolute covariances of r and r'. The bound scales with them.
     R : array-like (3, 3), gtsam.Rot3 or quaternion (w, x, y, z)
         The rotation at which to evaluate.
+        With points (B, N, 3) (covariances (B, N, 3, 3) or (3, 3)) and R
+        (B, 3, 3) or one rotation: B bounds at once, ``rms`` and
+        ``rms_angle`` (B,), ``covariance`` (B, 3, 3).
 
     Returns
     -------
@@ -42,6 +45,10 @@ def kcr_bound(r, r_prime, cov, cov_prime, R) -> KCRBound:
     and tr(M^-) = tr(F^-1) / 4. The covariance is returned in the right
     tangent, :math:`R^T F^{-1} R` (``docs/derivations.md``, section 6).
     """
+    if np.ndim(r) == 3:  # B problems at once (estimators.batch)
+        from .batch import kcr_bound_batch
+
+        return kcr_bound_batch(r, r_prime, cov, cov_prime, R, single=kcr_bound)
     data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
     R = as_rotation_matrix(R)
     try:

@@ -17,11 +17,17 @@ W_a          V_a^-1
 M            sum_a X_a^T W_a X_a        (eq. 19)
 J            (1/2) q^T M q              (eq. 18)
 ===========  ================================================================
+
+Also here, as Gram-matrix maps shared by the single-problem and the batched
+iterations: L of eq. (31) (FNS, :func:`_L_matrix`, ``_L_OF_GRAM``), the map
+z -> X_a q (``_X_OF_Q``), and renormalization's M (eq. 19) and N (eq. 54-55)
+on the Gram matrices of the pairs' products (``_M_OF_GRAM``, ``_N_OF_GRAM``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -113,3 +119,115 @@ def moment_unweighted(a: Anchored) -> np.ndarray:
 def residual(a: Anchored, q: np.ndarray) -> np.ndarray:
     """X_a q = q0 d_a + c_a x q_l for every pair, (3, N) (minus e_a of eq. 13)."""
     return q[0] * a.d + la.cross(a.c, q[1:, None])
+
+
+# Re-anchor when |q_l| = sin(Omega/2) exceeds sin(30 deg): residual rotation > 60 deg.
+_REANCHOR = 0.5
+
+
+def _L_matrix(a, W, p) -> np.ndarray:
+    """L of eq. (31)."""
+    L = np.empty((4, 4))
+    L[0, 0] = la.quad_sum(a.Vplus, p)
+    b = la.cross_sum(p, la.matvec(a.Vminus, p))
+    L[0, 1:] = b
+    L[1:, 0] = b
+    L[1:, 1:] = la.skew_congruence_sum(p, a.Vplus)
+    return L
+
+
+def _probe_L() -> np.ndarray:
+    """L of eq. (31) is quadratic in p and linear in (Vplus, Vminus): its
+    16 x (6 x 12) matrix on the Gram matrix G[(i, j), q] = sum_a p_i p_j V_q
+    (sym6 products of p; q over [Vplus; Vminus]), read off the one-point
+    formula :func:`_L_matrix` by polarization."""
+    K = np.zeros((16, 6, 12))
+
+    def L1(p, q):
+        V = np.zeros((12, 1))
+        V[q] = 1.0
+        return _L_matrix(SimpleNamespace(Vplus=V[:6], Vminus=V[6:]), None, p[:, None]).ravel()
+
+    E = np.eye(3)
+    for k, (i, j) in enumerate(la.SYM_INDEX):
+        for q in range(12):
+            K[:, k, q] = L1(E[i], q) if i == j else L1(E[i] + E[j], q) - L1(E[i], q) - L1(E[j], q)
+    return K.reshape(16, -1)
+
+
+_L_OF_GRAM = _probe_L()
+
+
+# X(q) = [q0 I, -[q_l]x] (3x6), linear in q: (4, 18)
+_X_OF_Q = np.concatenate([np.hstack([np.eye(3), np.zeros((3, 3))])[None]]
+                         + [np.hstack([np.zeros((3, 3)), -skew(e)])[None] for e in np.eye(3)]).reshape(4, 18)
+
+
+def _exterior(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """[A x B] for symmetric stacks (6, N) -> (6, N)."""
+    F = la.FULL_INDEX
+    out = []
+    for i, j in la.SYM_INDEX:
+        i1, i2, j1, j2 = (i + 1) % 3, (i + 2) % 3, (j + 1) % 3, (j + 2) % 3
+        out.append(
+            A[F[i1, j1]] * B[F[i2, j2]] - A[F[i1, j2]] * B[F[i2, j1]]
+            - A[F[i2, j1]] * B[F[i1, j2]] + A[F[i2, j2]] * B[F[i1, j1]]
+        )
+    return np.stack(out)
+
+
+def _N_matrix(a, W) -> np.ndarray:
+    F = la.FULL_INDEX
+    Vp, Vm = a.Vplus, a.Vminus
+    n = (W[:3] * Vp[:3]).sum() + 2.0 * (W[3:] * Vp[3:]).sum()
+
+    def B(i, j):  # (W Vminus)_ij per point
+        return W[F[i, 0]] * Vm[F[0, j]] + W[F[i, 1]] * Vm[F[1, j]] + W[F[i, 2]] * Vm[F[2, j]]
+
+    # -2 vec[A[B]] = (B23 - B32, B31 - B13, B12 - B21): N_0k = E[((W dr_-) x dr_+)_k]
+    nvec = np.array([(B(1, 2) - B(2, 1)).sum(), (B(2, 0) - B(0, 2)).sum(), (B(0, 1) - B(1, 0)).sum()])
+    N = np.empty((4, 4))
+    N[0, 0] = n
+    N[0, 1:] = N[1:, 0] = nvec
+    N[1:, 1:] = la.sum_full(_exterior(W, Vp))
+    return N
+
+
+_PAIRS = [(i, j) for i in range(6) for j in range(i, 6)]  # the 21 products z_i z_j of z = (d, c)
+
+
+def _probe_N() -> np.ndarray:
+    """N of eq. (55) is bilinear in (W, [Vplus; Vminus]): its 16 x (6 x 12)
+    matrix on the Gram matrix G[p, q] = sum_a W_p V_q, read off the one-point
+    formula :func:`_N_matrix` with basis vectors."""
+    K = np.zeros((16, 6, 12))
+    for p in range(6):
+        for q in range(12):
+            W = np.zeros((6, 1))
+            W[p] = 1.0
+            V = np.zeros((12, 1))
+            V[q] = 1.0
+            K[:, p, q] = _N_matrix(SimpleNamespace(Vplus=V[:6], Vminus=V[6:]), W).ravel()
+    return K.reshape(16, -1)
+
+
+def _probe_M() -> np.ndarray:
+    """M of eq. (19) is linear in W and in the products z_i z_j of
+    z = (d, c): its 16 x (21 x 6) matrix on G[(i, j), k] = sum_a z_i z_j W_k,
+    read off the one-point :func:`.quaternion_form.moment` by polarization."""
+    K = np.zeros((16, len(_PAIRS), 6))
+
+    def M1(z, k):
+        W = np.zeros((6, 1))
+        W[k] = 1.0
+        return moment(SimpleNamespace(d=z[:3, None], c=z[3:, None]), W).ravel()
+
+    E = np.eye(6)
+    for m, (i, j) in enumerate(_PAIRS):
+        for k in range(6):
+            K[:, m, k] = M1(E[i], k) if i == j else M1(E[i] + E[j], k) - M1(E[i], k) - M1(E[j], k)
+    return K.reshape(16, -1)
+
+
+_N_OF_GRAM = _probe_N()
+_M_OF_GRAM = _probe_M()

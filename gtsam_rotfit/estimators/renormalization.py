@@ -29,82 +29,13 @@ from types import SimpleNamespace
 import numpy as np
 
 from ..core import linalg as la
-from .quaternion_form import anchor, moment, weights
+from .quaternion_form import _M_OF_GRAM, _N_OF_GRAM, _PAIRS, anchor, weights
+from .quaternion_form import _exterior, _N_matrix  # noqa: F401 (eq. 54-55, tested as this module's)
 from ..core.rotation import quat_to_matrix
 from ..core.validation import validate_pairs
 from .iteration import Iteration, IterationOutcome, check_params, initial_rotation, run
 
 __all__ = ["renormalization", "renormalization_iterations", "RENORMALIZATION"]
-
-
-def _exterior(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """[A x B] for symmetric stacks (6, N) -> (6, N)."""
-    F = la.FULL_INDEX
-    out = []
-    for i, j in la.SYM_INDEX:
-        i1, i2, j1, j2 = (i + 1) % 3, (i + 2) % 3, (j + 1) % 3, (j + 2) % 3
-        out.append(
-            A[F[i1, j1]] * B[F[i2, j2]] - A[F[i1, j2]] * B[F[i2, j1]]
-            - A[F[i2, j1]] * B[F[i1, j2]] + A[F[i2, j2]] * B[F[i1, j1]]
-        )
-    return np.stack(out)
-
-
-def _N_matrix(a, W) -> np.ndarray:
-    F = la.FULL_INDEX
-    Vp, Vm = a.Vplus, a.Vminus
-    n = (W[:3] * Vp[:3]).sum() + 2.0 * (W[3:] * Vp[3:]).sum()
-
-    def B(i, j):  # (W Vminus)_ij per point
-        return W[F[i, 0]] * Vm[F[0, j]] + W[F[i, 1]] * Vm[F[1, j]] + W[F[i, 2]] * Vm[F[2, j]]
-
-    # -2 vec[A[B]] = (B23 - B32, B31 - B13, B12 - B21): N_0k = E[((W dr_-) x dr_+)_k]
-    nvec = np.array([(B(1, 2) - B(2, 1)).sum(), (B(2, 0) - B(0, 2)).sum(), (B(0, 1) - B(1, 0)).sum()])
-    N = np.empty((4, 4))
-    N[0, 0] = n
-    N[0, 1:] = N[1:, 0] = nvec
-    N[1:, 1:] = la.sum_full(_exterior(W, Vp))
-    return N
-
-
-_PAIRS = [(i, j) for i in range(6) for j in range(i, 6)]  # the 21 products z_i z_j of z = (d, c)
-
-
-def _probe_N() -> np.ndarray:
-    """N of eq. (55) is bilinear in (W, [Vplus; Vminus]): its 16 x (6 x 12)
-    matrix on the Gram matrix G[p, q] = sum_a W_p V_q, read off the one-point
-    formula :func:`_N_matrix` with basis vectors."""
-    K = np.zeros((16, 6, 12))
-    for p in range(6):
-        for q in range(12):
-            W = np.zeros((6, 1))
-            W[p] = 1.0
-            V = np.zeros((12, 1))
-            V[q] = 1.0
-            K[:, p, q] = _N_matrix(SimpleNamespace(Vplus=V[:6], Vminus=V[6:]), W).ravel()
-    return K.reshape(16, -1)
-
-
-def _probe_M() -> np.ndarray:
-    """M of eq. (19) is linear in W and in the products z_i z_j of
-    z = (d, c): its 16 x (21 x 6) matrix on G[(i, j), k] = sum_a z_i z_j W_k,
-    read off the one-point :func:`.quaternion_form.moment` by polarization."""
-    K = np.zeros((16, len(_PAIRS), 6))
-
-    def M1(z, k):
-        W = np.zeros((6, 1))
-        W[k] = 1.0
-        return moment(SimpleNamespace(d=z[:3, None], c=z[3:, None]), W).ravel()
-
-    E = np.eye(6)
-    for m, (i, j) in enumerate(_PAIRS):
-        for k in range(6):
-            K[:, m, k] = M1(E[i], k) if i == j else M1(E[i] + E[j], k) - M1(E[i], k) - M1(E[j], k)
-    return K.reshape(16, -1)
-
-
-_N_OF_GRAM = _probe_N()
-_M_OF_GRAM = _probe_M()
 
 
 def renormalization_iterations(data, R0: np.ndarray, tol: float, max_iter: int) -> IterationOutcome:
@@ -150,7 +81,8 @@ def renormalization(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e
     Parameters
     ----------
     r, r_prime, cov, cov_prime
-        As for :func:`gtsam_rotfit.fns`.
+        As for :func:`gtsam_rotfit.fns`. A leading batch axis (B, N, 3) solves B problems at once
+        (a :class:`~gtsam_rotfit.core.batch_results.RotationBatch`).
     initial : None, 'svd', or a rotation
         Anchor of the computation (renormalization itself starts from W = I,
         c = 0); default the SVD estimate, which keeps q0 near 1.
@@ -166,6 +98,16 @@ def renormalization(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e
         (``converged=False`` and a ConvergenceWarning), never replaced by
         another method's answer.
     """
+    if np.ndim(r) == 3:  # B problems at once (estimators.batch)
+        from .batch import solve_batch
+
+        check_params(tol, max_iter)
+
+        def single(pairs, R0):
+            return run(pairs, initial_rotation(pairs, R0)[0], tol, max_iter, RENORMALIZATION)
+
+        return solve_batch("renormalization", r, r_prime, cov, cov_prime, initial=initial, tol=tol,
+                           max_iter=max_iter, single=single)
     data = validate_pairs(r, r_prime, cov, cov_prime)
     check_params(tol, max_iter)
     R0, _ = initial_rotation(data, initial)

@@ -33,6 +33,8 @@ def svd_rotation(r, r_prime, cov=None, cov_prime=None) -> RotationEstimate:
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3), optional
         Covariances; not used by the estimate, only to report its cost J
         (eq. 7) so that it is comparable with the optimal methods.
+    r, r_prime (B, N, 3), covariances (B, N, 3, 3) or (3, 3): B problems at
+        once, a :class:`~gtsam_rotfit.core.batch_results.RotationBatch`.
 
     Returns
     -------
@@ -44,6 +46,10 @@ def svd_rotation(r, r_prime, cov=None, cov_prime=None) -> RotationEstimate:
     K. S. Arun, T. S. Huang, S. D. Blostein, "Least-squares fitting of two 3-D
     point sets", IEEE PAMI 9(5), 1987. S. Umeyama, IEEE PAMI 13(4), 1991.
     """
+    if np.ndim(r) == 3:  # B problems at once (estimators.batch)
+        from .batch import svd_rotation_batch
+
+        return svd_rotation_batch(r, r_prime, cov, cov_prime)
     if (cov is None) != (cov_prime is None):
         raise ValueError("Expected both `cov` and `cov_prime` or neither, got only one")
     if cov is not None:

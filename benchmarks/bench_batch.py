@@ -1,0 +1,92 @@
+"""Batched estimators against a Python loop of single calls, in one run.
+
+Reproduce (from the repository root, package importable):
+
+    python benchmarks/bench_batch.py                       # B = 1e2, 1e3, 1e4; N = 10, 121
+    python benchmarks/bench_batch.py --batches 100 1000 --sizes 10 --loop 300
+
+For each (B, N) and estimator (fns, renormalization, svd_rotation,
+kcr_bound) it times one batched call on B problems (validation, start,
+iteration, checks and covariance included, as a user calls it) and a
+Python loop of single calls. The loop's cost per problem does not depend on
+B, so it is timed on the first min(B, --loop) problems and scaled to B
+(said in the table: "looped on"); the ratio is loop / batched per problem.
+The problems are the test suite's stereo-like pairs (per-point
+covariances, depth error 5x lateral), one random rotation each.
+
+The issue's thresholds (printed as PASS/FAIL): batched fns at least 20x
+faster than the loop at B = 1e4, N = 10, and at least 5x at B = 1e3, N = 121.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import warnings
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+
+import gtsam_rotfit as gr  # noqa: E402
+from helpers import make_problem  # noqa: E402
+
+THRESHOLDS = {(10000, 10): 20.0, (1000, 121): 5.0}
+
+
+def problems(rng, B: int, n: int):
+    ps = [make_problem(rng, n=n) for _ in range(B)]
+    return tuple(np.stack([p[k] for p in ps]) for k in ("r", "rp", "V", "Vp", "R"))
+
+
+def best_time(f, repeats: int) -> float:
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t0)
+    return min(ts)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--batches", type=int, nargs="+", default=[100, 1000, 10000])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[10, 121])
+    ap.add_argument("--loop", type=int, default=500, help="problems the loop is timed on (default 500)")
+    ap.add_argument("--repeats", type=int, default=3, help="best of this many batched calls (default 3)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    warnings.simplefilter("ignore", gr.ConvergenceWarning)
+    rng = np.random.default_rng(args.seed)
+    methods = [("fns", gr.fns), ("renormalization", gr.renormalization), ("svd_rotation", gr.svd_rotation),
+               ("kcr_bound", gr.kcr_bound)]
+    print(f"{'B':>6} {'N':>4} {'method':>16} {'batched ms':>11} {'us/problem':>11} {'loop us/problem':>16} "
+          f"{'looped on':>9} {'ratio':>7}")
+    verdicts = []
+    for n in args.sizes:
+        data = problems(rng, max(args.batches), n)
+        for B in args.batches:
+            r, rp, V, Vp, R = (x[:B] for x in data)
+            m = min(B, args.loop)
+            for name, f in methods:
+                extra = (R,) if name == "kcr_bound" else ()
+                tb = best_time(lambda: f(r, rp, V, Vp, *extra), args.repeats)
+                t0 = time.perf_counter()
+                for b in range(m):
+                    f(r[b], rp[b], V[b], Vp[b], *(x[b] for x in extra))
+                tl = (time.perf_counter() - t0) / m
+                ratio = tl / (tb / B)
+                print(f"{B:>6} {n:>4} {name:>16} {1e3 * tb:>11.1f} {1e6 * tb / B:>11.1f} {1e6 * tl:>16.1f} "
+                      f"{m:>9} {ratio:>7.1f}", flush=True)
+                need = THRESHOLDS.get((B, n))
+                if name == "fns" and need is not None:
+                    verdicts.append(f"fns B={B} N={n}: {ratio:.1f}x (need >= {need:g}x): "
+                                    f"{'PASS' if ratio >= need else 'FAIL'}")
+    for v in verdicts:
+        print(v)
+
+
+if __name__ == "__main__":
+    main()
