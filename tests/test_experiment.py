@@ -181,11 +181,15 @@ def test_rng_argument_is_the_only_randomness():
     assert np.array_equal(a.sq_error, b.sq_error) and not np.array_equal(a.sq_error, c.sq_error)
 
 
-def test_progress_callback_counts_blocks():
+def test_progress_callback_counts_units():
     calls = []
     cfg = ExperimentConfig(sigmas=(0.5, 1.0, 2.0), trials=10, methods=("svd",), block=4)
     run_experiment(cfg, source=GaussianSource(), progress=lambda d, t: calls.append((d, t)))
-    assert calls == [(k, 9) for k in range(10)]  # 3 sigmas x ceil(10 / 4) blocks
+    assert calls == [(k, 3) for k in range(4)]  # 3 sigmas x one unit (its 3 blocks, < 250 trials)
+    calls.clear()
+    cfg = ExperimentConfig(sigmas=(0.5,), trials=600, methods=("svd",), block=100)
+    run_experiment(cfg, source=GaussianSource(), progress=lambda d, t: calls.append((d, t)))
+    assert calls == [(k, 3) for k in range(4)]  # units of 2, 2 and 2 blocks of 100 trials
 
 
 def test_chi2_and_kcr_on_exact_gaussian_data():

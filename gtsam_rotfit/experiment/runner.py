@@ -13,10 +13,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .batched import BATCHED, run_batched
 from .config import ExperimentConfig, estimator
 from .results import ExperimentResults
 
 __all__ = ["run_experiment", "versions"]
+
+# Trials per work unit (whole blocks of one noise level): the batched
+# estimators' cost per trial falls with the stack's size (their per-call
+# overhead), and 32 units of the default 8 x 1000 trials still keep two
+# workers busy to the end.
+_UNIT_TRIALS = 250
 
 
 def _estimators(config: ExperimentConfig, extra) -> tuple:
@@ -88,17 +95,33 @@ def _one_trial(est, args, svd_R):
             bool(getattr(out, "converged", True)), R)
 
 
-def _run_block(source, estimators, sigma_index, sigma, start, n, seed) -> _Block:
-    """Trials [start, start + n) of noise level ``sigma``. An estimator that
-    raises, or returns no rotation, is recorded as failed in that trial."""
+def _draw_blocks(source, sigma, blocks):
+    """The draws of consecutive blocks [(start, n, seed), ...], each from its
+    own generator, as one draw of all their trials (the arrays of each
+    draw's fields concatenated along the trials)."""
+    draws = [source.draw(sigma, n, np.random.default_rng(seed)) for _, n, seed in blocks]
+    if len(draws) == 1:
+        return draws[0]
+    from types import SimpleNamespace
+
+    fields = [k for k in ("r", "r_prime", "cov", "cov_prime", "points", "points_prime", "R", "kcr_sq")
+              if getattr(draws[0], k, None) is not None]
+    return SimpleNamespace(**{k: np.concatenate([getattr(x, k) for x in draws]) for k in fields})
+
+
+def _run_block(source, estimators, sigma_index, sigma, blocks) -> _Block:
+    """The trials of the consecutive blocks [(start, n, seed), ...] of noise
+    level ``sigma`` (one work unit). An estimator that raises, or returns no
+    rotation, is recorded as failed in that trial."""
     from ..core.exceptions import ConvergenceWarning
     from ..core.rotation import matrix_to_quat
 
     t0 = time.perf_counter()
     fixed = getattr(source, "fixed_geometry", True)
     truth = source.truth() if fixed else None
-    rng = np.random.default_rng(seed)
-    d = source.draw(sigma, n, rng)
+    d = _draw_blocks(source, sigma, blocks)
+    start = blocks[0][0]
+    n = d.r.shape[0]
     times = {"data": time.perf_counter() - t0}
     R_true = getattr(d, "R", None)
     q_bars = [matrix_to_quat(R) for R in R_true] if R_true is not None else [matrix_to_quat(truth.R)] * n
@@ -110,13 +133,29 @@ def _run_block(source, estimators, sigma_index, sigma, start, n, seed) -> _Block
     failed = np.zeros((n, M), dtype=bool)
     messages: dict = {}
     tm = np.zeros(M)
+    batched = [k for k, est in enumerate(estimators) if est.spec in BATCHED]
+    svd_Rs = None
     with warnings.catch_warnings():
         # Non-convergence is recorded per trial in `converged`, not shouted per trial.
         warnings.simplefilter("ignore", ConvergenceWarning)
+        for k in batched:  # all trials of the block in one call (experiment.batched)
+            t1 = time.perf_counter()
+            out = run_batched(estimators[k].spec, d, start)
+            ok = ~out.failed
+            sq[ok, k] = [_quat_error_sq(out.q[t], q_bars[t]) for t in np.flatnonzero(ok)]
+            chi2[ok, k], iters[ok, k], conv[ok, k] = out.chi2[ok], out.iterations[ok], out.converged[ok]
+            failed[:, k] = out.failed
+            if out.message is not None:
+                messages.setdefault(estimators[k].name, out.message)
+            if estimators[k].spec == "svd":
+                svd_Rs = out.R
+            tm[k] += time.perf_counter() - t1
         for t in range(n):
             args = (d.r[t], d.r_prime[t], d.cov[t], d.cov_prime[t])
-            svd_R = None
+            svd_R = None if svd_Rs is None or np.isnan(svd_Rs[t]).any() else svd_Rs[t]
             for k, est in enumerate(estimators):
+                if k in batched:
+                    continue
                 t1 = time.perf_counter()
                 try:
                     if est.spec == "gtsam-lm" and svd_R is None:
@@ -187,7 +226,7 @@ def versions() -> dict:
 
 
 def run_experiment(config: ExperimentConfig | None = None, *, estimators=None, rng: np.random.Generator | None = None,
-                   jobs: int = 1, progress=None, source=None) -> ExperimentResults:
+                   jobs: int = 1, progress=None, source=None, executor=None) -> ExperimentResults:
     """Run the Monte Carlo experiment of section 7 (or on another standard scene).
 
     Parameters
@@ -214,12 +253,22 @@ def run_experiment(config: ExperimentConfig | None = None, *, estimators=None, r
         so a script calling this with ``jobs > 1`` needs the usual
         ``if __name__ == "__main__":`` guard.
     progress : callable(done, total), optional
-        Called after each block of trials.
+        Called after each work unit (up to 250 trials of one noise level,
+        whole blocks), as the units come back.
     source : object, optional
         Data source with ``truth()``, ``draw(sigma, n, rng)`` and ``describe()``
         (default: the config's scene, :func:`gtsam_rotfit.experiment.scenes.source_for`);
         must be picklable for ``jobs > 1``. A source with ``fixed_geometry =
         False`` draws its truth per trial (``R`` and ``kcr_sq`` in the draw).
+    executor : concurrent.futures.Executor, optional
+        Runs the work units instead of ``jobs`` local processes: any
+        Executor (a process or thread pool, a Dask cluster's
+        ``distributed.Client(address).get_executor()``). A unit is a plain
+        picklable call (the source, the estimators by name, the noise
+        level, the blocks' trial ranges and seeds); the results do not
+        depend on where it runs. A unit that raises is reported (its
+        trials failed for every estimator, with the error in
+        ``failure_messages``) and the others are kept.
 
     Returns
     -------
@@ -235,12 +284,12 @@ def run_experiment(config: ExperimentConfig | None = None, *, estimators=None, r
         raise ValueError(f"Expected `jobs` to be a positive integer, got {jobs!r}")
     jobs = int(jobs)
     ests = _estimators(config, estimators)
-    if jobs > 1:
+    if jobs > 1 or executor is not None:
         lost = [e.name for e in ests if e.spec is None]
         if lost:
             raise ValueError(
-                f"Expected estimators importable by name for jobs > 1 (module-level functions), got {lost}: "
-                "define them at module level, or run with jobs=1"
+                f"Expected estimators importable by name for jobs > 1 or an executor (module-level functions), "
+                f"got {lost}: define them at module level, or run with jobs=1"
             )
     if rng is None:
         rng = np.random.default_rng(config.seed)
@@ -256,8 +305,12 @@ def run_experiment(config: ExperimentConfig | None = None, *, estimators=None, r
     names = tuple(e.name for e in ests)
     starts = list(range(0, T, config.block))
     seeds = rng.integers(0, 2**63 - 1, size=(S, len(starts)))
-    units = [(i, s, st, min(config.block, T - st), int(seeds[i, j]))
-             for i, s in enumerate(config.sigmas) for j, st in enumerate(starts)]
+    blocks = [(st, min(config.block, T - st), int(seeds[i, j])) for i in range(S) for j, st in enumerate(starts)]
+    # a work unit: up to _UNIT_TRIALS consecutive trials (whole blocks) of one noise level, whose
+    # batched estimators take them in one call; each block keeps its own seed
+    per = max(1, _UNIT_TRIALS // config.block)
+    units = [(i, s, blocks[i * len(starts):(i + 1) * len(starts)][k:k + per])
+             for i, s in enumerate(config.sigmas) for k in range(0, len(starts), per)]
     sq = np.empty((S, T, M))
     chi2 = np.empty((S, T, M))
     iters = np.empty((S, T, M), dtype=int)
@@ -287,29 +340,49 @@ def run_experiment(config: ExperimentConfig | None = None, *, estimators=None, r
         for k, v in b.times.items():
             phases[k] = phases.get(k, 0.0) + v
 
+    def lost(u, exc):
+        """A unit that raised: its trials failed for every estimator, the rest kept."""
+        i, _, bl = u
+        sl = slice(bl[0][0], bl[-1][0] + bl[-1][1])
+        sq[i, sl] = chi2[i, sl] = np.nan
+        iters[i, sl], conv[i, sl], failed[i, sl] = 0, False, True
+        for name in names:
+            messages.setdefault(name, f"trials {sl.start}-{sl.stop - 1} of sigma {config.sigmas[i]:g}: "
+                                      f"the work unit failed: {type(exc).__name__}: {exc}")
+
     done = 0
     if progress is not None:
         progress(0, len(units))
-    if jobs == 1:
+    if executor is None and jobs == 1:
         for u in units:
             take(_run_block(source, ests, *u))
             done += 1
             if progress is not None:
                 progress(done, len(units))
     else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures import as_completed
 
-        # spawn, not fork: GTSAM's thread pool must not be forked mid-flight.
-        # The estimators travel by name (NamedEstimator pickles as its spec).
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
-            futs = [ex.submit(_run_block, source, ests, *u) for u in units]
+        pool = None
+        if executor is None:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            # spawn, not fork: GTSAM's thread pool must not be forked mid-flight.
+            # The estimators travel by name (NamedEstimator pickles as its spec).
+            pool = executor = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+        try:
+            futs = {executor.submit(_run_block, source, ests, *u): u for u in units}
             for f in as_completed(futs):
-                take(f.result())
+                try:
+                    take(f.result())
+                except Exception as exc:  # noqa: BLE001 - a failed unit is reported, the others kept
+                    lost(futs[f], exc)
                 done += 1
                 if progress is not None:
                     progress(done, len(units))
+        finally:
+            if pool is not None:
+                pool.shutdown()
 
     t1 = time.perf_counter()
     sig = np.array(config.sigmas)
@@ -345,7 +418,7 @@ def run_experiment(config: ExperimentConfig | None = None, *, estimators=None, r
     cfg = config.to_dict()
     cfg["estimators"] = [f"{e.name}={e.spec}" if e.spec else f"{e.name}=<not importable>"
                          for e in ests[len(config.methods):]]
-    timing = {"wall": time.perf_counter() - wall0, "jobs": jobs,
+    timing = {"wall": time.perf_counter() - wall0, "jobs": jobs if executor is None else type(executor).__name__,
               "phases": {k: round(v, 4) for k, v in phases.items()},
               "per_trial_ms": {m: round(1e3 * phases[m] / (S * T), 4) for m in names}}
     with warnings.catch_warnings():
