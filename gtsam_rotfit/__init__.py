@@ -26,6 +26,8 @@ nothing listed below it, and nothing imports this root):
 :mod:`~.experiment`        the Monte Carlo experiment of section 7: config,
                            data source, runner, results files, plots
 :mod:`~.io`                point-pair files (CSV, NPZ) for ``gtsam-rotfit fit``
+:mod:`~.parallel`          many problems on any executor: :func:`fit_many`
+                           over files or arrays, one results table
 :mod:`~.cli`               the ``gtsam-rotfit`` command line
 =========================  ====================================================
 
@@ -108,6 +110,7 @@ _LAZY = {
     "SimilarityPointPairBetweenFactor": ".factors",
     "fit_similarity": ".factors",
     # --- end similarity ---
+    "fit_many": ".parallel",
 }
 
 
@@ -161,4 +164,5 @@ __all__ = [
     "SimilarityPointPairBetweenFactor",
     "fit_similarity",
     # --- end similarity ---
+    "fit_many",
 ]

@@ -23,7 +23,7 @@ PACKAGE = Path(gr.__file__).parent
 ROOT = "gtsam_rotfit"
 # Layer order, bottom up: a subpackage may import only from those before it
 # (and itself). The package root sits above all of them.
-LAYERS = ("core", "estimators", "stereo", "factors", "odometry", "experiment", "testing", "io", "cli")
+LAYERS = ("core", "estimators", "stereo", "factors", "odometry", "experiment", "testing", "io", "parallel", "cli")
 MAX_LINES = 500
 
 
@@ -38,6 +38,7 @@ PUBLIC = {
         "umeyama_similarity", "similarity_ml", "similarity_kcr_bound", "SimilarityBound", "SimilarityEstimate",
         "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
         "SimilarityPointPairBetweenFactor", "fit_similarity",
+        "fit_many",
     ],
     "gtsam_rotfit.stereo": [
         "Camera", "StereoRig", "StereoPoints", "Correction", "TriangulationError", "correct_matches",
@@ -52,6 +53,7 @@ PUBLIC = {
     "gtsam_rotfit.io": ["PointPairs", "FileFormatError", "read_pairs", "read_csv", "read_npz", "write_csv",
                         "CSV_COLUMNS"],
     "gtsam_rotfit.cli": ["main"],
+    "gtsam_rotfit.parallel": ["fit_many", "write_table", "TABLE_COLUMNS"],
     "gtsam_rotfit.testing": ["Efficiency", "efficiency", "assert_efficient", "SCENES", "get_scene"],
     "gtsam_rotfit.factors": [
         "PointPairFactor", "PointSetFactor", "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor",

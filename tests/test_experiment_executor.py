@@ -75,11 +75,20 @@ def test_failed_unit_is_reported_and_the_rest_kept(monkeypatch):
     assert "trials 3-5 of sigma 2: the work unit failed: RuntimeError: worker lost" in res.failure_messages["fns"]
 
 
-def test_dask_local_cluster_gives_the_same_results_json(tmp_path):
+def test_dask_local_cluster_gives_the_same_results(tmp_path):
+    """The experiment's results.json and fit_many's rows through a Dask
+    LocalCluster of 2 worker processes equal the local pool's / in-process ones."""
     distributed = pytest.importorskip("dask.distributed", reason="dask[distributed] not installed "
                                       "(pip install 'gtsam_rotfit[dask]')")
+    import gtsam_rotfit as gr
+    from helpers import make_problem
+
+    rng = np.random.default_rng(0)
+    problems = [tuple(make_problem(rng, n=n)[k] for k in ("r", "rp", "V", "Vp")) for n in (5, 7, 5, 9)]
     local = run_experiment(SMALL, jobs=2)
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster, distributed.Client(cluster) as client:
         remote = run_experiment(SMALL, executor=client.get_executor())
+        rows = gr.fit_many(problems, executor=client.get_executor(), unit=2)
     assert _doc(local, tmp_path, "local") == _doc(remote, tmp_path, "dask")
+    assert rows == gr.fit_many(problems)

@@ -137,6 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--distance", type=_positive_float, default=None, help="distance of the cameras from the origin (default 20)")
     g.add_argument("--convergence", type=_positive_float, default=None,
                    help="angle between the lines of sight, degrees (default 10; 40 for wide-baseline)")
+    e.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the work units on the Dask scheduler ADDRESS (e.g. tcp://host:8786) instead of "
+                   "--jobs local processes (pip install 'gtsam_rotfit[dask]')")
     e.add_argument("--no-plot", action="store_true", help="do not draw the figures")
     e.add_argument("--progress", dest="progress", action="store_true", default=None,
                    help="show a progress bar (default: when stderr is a terminal)")
@@ -163,7 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_EPILOG_FIT,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    f.add_argument("file", metavar="FILE", help="point pairs: .csv or .npz")
+    f.add_argument("file", metavar="FILE", nargs="+",
+                   help="point pairs: .csv or .npz; several files or a folder (its .csv/.npz files) give one "
+                   "results table, fitted batched (fns, renormalization, svd)")
     f.add_argument("--method", choices=FIT_METHODS, default=None,
                    help="estimator (default fns; with --pose only gtsam-lm)")
     f.add_argument("--pose", action="store_true",
@@ -177,6 +182,17 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--tol", type=_positive_float, default=None,
                    help=f"convergence tolerance of fns and renormalization (default {DEFAULT_TOL:g}); "
                    "an error with svd and gtsam-lm")
+    m = f.add_argument_group("many files (several FILEs or a folder)")
+    m.add_argument("--table", default=None, metavar="PATH",
+                   help="write the results table to PATH (.csv, or .json) instead of CSV on stdout")
+    m.add_argument("-j", "--jobs", type=_positive_int, default=1,
+                   help="worker processes for the work units (default 1: in this process)")
+    m.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the work units on the Dask scheduler ADDRESS (e.g. tcp://host:8786; "
+                   "pip install 'gtsam_rotfit[dask]')")
+    m.add_argument("--progress", dest="progress", action="store_true", default=None,
+                   help="show a progress bar (default: when stderr is a terminal)")
+    m.add_argument("--no-progress", dest="progress", action="store_false")
     f.add_argument("--max-iter", type=_positive_int, default=None,
                    help=f"iteration limit of fns, renormalization and gtsam-lm's Levenberg-Marquardt "
                    f"(default {DEFAULT_MAX_ITER}); an error with svd")

@@ -78,11 +78,15 @@ def experiment(args) -> int:
     names = list(config.methods) + [e.partition("=")[0] for e in config.estimators]
     print(
         f"experiment: scene {config.scene_name}, {len(config.sigmas)} noise levels x {config.trials} trials, "
-        f"methods {', '.join(names)}, seed {config.seed}, {args.jobs} job(s)",
+        f"methods {', '.join(names)}, seed {config.seed}, "
+        + (f"Dask scheduler {args.scheduler}" if args.scheduler else f"{args.jobs} job(s)"),
         file=sys.stderr,
     )
+    from .executors import executor_for
+
     try:
-        results = run_experiment(config, jobs=args.jobs, progress=progress)
+        with executor_for(args.scheduler) as ex:
+            results = run_experiment(config, jobs=args.jobs, progress=progress, executor=ex)
     except (ValueError, ImportError) as exc:
         raise CommandError(str(exc)) from None
     paths = results.save(out)
@@ -192,6 +196,12 @@ def _fit_options(method: str, args) -> dict:
 
 
 def fit(args) -> int:
+    files = args.file if isinstance(args.file, list) else [args.file]
+    if len(files) > 1 or Path(files[0]).is_dir():  # many files: one batched table
+        from .fit_many import fit_many_command
+
+        return fit_many_command(args)
+    args.file = files[0]
     # --- similarity (issue 13) ---
     if getattr(args, "similarity", False):
         from .fit_similarity import fit_similarity_command
