@@ -167,8 +167,10 @@ class ExperimentResults:
     def timing_summary(self) -> str:
         t = self.timing
         parts = [f"{k} {v:.1f} s" for k, v in t.get("phases", {}).items()]
+        jobs = t.get("jobs", 1)
+        on = f"{jobs} job(s)" if isinstance(jobs, int) else f"a {jobs}"  # an executor's type
         return (
-            f"wall time {t.get('wall', float('nan')):.1f} s with {t.get('jobs', 1)} job(s); "
+            f"wall time {t.get('wall', float('nan')):.1f} s with {on}; "
             f"worker time: {', '.join(parts)}"
         )
 

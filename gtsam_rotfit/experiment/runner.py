@@ -340,6 +340,8 @@ def run_experiment(config: ExperimentConfig | None = None, *, estimators=None, r
         for k, v in b.times.items():
             phases[k] = phases.get(k, 0.0) + v
 
+    ran_on = jobs if executor is None else type(executor).__name__  # for the timing record
+
     def lost(u, exc):
         """A unit that raised: its trials failed for every estimator, the rest kept."""
         i, _, bl = u
@@ -418,7 +420,7 @@ def run_experiment(config: ExperimentConfig | None = None, *, estimators=None, r
     cfg = config.to_dict()
     cfg["estimators"] = [f"{e.name}={e.spec}" if e.spec else f"{e.name}=<not importable>"
                          for e in ests[len(config.methods):]]
-    timing = {"wall": time.perf_counter() - wall0, "jobs": jobs if executor is None else type(executor).__name__,
+    timing = {"wall": time.perf_counter() - wall0, "jobs": ran_on,
               "phases": {k: round(v, 4) for k, v in phases.items()},
               "per_trial_ms": {m: round(1e3 * phases[m] / (S * T), 4) for m in names}}
     with warnings.catch_warnings():
