@@ -85,9 +85,9 @@ def _solve_batch(data: BatchData, degenerate: dict, initial, tol, max_iter, meth
     R0 = _starts(data, initial)
     todo = np.ones(B, dtype=bool)
     todo[list(degenerate)] = False
-    # the SVD start's second candidate and the information's square root
-    # (far from the origin) are the single-problem path's
-    rest = todo & bk.far_from_origin(data.r) if initial is None or isinstance(initial, str) else np.zeros(B, bool)
+    # points far from the origin: the SVD start's second candidate and the
+    # information's square root (cost.information_eigh) are the single-problem path's
+    rest = todo & bk.far_from_origin(data.r)
     iterate = bk.fns_iterate if method == "fns" else bk.renormalization_iterate
     for sl in _chunks(B, data.n):
         sel = np.flatnonzero(todo[sl] & ~rest[sl]) + sl.start
