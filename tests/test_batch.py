@@ -144,7 +144,8 @@ def test_batch_hard_problem_takes_the_single_path_bitwise():
     warnings.simplefilter("ignore", gr.ConvergenceWarning)
     res = gr.fns(r, rp, V, Vp)
     e = gr.fns(r[0], rp[0], V[0], Vp[0])
-    assert np.array_equal(res.R[0], e.R) and res.message[0] == e.message and res.cost[0] == e.cost
+    assert np.array_equal(res.R[0], e.R) and np.array_equal(res.q[0], e.q) and np.array_equal(res.covariance[0], e.covariance)
+    assert res.message[0] == e.message and res.cost[0] == e.cost and res.iterations[0] == e.iterations
     with pytest.warns(gr.ConvergenceWarning):
         few = gr.renormalization(r, rp, V, Vp, max_iter=2)
     for b in range(3):

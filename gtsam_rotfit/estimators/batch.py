@@ -82,6 +82,7 @@ def _solve_batch(data: BatchData, degenerate: dict, initial, tol, max_iter, meth
     converged = np.zeros(B, dtype=bool)
     failed = np.zeros(B, dtype=bool)
     messages = [""] * B
+    exact = {}  # the single-problem path's quaternions, as it returned them
     R0 = _starts(data, initial)
     todo = np.ones(B, dtype=bool)
     todo[list(degenerate)] = False
@@ -115,12 +116,16 @@ def _solve_batch(data: BatchData, degenerate: dict, initial, tol, max_iter, meth
                 failed[b], messages[b] = True, f"{type(exc).__name__}: {exc}"
                 continue
             R[b], J[b], iters[b], converged[b], messages[b] = est.R, est.cost, est.iterations, est.converged, est.message
+            exact[b] = est.q
             if est.covariance is not None:
                 C[b] = est.covariance
     for b, exc in degenerate.items():
         failed[b], messages[b] = True, f"DegenerateGeometryError: {exc}"
     _warn(converged, failed, method)
-    return RotationBatch(R=R, q=matrices_to_quats(R), cost=J, iterations=iters, converged=converged, method=method,
+    q = matrices_to_quats(R)
+    for b, qb in exact.items():
+        q[b] = qb
+    return RotationBatch(R=R, q=q, cost=J, iterations=iters, converged=converged, method=method,
                          covariance=C, message=tuple(messages), failed=failed)
 
 
