@@ -13,6 +13,11 @@ Input and evaluation (numpy and OpenCV; no GTSAM):
   error after SE(3) alignment, as ``evo_rpe`` / ``evo_ape --align``:
   :func:`relative_pose_error`, :func:`absolute_trajectory_error`,
   :func:`umeyama_alignment`.
+- :mod:`.tracks`: landmark tracks of a rectified stereo rig
+  (:class:`StereoTracks`): GTSAM's stereo VO files (:func:`read_gtsam_vo`,
+  KITTI-00 ships in the gtsam wheel), a KITTI-like synthetic sequence with
+  ground truth (:func:`kitti_like_tracks`) and GTSAM's stereo bundle
+  adjustment of them (:func:`stereo_ba_graph`).
 - :mod:`.plot`: :func:`plot_trajectory` (top view, matplotlib).
 - :mod:`.synthetic`: rendered stereo sequences of a textured scene with known
   poses, written in the KITTI layout: :func:`render_sequence`,
@@ -57,6 +62,11 @@ _LAZY = {
     "forward_trajectory": ".synthetic",
     "render_sequence": ".synthetic",
     "write_kitti_sequence": ".synthetic",
+    # tracks.py
+    "StereoTracks": ".tracks",
+    "read_gtsam_vo": ".tracks",
+    "kitti_like_tracks": ".tracks",
+    "stereo_ba_graph": ".tracks",
     # pipeline.py (the engine)
     "run_odometry": ".pipeline",
     "OdometryConfig": ".pipeline",
