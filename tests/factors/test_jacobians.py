@@ -22,9 +22,9 @@ from gtsam_rotfit.factors.whitening import whiten
 from gtsam_rotfit.core import linalg as la
 
 try:
-    from .test_factors_common import Scene, angle, random_rotation, stereo_covariances
+    from .test_scene import Scene, angle, random_rotation, stereo_covariances
 except ImportError:  # tests/ is not a package
-    from test_factors_common import Scene, angle, random_rotation, stereo_covariances
+    from tests.factors.test_scene import Scene, angle, random_rotation, stereo_covariances
 
 JAC_RTOL = 1e-7
 SEEDS = range(4)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "slam_stereo.py"
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "slam_stereo.py"
 
 
 def _load():

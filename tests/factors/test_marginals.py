@@ -19,9 +19,9 @@ import pytest
 import gtsam_rotfit as gr
 
 try:
-    from .test_factors_common import Scene
+    from .test_scene import Scene
 except ImportError:
-    from test_factors_common import Scene
+    from tests.factors.test_scene import Scene
 
 
 def _whitened_diag(S, C):

@@ -55,7 +55,7 @@ from reliability_helpers import (
     stationarity_floor,
     summed_covariance,
 )
-from test_reliability_properties import _describe, _settings, hard_problems
+from tests.estimators.test_hard_inputs import _describe, _settings, hard_problems
 
 
 def _run(f, *args, **kw):

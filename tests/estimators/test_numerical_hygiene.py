@@ -189,7 +189,7 @@ def test_same_seed_same_result_in_fresh_processes():
     results, equal to this process's."""
     import os
 
-    tests = os.path.dirname(__file__)
+    tests = os.path.dirname(os.path.dirname(__file__))
     script = _SCRIPT.format(tests=tests)
     runs = [
         subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True,

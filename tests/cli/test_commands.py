@@ -427,7 +427,7 @@ def test_zipfile_that_is_not_npz(tmp_path, capsys):
 # -------------------------------------------------------------------- plot
 @pytest.fixture(scope="module")
 def saved_results(tmp_path_factory):
-    from test_experiment import GaussianSource
+    from tests.experiment.test_runner import GaussianSource
 
     from gtsam_rotfit.experiment import ExperimentConfig, run_experiment
 

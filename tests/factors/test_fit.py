@@ -15,9 +15,9 @@ from gtsam_rotfit.factors import fit as fit_module
 from gtsam_rotfit.factors.fit import STATIONARITY_TOL, centroid_pose
 
 try:
-    from .test_factors_common import Scene, angle
+    from .test_scene import Scene, angle
 except ImportError:
-    from test_factors_common import Scene, angle
+    from tests.factors.test_scene import Scene, angle
 
 # GTSAM vs FNS: the issue asks for 1e-9 rad. Both are polished to their
 # stationary points (FNS tol 1e-14; GTSAM to < 1e-10 standard deviations of

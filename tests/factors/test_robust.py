@@ -21,9 +21,9 @@ import gtsam_rotfit as gr
 from gtsam_rotfit.factors.robust import tls_weights
 
 try:
-    from .test_factors_common import Scene, angle, with_outliers
+    from .test_scene import Scene, angle, with_outliers
 except ImportError:
-    from test_factors_common import Scene, angle, with_outliers
+    from tests.factors.test_scene import Scene, angle, with_outliers
 
 SEEDS = range(6)
 N = 100
