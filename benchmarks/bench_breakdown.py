@@ -3,7 +3,7 @@
 Breakdown point: the smallest fraction of gross outliers at which an option
 stops recovering the rotation within 2x the inlier-only error.
 
-Scenario (the one of tests/test_factors_robust.py): N stereo-like pairs in a
+Scenario (the one of tests/factors/test_robust.py): N stereo-like pairs in a
 box of half-widths (1, 0.7, 0.4), lateral sd 0.005 varying 2x from point to
 point, depth sd 5x lateral, independent random orientations on both sides; a
 40-degree rotation; a fraction f of r' replaced by points uniform in a box of
@@ -12,7 +12,7 @@ half-width 1.5 (gross outliers, hundreds of standard deviations off).
 For every f and trial, the inlier-only error is that of FNS on the true
 inliers (the best any method can do with those data); an option "recovers"
 at f when the RMS of its rotation error over the trials is at most 2x the RMS
-inlier-only error (the criterion of test_factors_robust.py). The table also
+inlier-only error (the criterion of tests/factors/test_robust.py). The table also
 gives the fraction of trials whose own error is within 2x of that trial's
 inlier-only error, and the gross failures (error above 10x the trial's
 inlier-only error), split into reported (``converged=False``, a
@@ -43,7 +43,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 
 import gtsam_rotfit as gr  # noqa: E402
-from test_factors_common import Scene, angle, with_outliers  # noqa: E402
+from helpers import Scene, with_outliers, angle_between as angle  # noqa: E402
 
 FRACTIONS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.85, 0.9, 0.95)
 

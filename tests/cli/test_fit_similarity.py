@@ -11,7 +11,7 @@ import gtsam_rotfit as gr
 from gtsam_rotfit.cli import main
 from gtsam_rotfit.io import write_csv
 
-from similarity_helpers import make_similarity
+from helpers import make_similarity
 
 
 def run(argv, capsys):

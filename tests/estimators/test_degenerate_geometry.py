@@ -2,7 +2,7 @@
 points, points on a line through the origin, one side noise-free, very
 anisotropic covariances.
 
-References are independent solves from ``reliability_helpers``; agreement
+References are independent solves from ``helpers``; agreement
 tolerances are those of ``test_reliability_properties`` (FNS's own guarantee
 100 tol + 1e-12 rad + 10 x the round-off floor + the reference's last step
 + 4 eps), see that module.
@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 import gtsam_rotfit as gr
 
 from helpers import ray_covariances, rotation_about
-from reliability_helpers import (
+from helpers import (
     EPS,
     angle_between,
     full_covs,

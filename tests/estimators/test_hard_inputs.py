@@ -1,6 +1,6 @@
 """Property-based tests of FNS and renormalization on hard inputs (issue 6).
 
-The inputs (``reliability_helpers.make_hard_problem``): random rotations
+The inputs (``helpers.make_hard_problem``): random rotations
 including exactly 0 degrees, exactly 180 degrees (about random and
 coordinate axes) and 180 - 10^-k degrees; per-point SPD covariances of
 condition number up to 1e8 with random orientations, on one or both sides,
@@ -70,7 +70,7 @@ from hypothesis import strategies as st
 
 import gtsam_rotfit as gr
 
-from reliability_helpers import (
+from helpers import (
     EPS,
     angle_between,
     cost_independent,

@@ -21,7 +21,7 @@ import pytest
 
 import gtsam_rotfit as gr
 
-from reliability_helpers import make_hard_problem, random_spd
+from helpers import make_hard_problem, random_spd
 
 
 def _estimators():
@@ -167,7 +167,7 @@ _SCRIPT = textwrap.dedent(
     import numpy as np
     sys.path.insert(0, {tests!r})
     import gtsam_rotfit as gr
-    from reliability_helpers import make_hard_problem
+    from helpers import make_hard_problem
     warnings.simplefilter("ignore")
     out = {{}}
     for n in (12, 10_000):

@@ -34,7 +34,7 @@ from gtsam_rotfit import pose_ml
 from gtsam_rotfit.core.validation import validate_pairs
 
 from helpers import angle_between, make_problem, rotation_about
-from reliability_helpers import ml_points_pose
+from helpers import ml_points_pose
 
 T_TRUE = np.array([0.4, -1.2, 2.5])
 

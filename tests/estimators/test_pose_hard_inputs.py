@@ -27,7 +27,7 @@ import gtsam_rotfit as gr
 from gtsam_rotfit import pose_ml
 from gtsam_rotfit.estimators.pose import _FLOOR_SD
 
-from reliability_helpers import EPS, angle_between, full_covs, make_hard_problem, ml_points_pose, roundoff_floor
+from helpers import EPS, angle_between, full_covs, make_hard_problem, ml_points_pose, roundoff_floor
 from .test_hard_inputs import _describe, _settings, hard_problems
 
 TOL = 1e-10  # pose_ml's default

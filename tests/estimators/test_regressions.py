@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 import gtsam_rotfit as gr
 from gtsam_rotfit.core import linalg as la
 
-from reliability_helpers import angle_between, cost_independent, ml_eliminated, sample
+from helpers import angle_between, cost_independent, ml_eliminated, sample
 
 
 def needles(n, seed, cond=1e8, var=1e-4):
@@ -125,7 +125,7 @@ def test_renormalization_converges_with_needle_covariances():
 # -- bug 3: the safeguard claimed convergence when its line search, not the
 #    Newton step, had become small
 def _safeguard_case(seed):
-    from reliability_helpers import make_hard_problem
+    from helpers import make_hard_problem
 
     return make_hard_problem(np.random.default_rng(seed), n=3, rotation="identity", scale=0.03, rel_noise=3e-3,
                              cond=8e7, layout="plane")
@@ -141,7 +141,7 @@ def test_safeguard_never_claims_convergence_away_from_the_optimum(seed):
     resolves such steps. Converged must mean |full step| < tol; the result
     is then within ~2 tol + round-off of the independent solve (the
     round-off floor of these data is < 1e-14 rad)."""
-    from reliability_helpers import full_covs, ml_points
+    from helpers import full_covs, ml_points
 
     p = _safeguard_case(seed)
     with warnings.catch_warnings():
@@ -230,7 +230,7 @@ def test_safeguard_step_is_bounded_and_stays_in_the_basin():
     around), and the result was converged=True at a stationary point 0.9 rad
     from the ML optimum with J = 1.7e5 against 4.97 (355 KCR angles off). Steps
     are now at most a quarter turn."""
-    from reliability_helpers import full_covs, make_hard_problem, ml_points
+    from helpers import full_covs, make_hard_problem, ml_points
 
     params = dict(n=4, rotation="near_half_turn", scale=1.0, rel_noise=0.0031622776601683794,
                   cond=8659643.233600654, cov_factor=1.0, layout="box", noise_free_side=None, shared=False)
@@ -253,7 +253,7 @@ def test_safeguard_from_a_spurious_basin_takes_the_second_start():
     start from renormalization now runs whenever the safeguard did, and the
     lower J is kept. Tolerance: the property test's own for this case
     (100 tol + 1e-12 + its round-off floors = 1.0e-8 rad)."""
-    from reliability_helpers import full_covs, make_hard_problem, ml_points
+    from helpers import full_covs, make_hard_problem, ml_points
 
     params = dict(n=11, rotation="identity", scale=1.0, rel_noise=0.01, cond=64938163.15762113, cov_factor=1.0,
                   layout="plane", noise_free_side=None, shared=True, spread=0.0)
@@ -366,12 +366,12 @@ def test_pair_covariances_spanning_1e12_still_give_the_ml_estimate():
     points converges erratically here (small steps 2e-6, 6e-6, 9e-8, 1e-9,
     1.4e-9, ...) and it stopped at the first step that did not halve; started
     from the FNS answer it stayed there to 2e-12. Fixed in ml_points'
-    step control (reliability_helpers._StepControl); the erratic steps
+    step control (helpers.hard_problems._StepControl); the erratic steps
     themselves were bug 11 below (the points not re-eliminated after a
     step): now they shrink steadily, 4.8e-6, 6.7e-8, 9.4e-10, 1.4e-11 rad,
     to the round-off floor (~5e-13)."""
     from helpers import make_problem
-    from reliability_helpers import EPS, ml_points, roundoff_floor, sample
+    from helpers import EPS, ml_points, roundoff_floor, sample
 
     p = make_problem(np.random.default_rng(42), n=25, noise=False)
     rng = np.random.default_rng(1)
@@ -453,7 +453,7 @@ def test_fns_second_start_from_renormalization_rescues_hardest_corner():
     import json
     import os
 
-    from reliability_helpers import angle_between, ml_points
+    from helpers import angle_between, ml_points
 
     with open(os.path.join(os.path.dirname(__file__), "data", "second_start_cases.json")) as fh:
         cases = json.load(fh)
@@ -494,7 +494,7 @@ def test_ml_references_reach_the_procrustes_optimum_of_isotropic_equal_covarianc
     polar factor by <= 2 |dM| / (sigma_2 + sigma_3) (its first-order
     perturbation; det M > 0 here, so no sign flip); x10 for unit constants
     and summation order (1.1e-14 here)."""
-    from reliability_helpers import (
+    from helpers import (
         EPS, make_hard_problem, ml_points, ml_points_pose, roundoff_floor, roundoff_floor_pose,
     )
 

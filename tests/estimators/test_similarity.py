@@ -4,7 +4,7 @@ Tolerances:
 
 * agreement with the independent ML solve (scipy MINPACK over all 3N + 7
   unknowns, finished by Gauss-Newton steps, see
-  ``similarity_helpers.similarity_reference``): the issue's 1e-8 (relative in
+  ``helpers.similarity_reference``): the issue's 1e-8 (relative in
   s, rad in R); measured 1e-14 .. 2e-11, the round-off of J's gradient over
   its curvature for these O(1)-conditioned problems;
 * noise-free recovery: 1e-12, a few hundred ulps of the O(1) normalized
@@ -26,7 +26,7 @@ import pytest
 import gtsam_rotfit as gr
 
 from helpers import angle_between, rotation_about, sample
-from similarity_helpers import geodetic_network, make_similarity, similarity_reference
+from helpers import geodetic_network, make_similarity, similarity_reference
 
 AGREE = 1e-8
 

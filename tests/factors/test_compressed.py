@@ -22,7 +22,7 @@ import pytest
 
 from gtsam_rotfit import PointSetFactor, PosePointSetFactor
 from gtsam_rotfit.factors._guard import COMPRESS_BLOCK
-from .test_scene import Scene
+from helpers import Scene
 
 EPS = np.finfo(float).eps
 KEY = gtsam.symbol("x", 0)

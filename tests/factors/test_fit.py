@@ -14,10 +14,7 @@ import gtsam_rotfit as gr
 from gtsam_rotfit.factors import fit as fit_module
 from gtsam_rotfit.factors.fit import STATIONARITY_TOL, centroid_pose
 
-try:
-    from .test_scene import Scene, angle
-except ImportError:
-    from tests.factors.test_scene import Scene, angle
+from helpers import Scene, angle_between as angle
 
 # GTSAM vs FNS: the issue asks for 1e-9 rad. Both are polished to their
 # stationary points (FNS tol 1e-14; GTSAM to < 1e-10 standard deviations of

@@ -42,7 +42,7 @@ import gtsam_rotfit as gr
 from gtsam_rotfit.factors import lm as fit_lm
 from gtsam_rotfit.factors.fit import STATIONARITY_TOL
 
-from reliability_helpers import (
+from helpers import (
     EPS,
     angle_between,
     full_covs,

@@ -21,10 +21,7 @@ from gtsam_rotfit.core.validation import validate_pairs
 from gtsam_rotfit.factors.whitening import whiten
 from gtsam_rotfit.core import linalg as la
 
-try:
-    from .test_scene import Scene, angle, random_rotation, stereo_covariances
-except ImportError:  # tests/ is not a package
-    from tests.factors.test_scene import Scene, angle, random_rotation, stereo_covariances
+from helpers import Scene, random_rotation, stereo_covariances, angle_between as angle
 
 JAC_RTOL = 1e-7
 SEEDS = range(4)

@@ -18,10 +18,7 @@ import pytest
 
 import gtsam_rotfit as gr
 
-try:
-    from .test_scene import Scene
-except ImportError:
-    from tests.factors.test_scene import Scene
+from helpers import Scene
 
 
 def _whitened_diag(S, C):

@@ -20,10 +20,7 @@ import pytest
 import gtsam_rotfit as gr
 from gtsam_rotfit.factors.robust import tls_weights
 
-try:
-    from .test_scene import Scene, angle, with_outliers
-except ImportError:
-    from tests.factors.test_scene import Scene, angle, with_outliers
+from helpers import Scene, with_outliers, angle_between as angle
 
 SEEDS = range(6)
 N = 100

@@ -16,7 +16,7 @@ from gtsam.utils.numerical_derivative import numericalDerivative11, numericalDer
 
 import gtsam_rotfit as gr
 from helpers import angle_between, random_rotation
-from similarity_helpers import geodetic_network, make_similarity, random_covariances
+from helpers import geodetic_network, make_similarity, random_covariances
 
 JAC_RTOL = 1e-7
 KA, KB = gtsam.symbol("S", 0), gtsam.symbol("S", 1)

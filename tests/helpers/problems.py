@@ -1,4 +1,4 @@
-"""Shared test data: stereo-like point pairs and an independent ML solve."""
+"""Stereo-like point pairs, rotations, Gaussian samples and an independent ML solve."""
 
 from __future__ import annotations
 
@@ -17,7 +17,8 @@ def rotation_about(axis, degrees) -> np.ndarray:
 
 
 def angle_between(Ra, Rb) -> float:
-    return float(np.linalg.norm(Rotation.from_matrix(Ra.T @ Rb).as_rotvec()))
+    """Geodesic distance between two rotation matrices (rad)."""
+    return float(np.linalg.norm(Rotation.from_matrix(np.asarray(Ra).T @ np.asarray(Rb)).as_rotvec()))
 
 
 def ray_covariances(points, center, lateral, depth_ratio):
@@ -35,8 +36,30 @@ def ray_covariances(points, center, lateral, depth_ratio):
 
 
 def sample(rng, cov):
-    L = np.linalg.cholesky(cov)
-    return np.einsum("nij,nj->ni", L, rng.standard_normal(cov.shape[:2]))
+    """Gaussian samples with the given (N, 3, 3) PSD covariances.
+
+    By the Cholesky factor, which is unique and continuous in the matrix, so
+    that the same seed gives the same data (to round-off) under every BLAS
+    kernel; an eigen-decomposition (the first version) is not: the signs of
+    the eigenvectors, and the basis of a repeated eigenvalue (isotropic
+    covariances, stereo rays' lateral plane), are arbitrary and differed
+    between OpenBLAS kernels, so each kernel tested different data. Only
+    matrices without a Cholesky factor (singular, or numerically so) fall
+    back to eigh, clipping negative round-off eigenvalues."""
+    cov = np.asarray(cov, dtype=float)
+    z = rng.standard_normal(cov.shape[:2])
+    try:
+        return np.einsum("nij,nj->ni", np.linalg.cholesky(cov), z)
+    except np.linalg.LinAlgError:
+        pass
+    out = np.empty(cov.shape[:2])
+    for a, (C, za) in enumerate(zip(cov, z)):
+        try:
+            out[a] = np.linalg.cholesky(C) @ za
+        except np.linalg.LinAlgError:
+            w, U = np.linalg.eigh(C)
+            out[a] = U @ (za * np.sqrt(np.clip(w, 0.0, None)))
+    return out
 
 
 def make_problem(rng, n=30, R=None, lateral=0.01, depth_ratio=5.0, noise=True):

@@ -12,6 +12,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from .problems import sample
+
 EPS = np.finfo(float).eps
 
 
@@ -54,42 +56,6 @@ def random_spd(rng: np.random.Generator, n: int, cond: float, spread: float = 1.
     ev *= (10.0 ** rng.uniform(-spread, spread, n))[:, None]
     C = np.einsum("nij,nj,nkj->nik", Q, ev, Q)
     return 0.5 * (C + np.swapaxes(C, 1, 2))
-
-
-def ray_covariances(points, center, lateral, depth_ratio):
-    """Stereo-like: sd ``lateral`` across the ray from ``center``,
-    ``depth_ratio * lateral`` along it (same model as helpers.py, without
-    the distance growth)."""
-    d = points - center
-    u = d / np.linalg.norm(d, axis=1)[:, None]
-    return lateral**2 * (np.eye(3) + (depth_ratio**2 - 1.0) * np.einsum("ni,nj->nij", u, u))
-
-
-def sample(rng, cov):
-    """Gaussian samples with the given (N, 3, 3) PSD covariances.
-
-    By the Cholesky factor, which is unique and continuous in the matrix, so
-    that the same seed gives the same data (to round-off) under every BLAS
-    kernel; an eigen-decomposition (the first version) is not: the signs of
-    the eigenvectors, and the basis of a repeated eigenvalue (isotropic
-    covariances, stereo rays' lateral plane), are arbitrary and differed
-    between OpenBLAS kernels, so each kernel tested different data. Only
-    matrices without a Cholesky factor (singular, or numerically so) fall
-    back to eigh, clipping negative round-off eigenvalues."""
-    cov = np.asarray(cov, dtype=float)
-    z = rng.standard_normal(cov.shape[:2])
-    try:
-        return np.einsum("nij,nj->ni", np.linalg.cholesky(cov), z)
-    except np.linalg.LinAlgError:
-        pass
-    out = np.empty(cov.shape[:2])
-    for a, (C, za) in enumerate(zip(cov, z)):
-        try:
-            out[a] = np.linalg.cholesky(C) @ za
-        except np.linalg.LinAlgError:
-            w, U = np.linalg.eigh(C)
-            out[a] = U @ (za * np.sqrt(np.clip(w, 0.0, None)))
-    return out
 
 
 # ----------------------------------------------------------------- problems
@@ -416,10 +382,6 @@ def _cost_slack(terms) -> float:
         Ja = 0.5 * np.einsum("ni,ni->n", e, We)
         total += float(np.sum(np.linalg.norm(We, axis=1) * mag + np.linalg.cond(W) * np.abs(Ja)))
     return 10.0 * EPS * total
-
-
-def angle_between(Ra, Rb) -> float:
-    return float(np.linalg.norm(Rotation.from_matrix(np.asarray(Ra).T @ np.asarray(Rb)).as_rotvec()))
 
 
 def roundoff_floor(r, rp, V, Vp, R):

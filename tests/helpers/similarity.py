@@ -7,7 +7,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from helpers import ray_covariances, sample
+from .problems import ray_covariances, sample
 
 
 def random_covariances(rng, n, sigma, anisotropy=4.0):
