@@ -1,8 +1,7 @@
-"""Contract tests applied to every estimator, and FNS against independent solves.
+"""FNS (and renormalization) against independent solves; the contract every
+estimator meets is in test_contract.py.
 
 Tolerances:
-- noise-free recovery: 1e-12 rad (the data are exact to ~1e-16; the solution
-  is limited by a few ulps of the 3x3/4x4 eigen-solves).
 - FNS vs the independent ML solve: 1e-8 rad (the issue's figure). The ML
   optimum is only determined to ~sqrt(eps J / F) ~ 1e-10 rad by either solver
   (F ~ 1e5 the information, J ~ 30), so agreement at 1e-9 is the real level.
@@ -21,76 +20,6 @@ from gtsam_rotfit.estimators.quaternion_form import anchor, moment, residual, we
 from gtsam_rotfit.core.validation import validate_pairs
 
 from helpers import angle_between, make_problem, ml_reference, random_rotation, rotation_about
-
-ESTIMATORS = {
-    "svd": lambda p, **kw: gr.svd_rotation(p["r"], p["rp"], p["V"], p["Vp"]),
-    "renormalization": lambda p, **kw: gr.renormalization(p["r"], p["rp"], p["V"], p["Vp"], **kw),
-    "fns": lambda p, **kw: gr.fns(p["r"], p["rp"], p["V"], p["Vp"], **kw),
-}
-AXES = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, -2, 0.5)]
-ANGLES = [0.0, 90.0, 179.9, 180.0]
-
-
-@pytest.mark.parametrize("name", ESTIMATORS)
-@pytest.mark.parametrize("angle", ANGLES)
-@pytest.mark.parametrize("axis", AXES)
-def test_no_noise_recovers_rotation_at_edge_angles(name, angle, axis):
-    rng = np.random.default_rng(1)
-    R = rotation_about(axis, angle)
-    p = make_problem(rng, R=R, noise=False)
-    est = ESTIMATORS[name](p)
-    assert est.converged
-    assert angle_between(est.R, R) < 1e-12
-    assert est.cost < 1e-20
-
-
-@pytest.mark.parametrize("name", ESTIMATORS)
-def test_result_is_proper_rotation_and_quaternion_matches(name):
-    rng = np.random.default_rng(2)
-    p = make_problem(rng)
-    est = ESTIMATORS[name](p)
-    np.testing.assert_allclose(est.R.T @ est.R, np.eye(3), atol=1e-14)
-    assert np.linalg.det(est.R) == pytest.approx(1.0, abs=1e-14)
-    assert np.linalg.norm(est.q) == pytest.approx(1.0, abs=1e-15)
-    assert est.q[0] >= 0
-    np.testing.assert_allclose(est.rot3.matrix(), est.R, atol=1e-15)
-    q = est.rot3.toQuaternion()
-    np.testing.assert_allclose(np.sign(q.w()) * np.array([q.w(), q.x(), q.y(), q.z()]), est.q, atol=1e-12)
-    with pytest.raises(ValueError):
-        est.R[0, 0] = 2.0  # results are frozen
-
-
-@pytest.mark.parametrize("name", ESTIMATORS)
-def test_equivariance_rotating_the_input_rotates_the_answer(name):
-    """r' -> Q r' (with V' -> Q V' Q^T) must give R -> Q R, and r -> Q r gives R -> R Q^T."""
-    rng = np.random.default_rng(3)
-    p = make_problem(rng)
-    est = ESTIMATORS[name](p)
-    Q = random_rotation(rng)
-    p2 = dict(p, rp=p["rp"] @ Q.T, Vp=Q @ p["Vp"] @ Q.T)
-    np.testing.assert_allclose(ESTIMATORS[name](p2).R, Q @ est.R, atol=1e-9)
-    p3 = dict(p, r=p["r"] @ Q.T, V=Q @ p["V"] @ Q.T)
-    np.testing.assert_allclose(ESTIMATORS[name](p3).R, est.R @ Q.T, atol=1e-9)
-
-
-@pytest.mark.parametrize("name", ESTIMATORS)
-def test_covariance_scale_invariance(name):
-    rng = np.random.default_rng(4)
-    p = make_problem(rng)
-    est = ESTIMATORS[name](p)
-    p2 = dict(p, V=1e6 * p["V"], Vp=1e6 * p["Vp"])
-    est2 = ESTIMATORS[name](p2)
-    assert angle_between(est.R, est2.R) < 1e-9
-    assert est2.cost == pytest.approx(est.cost / 1e6, rel=1e-9)
-
-
-def test_identical_isotropic_covariances_make_fns_equal_svd():
-    rng = np.random.default_rng(5)
-    p = make_problem(rng)
-    V = np.broadcast_to(0.01**2 * np.eye(3), (30, 3, 3))
-    p = dict(p, V=V, Vp=V)
-    assert angle_between(ESTIMATORS["fns"](p).R, ESTIMATORS["svd"](p).R) < 1e-10
-    assert angle_between(ESTIMATORS["renormalization"](p).R, ESTIMATORS["svd"](p).R) < 1e-10
 
 
 @pytest.mark.parametrize("angle", [30.0, 90.0, 179.9, 180.0])
@@ -318,7 +247,7 @@ def test_renormalization_N_matrix_is_the_noise_expectation():
 def test_cost_summary_over_blocks_equals_the_independent_sums():
     """cost.cost_summary sums J, the left gradient and the left Fisher
     information over blocks of cost._BLOCK pairs: over three blocks they must
-    equal the independent einsum sums (tests/reliability_helpers.py:
+    equal the independent einsum sums (tests/helpers/hard_problems.py:
     J by np.linalg.solve; F = sum [m]x^T W [m]x, m = (r' + R r) / 2; the
     gradient by central differences of the independent J, step h = 1e-6,
     truncation ~h^2 |J'''| ~ 1e-12 J and cancellation ~eps J / h ~ 1e-10 J).
@@ -329,7 +258,7 @@ def test_cost_summary_over_blocks_equals_the_independent_sums():
     from gtsam_rotfit.estimators.cost import _BLOCK, SingularCovarianceError, cost, cost_summary
     from gtsam_rotfit.core import linalg as la
     from gtsam_rotfit.core.validation import PairData
-    from reliability_helpers import cost_independent, summed_covariance
+    from helpers import cost_independent, summed_covariance
 
     rng = np.random.default_rng(12)
     n = 2 * _BLOCK + 777
