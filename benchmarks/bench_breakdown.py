@@ -1,4 +1,4 @@
-"""Outlier breakdown of the robust options of ``fit_rotation`` (issue 6).
+"""Outlier breakdown of the robust options of ``fit_rotation``.
 
 Breakdown point: the smallest fraction of gross outliers at which an option
 stops recovering the rotation within 2x the inlier-only error.

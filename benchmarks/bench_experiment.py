@@ -1,4 +1,4 @@
-"""Time the full default experiment (issue 5: at most 60 s on the 2-core machine).
+"""Time the full default experiment (the target: at most 60 s on a 2-core machine).
 
 Reproduce (from the repository root, package installed):
 

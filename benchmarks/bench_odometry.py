@@ -3,7 +3,13 @@ on the same features and frames, in one run.
 
 Usage::
 
-    python benchmarks/bench_odometry.py /work/data/KITTI_sequence_1 /work/data/KITTI_sequence_2
+    python benchmarks/bench_odometry.py SEQUENCE [SEQUENCE ...]
+    GTSAM_ROTFIT_KITTI_DIR=DIR python benchmarks/bench_odometry.py
+
+Without SEQUENCE arguments the sequences are ``KITTI_sequence_1`` and
+``KITTI_sequence_2`` in the folder named by the environment variable
+``GTSAM_ROTFIT_KITTI_DIR`` (the KITTI snippets of
+github.com/niconielsen32/VisualSLAM, CC BY-NC-SA, not in this repository).
 
 A SEQUENCE is a directory with ``image_l/`` (or ``image_0/``), ``image_r/``
 (or ``image_1/``), ``calib.txt`` (two 3x4 projection matrices, labelled
@@ -139,7 +145,8 @@ def consistency(c, T, mask):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("sequences", nargs="+")
+    ap.add_argument("sequences", nargs="*",
+                    help="sequence folders (default: KITTI_sequence_1 and _2 in $GTSAM_ROTFIT_KITTI_DIR)")
     ap.add_argument("--pnp-threshold", type=float, default=1.0, help="solvePnPRansac reprojection error, px")
     ap.add_argument("--svd-threshold", type=float, default=0.2, help="SVD-RANSAC inlier distance, m")
     ap.add_argument("--window", type=int, default=OdometryConfig().window)
@@ -150,6 +157,13 @@ def main(argv=None):
                     help="px added to the right principal point x, i.e. to every disparity (a calibration "
                          "correction; 0: as given)")
     a = ap.parse_args(argv)
+    if not a.sequences:
+        root = os.environ.get("GTSAM_ROTFIT_KITTI_DIR")
+        if not root:
+            ap.error("expected SEQUENCE folders, or GTSAM_ROTFIT_KITTI_DIR naming the folder of "
+                     "KITTI_sequence_1/ and KITTI_sequence_2/ (the KITTI snippets of "
+                     "github.com/niconielsen32/VisualSLAM)")
+        a.sequences = [os.path.join(root, f"KITTI_sequence_{k}") for k in (1, 2)]
     print(f"cv2 {cv2.__version__}, threads {cv2.getNumThreads()}, CPUs {os.cpu_count()}")
     for d in a.sequences:
         frames, rig, G = load_sequence(d, a.disparity_offset)

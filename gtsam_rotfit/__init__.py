@@ -22,7 +22,7 @@ nothing listed below it, and nothing imports this root):
                            :func:`fit_pose`, :func:`fit_similarity`, GNC-TLS
                            (:class:`GncTlsParams`)
 :mod:`~.odometry`          stereo visual odometry on image sequences: readers,
-                           the engine, trajectory files and metrics [issue 11]
+                           the engine, trajectory files and metrics
 :mod:`~.experiment`        the Monte Carlo experiment of section 7: config,
                            data source, runner, results files, plots
 :mod:`~.io`                point-pair files (CSV, NPZ) for ``gtsam-rotfit fit``
@@ -69,7 +69,6 @@ rotation form of the cost, the anchored solve, the covariances) are in
 
 from importlib import metadata as _metadata
 
-from . import _moved  # the old module paths (gtsam_rotfit.fit, ...) as deprecated aliases
 from . import stereo
 from .core.exceptions import ConvergenceWarning, DegenerateGeometryError, RotfitError
 from .core.results import KCRBound, PoseEstimate, RotationEstimate
@@ -78,10 +77,8 @@ from .estimators.kcr import kcr_bound
 from .estimators.pose import pose_ml
 from .estimators.renormalization import renormalization
 from .estimators.svd import svd_rotation
-# --- similarity (issue 13) ---
 from .core.results import SimilarityBound, SimilarityEstimate
 from .estimators.similarity import similarity_kcr_bound, similarity_ml, umeyama_similarity
-# --- end similarity ---
 
 try:
     __version__ = _metadata.version("gtsam_rotfit")
@@ -101,13 +98,11 @@ _LAZY = {
     "PosePointPairFactor": ".factors",
     "PosePointSetFactor": ".factors",
     "GncTlsParams": ".factors",
-    # --- similarity (issue 13) ---
     "SimilarityPointSetFactor": ".factors",
     "SimilarityPointPairFactor": ".factors",
     "SimilarityPointSetBetweenFactor": ".factors",
     "SimilarityPointPairBetweenFactor": ".factors",
     "fit_similarity": ".factors",
-    # --- end similarity ---
 }
 
 
@@ -118,8 +113,6 @@ def __getattr__(name):
         value = getattr(importlib.import_module(_LAZY[name], __name__), name)
         globals()[name] = value
         return value
-    if name in _moved.MOVED_ATTRIBUTES:
-        return _moved.module(name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
@@ -149,7 +142,6 @@ __all__ = [
     "fit_pose",
     "PoseEstimate",
     "GncTlsParams",
-    # --- similarity (issue 13) ---
     "umeyama_similarity",
     "similarity_ml",
     "similarity_kcr_bound",
@@ -160,5 +152,4 @@ __all__ = [
     "SimilarityPointSetBetweenFactor",
     "SimilarityPointPairBetweenFactor",
     "fit_similarity",
-    # --- end similarity ---
 ]

@@ -1,4 +1,4 @@
-"""Hard inputs and independent solves for the reliability tests (issue 6).
+"""Hard inputs and independent solves for the reliability tests.
 
 Nothing here calls the library's numerics: covariances, costs and reference
 solutions are computed with plain numpy / scipy (``np.linalg``,
@@ -429,7 +429,7 @@ def roundoff_floor(r, rp, V, Vp, R):
 
     Any solver's stopping test evaluates the gradient of J,
     g = sum_a p_a x (s_a + U_a p_a) with p_a = Sigma_a^-1 e_a, s_a = R r_a,
-    e_a = r'_a - R r_a (derived in the library's _cost.gradient_left). Its
+    e_a = r'_a - R r_a (derived in the library's estimators.cost.gradient_left). Its
     dominant first-order round-off, by the standard model:
 
     - e_a carries an absolute error ~eps (|r_a| + |r'_a|) per component (it is

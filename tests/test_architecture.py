@@ -1,4 +1,4 @@
-"""The package's structure (issue 10): the public names, and the import graph
+"""The package's structure: the public names, and the import graph
 read from the source with ``ast`` (every import, also those inside functions).
 
 Rules: no import cycle between modules; dependencies run one way, down the
@@ -12,7 +12,6 @@ import ast
 import importlib
 import subprocess
 import sys
-import warnings
 from pathlib import Path
 
 import pytest
@@ -34,7 +33,6 @@ PUBLIC = {
         "DegenerateGeometryError", "ConvergenceWarning", "stereo", "PointPairFactor", "PointSetFactor",
         "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor",
         "fit_rotation", "fit_pose", "PoseEstimate", "GncTlsParams",
-        # similarity (issue 13)
         "umeyama_similarity", "similarity_ml", "similarity_kcr_bound", "SimilarityBound", "SimilarityEstimate",
         "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
         "SimilarityPointPairBetweenFactor", "fit_similarity",
@@ -42,8 +40,8 @@ PUBLIC = {
     "gtsam_rotfit.stereo": [
         "Camera", "StereoRig", "StereoPoints", "Correction", "TriangulationError", "correct_matches",
         "triangulate", "paper_scene", "PaperScene",
-        "CalibrationError", "read_calibration", "read_kitti_calib", "read_opencv_calib",  # issue 11
-        "NoiseLevel", "estimate_noise_level", "estimate_noise_level_rectified", "QUANTIZATION_VARIANCE",  # issue 11
+        "CalibrationError", "read_calibration", "read_kitti_calib", "read_opencv_calib",
+        "NoiseLevel", "estimate_noise_level", "estimate_noise_level_rectified", "QUANTIZATION_VARIANCE",
     ],
     "gtsam_rotfit.experiment": [
         "ExperimentConfig", "ExperimentResults", "StereoSource", "Truth", "Draw", "run_experiment", "METHODS", "PEERS",
@@ -56,7 +54,6 @@ PUBLIC = {
     "gtsam_rotfit.factors": [
         "PointPairFactor", "PointSetFactor", "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor",
         "PointSetBetweenFactor", "fit_rotation", "fit_pose", "GncTlsParams",
-        # similarity (issue 13)
         "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
         "SimilarityPointPairBetweenFactor", "fit_similarity",
     ],
@@ -83,22 +80,6 @@ def test_public_objects_are_the_subpackages_objects():
     assert gr.RotationEstimate is results.RotationEstimate and gr.PoseEstimate is results.PoseEstimate
     assert gr.PointSetFactor is rotation.PointSetFactor and gr.fit_pose is fit.fit_pose
     assert gr.stereo.triangulate is triangulation.triangulate
-
-
-def test_old_module_paths_are_deprecated_aliases():
-    from gtsam_rotfit import _moved
-
-    for old, new in _moved.MOVED.items():
-        with pytest.warns(DeprecationWarning, match=f"{old} moved to {new}"):
-            mod = importlib.import_module(old)
-            name = next(n for n in dir(importlib.import_module(new)) if not n.startswith("_"))
-            assert getattr(mod, name) is getattr(importlib.import_module(new), name)
-    with pytest.warns(DeprecationWarning):
-        from gtsam_rotfit.fit import fit_rotation
-    assert fit_rotation is gr.fit_rotation
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        assert gr.fit.__name__ == "gtsam_rotfit.fit"  # no warning: dunders do not load the module
 
 
 def test_version_is_the_installed_metadata():
@@ -181,7 +162,7 @@ def _rank(sub: str) -> int:
     if sub in LAYERS:
         return LAYERS.index(sub)
     assert sub.startswith("_"), f"module {sub!r} of the package root is not in the layer order"
-    return len(LAYERS)  # private root-level modules (_moved) sit with the root
+    return len(LAYERS)  # private root-level modules sit with the root
 
 
 def test_layer_order_names_every_subpackage():

@@ -245,7 +245,7 @@ def test_fit_max_iter_is_the_lm_iteration_limit_of_gtsam_lm(csv_file, problem, p
                                                          params=lm)
     assert status == (0 if ref.converged else 1) and doc["method"] == "gtsam-lm"  # exit 1: not converged
     assert doc["iterations"] == ref.iterations <= 1 and doc["message"] == ref.message
-    # the start is the numpy ML estimate (fns, pose_ml), which LM only verifies (issue 12)
+    # the start is the numpy ML estimate (fns, pose_ml), which LM only verifies
     assert "LM: 0 iterations" in doc["message"]
 
 

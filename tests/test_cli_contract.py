@@ -1,4 +1,4 @@
-"""``gtsam-rotfit fit``: exit status, messages and CSV as people write it (issue 14).
+"""``gtsam-rotfit fit``: exit status, messages and CSV as people write it.
 
 Exit status (as ``fit --help`` says): 0 only for a converged estimate; 1 for
 a failed (degenerate) or non-converged estimation, whose report is still

@@ -123,7 +123,7 @@ def test_tls_weights_follow_eq_14():
     assert tls_weights(np.array([hi - eps]), mu, c2)[0] == pytest.approx(0.0, abs=1e-8)
 
 
-# ---- the Cauchy kernel past its breakdown point (issue 9): flagged, not a clean success
+# ---- the Cauchy kernel past its breakdown point: flagged, not a clean success
 def _cauchy_fit(f, *args):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

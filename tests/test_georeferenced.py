@@ -1,4 +1,4 @@
-"""Georeferenced coordinates (issue 14): data far from the origin.
+"""Georeferenced coordinates: data far from the origin.
 
 Pose (``fit_pose``): the problem does not depend on the origin, so the data
 offset by o (r + o, r' + o') must give the estimate on the centred data
@@ -451,7 +451,7 @@ def _fns_case(seed, n, spread, rel_noise, offset):
 
 
 def test_fns_newton_stops_at_the_round_off_floor_far_from_the_origin():
-    """The slow suite's example (issue 9): N = 3 within 1 of (0, 1e8, 0), 1%
+    """The slow suite's example: N = 3 within 1 of (0, 1e8, 0), 1%
     noise. The rotation about the centroid's direction has sd ~1e-2 rad, and
     its step's round-off (~eps |r| / sigma ~ 1e-6 sd, ~1e-8 rad) is far above
     FNS's tol of 1e-10 rad: before, Newton ran its 100 iterations and reported
@@ -466,7 +466,7 @@ def test_fns_newton_stops_at_the_round_off_floor_far_from_the_origin():
 
 
 def test_fns_newton_differences_above_the_rounding_of_r():
-    """The slow suite's second example (issue 9): N = 92 within 1 of
+    """The slow suite's second example: N = 92 within 1 of
     (0, 3.16e7, 0), noise 3.2e-4. The best determined axes have a standard
     deviation of ~1e-12 rad, so the Hessian's difference step of 1e-4 sd was
     1e-16 rad, below the rounding of R: the differenced Hessian was noise and
@@ -479,7 +479,7 @@ def test_fns_newton_differences_above_the_rounding_of_r():
 
 
 def test_fns_newton_trusts_steps_that_j_cannot_judge():
-    """The slow suite's example under Haswell's kernel (issue 9): N = 170
+    """The slow suite's example under Haswell's kernel: N = 170
     within 1 of a point 2.9e5 from the origin, noise 1e-5. Newton's steps of
     1e-3 sd (predicted decrease of J 5e-7) sat just above the floor, J's
     round-off (2e-3) made the line search halve them at random, and they

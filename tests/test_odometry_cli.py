@@ -1,4 +1,4 @@
-"""[issue 11] End to end on a rendered sequence: the pipeline's accuracy against the
+"""End to end on a rendered sequence: the pipeline's accuracy against the
 Cramer-Rao bound of the setup, and ``gtsam-rotfit odometry`` (outputs, metrics,
 exit statuses, bad input in one line)."""
 
@@ -20,6 +20,8 @@ from gtsam_rotfit.odometry.metrics import absolute_trajectory_error, relative_po
 from gtsam_rotfit.odometry.pipeline import OdometryConfig, run_odometry
 from gtsam_rotfit.odometry.sequence import open_sequence
 from gtsam_rotfit.odometry.trajectory import read_kitti_poses, read_tum
+
+from helpers import kitti_sequence
 
 N_FRAMES = 10
 SIZE = (320, 240)
@@ -335,20 +337,11 @@ def test_cli_bad_input_one_line_exit_2(rendered, tmp_path, capsys, make):
 
 # ------------------------------------------------------- real KITTI (slow)
 # The KITTI snippets (CC BY-NC-SA, never committed): folders KITTI_sequence_1, _2 with
-# image_l/ image_r/ calib.txt poses.txt, under $GTSAM_ROTFIT_KITTI (default /work/data).
-def _kitti_root():
-    import os
-    from pathlib import Path
-
-    return Path(os.environ.get("GTSAM_ROTFIT_KITTI", "/work/data"))
-
-
+# image_l/ image_r/ calib.txt poses.txt, under $GTSAM_ROTFIT_KITTI_DIR (helpers.kitti_sequence).
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["KITTI_sequence_1", "KITTI_sequence_2"])
 def test_cli_real_kitti(name, tmp_path, capsys):
-    root = _kitti_root() / name
-    if not root.is_dir():
-        pytest.skip(f"{root} is not on this machine")
+    root = kitti_sequence(name)
     out = tmp_path / "out"
     status, text, err = run(["odometry", str(root), "-o", str(out), "--no-progress"], capsys)
     m = json.loads((out / "metrics.json").read_text())

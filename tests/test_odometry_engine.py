@@ -1,4 +1,4 @@
-"""[issue 11] The odometry engine: the front-end on a stereo pair of known geometry,
+"""The odometry engine: the front-end on a stereo pair of known geometry,
 the motion estimator, and run_odometry on a short rendered sequence (accuracy within
 bounds from the pixel noise, baseline and depths; a blank frame reported as lost)."""
 

@@ -1,4 +1,4 @@
-"""[issue 11] Odometry input and evaluation: trajectory files, metrics (against evo
+"""Odometry input and evaluation: trajectory files, metrics (against evo
 and an independent solve), sequences on disk, the synthetic renderer, the plot."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The numpy exact-ML pose estimator (issue 12) against independent solves.
+"""The numpy exact-ML pose estimator against independent solves.
 
 Tolerances:
 - vs the independent ML solve (scipy least squares over the pose and all N

@@ -1,4 +1,4 @@
-"""Property tests of the numpy exact-ML pose (issue 12) on the hard inputs of
+"""Property tests of the numpy exact-ML pose on the hard inputs of
 ``test_reliability_properties`` (rotations up to exactly 180 degrees, scales
 1e-3..1e3, covariance conditions up to 1e8, noise-free sides, shared
 covariances, planar layouts, inhomogeneous sizes): it converges or says so,

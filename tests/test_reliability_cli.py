@@ -1,4 +1,4 @@
-"""``gtsam-rotfit fit`` against broken files, by property-based mutation (issue 6).
+"""``gtsam-rotfit fit`` against broken files, by property-based mutation.
 
 test_cli.py checks one example of each broken-file kind (truncated, wrong
 column count, NaN, text in a cell, empty) and its message. Here hypothesis
@@ -16,7 +16,7 @@ checks the contract of the command on every result:
   FILE...: message", and stdout is empty, except for a non-converged
   estimate (status 1), whose report is printed with "converged: NO";
 - on success the report is printed and names the number of pairs;
-- no Python warning line reaches stderr (issue 14).
+- no Python warning line reaches stderr.
 """
 
 from __future__ import annotations
@@ -126,7 +126,7 @@ def run_fit(path, *extra):
 def check_contract(path, status, out, err):
     assert status in (0, 1, 2), (status, err)
     # no Python warning reaches the user: non-convergence is said once, in
-    # the report and the exit status (issue 14)
+    # the report and the exit status
     assert "Warning" not in err, err
     if status == 0:
         assert "point pairs" in out, out

@@ -1,4 +1,4 @@
-"""Degenerate and edge geometry (issue 6): N = 3, duplicate points, coplanar
+"""Degenerate and edge geometry: N = 3, duplicate points, coplanar
 points, points on a line through the origin, one side noise-free, very
 anisotropic covariances.
 

@@ -1,4 +1,4 @@
-"""The GTSAM side on hard inputs and inside larger graphs (issue 6).
+"""The GTSAM side on hard inputs and inside larger graphs.
 
 - Property tests: ``fit_rotation`` and ``fit_pose`` on the hard inputs of
   ``test_reliability_properties`` converge or say so, return finite values,
@@ -392,7 +392,7 @@ def test_missing_key_and_wrong_key_types(mixed):
     g.add(gr.PointSetFactor(gtsam.symbol("R", 0), r, r, I3, I3))
     with pytest.raises(KeyError, match="Rot3 at key R0 for PointSetFactor"):
         gtsam.LevenbergMarquardtOptimizer(g, gtsam.Values()).optimize()
-    # (gtsam.Symbol objects are keys since issue 10: tests/test_factors_validation.py)
+    # (gtsam.Symbol objects are keys: tests/test_factors_validation.py)
     for bad in ["R0", 1.0, None, True]:
         with pytest.raises(TypeError, match="Expected `key` to be an integer gtsam key"):
             gr.PointSetFactor(bad, r, r, I3, I3)
@@ -400,14 +400,14 @@ def test_missing_key_and_wrong_key_types(mixed):
         gr.PointSetBetweenFactor(1, "x1", r, r, I3, I3)
 
 
-# ------------------------------------------- round-off floor of the polish (issue 9)
-_ISSUE9_POSE = {'n': 196, 'rotation': 'half_turn', 'scale': 1.0, 'rel_noise': 1.8434229924091105e-05, 'cond': 10.0,
-                'cov_factor': 1e-06, 'layout': 'box', 'noise_free_side': 'r_prime', 'shared': True, 'spread': 0.0}
+# ------------------------------------------- round-off floor of the polish
+_FLOOR_POSE = {'n': 196, 'rotation': 'half_turn', 'scale': 1.0, 'rel_noise': 1.8434229924091105e-05, 'cond': 10.0,
+               'cov_factor': 1e-06, 'layout': 'box', 'noise_free_side': 'r_prime', 'shared': True, 'spread': 0.0}
 
 
-def _issue9_pose_problem():
+def _floor_pose_problem():
     rng = np.random.default_rng(1)
-    p = make_hard_problem(rng, **_ISSUE9_POSE)
+    p = make_hard_problem(rng, **_FLOOR_POSE)
     t = rng.uniform(-2, 2, 3)
     return p, p["rp"] + t, t
 
@@ -418,12 +418,12 @@ def test_polish_stops_at_the_round_off_floor_and_says_so():
     ~eps |r| / sigma ~ 1e-7 standard deviations; the polish used to run to its
     cap of 20 steps there. Now it stops at the derived floor, says so, and
     the answer equals the independent solve (as check_fit_pose)."""
-    p, rp, t = _issue9_pose_problem()
+    p, rp, t = _floor_pose_problem()
     est, cw = _run(gr.fit_pose, p["r"], rp, p["V"], p["Vp"])
     assert est.converged and not cw
     steps = int(est.message.split(" Gauss-Newton polish steps")[0].rsplit(" ", 1)[-1])
     assert steps < fit_lm._MAX_POLISH, est.message
-    check_fit_pose(dict(_ISSUE9_POSE, seed=1), describe=False)
+    check_fit_pose(dict(_FLOOR_POSE, seed=1), describe=False)
 
 
 def test_stationarity_floor_matches_the_measured_round_off():
@@ -441,7 +441,7 @@ def test_stationarity_floor_matches_the_measured_round_off():
     from gtsam_rotfit.core.validation import validate_pairs
     from gtsam_rotfit.factors.lm import roundoff_floor, stationarity
 
-    p, rp, t = _issue9_pose_problem()
+    p, rp, t = _floor_pose_problem()
     est, _ = _run(gr.fit_pose, p["r"], rp, p["V"], p["Vp"])
     T = gtsam.Pose3(gtsam.Rot3(est.R), est.t)
     floor, _ = roundoff_floor(validate_pairs(p["r"], rp, p["V"], p["Vp"]), est.R, est.t)

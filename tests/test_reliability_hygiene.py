@@ -1,4 +1,4 @@
-"""Numerical hygiene (issue 6): float32 and integer inputs are accepted and
+"""Numerical hygiene: float32 and integer inputs are accepted and
 computed in float64; input arrays are never modified (also read-only,
 non-contiguous and broadcast ones); results are deterministic for a seed.
 

@@ -1,4 +1,4 @@
-"""Property-based tests of FNS and renormalization on hard inputs (issue 6).
+"""Property-based tests of FNS and renormalization on hard inputs.
 
 The inputs (``reliability_helpers.make_hard_problem``): random rotations
 including exactly 0 degrees, exactly 180 degrees (about random and

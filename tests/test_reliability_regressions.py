@@ -1,4 +1,4 @@
-"""Regression tests for the bugs found by the reliability work (issue 6).
+"""Regression tests for the bugs found by the reliability work.
 
 Each test names the bug it pins down; the inputs are the smallest found to
 trigger it.

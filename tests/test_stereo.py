@@ -1,4 +1,4 @@
-"""Tests of the stereo noise model (gtsam_rotfit.stereo, issue 4).
+"""Tests of the stereo noise model (gtsam_rotfit.stereo).
 
 Every covariance is checked against an independent computation (the
 Cramer-Rao bound from a closed-form projection Jacobian, itself checked by

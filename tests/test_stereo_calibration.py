@@ -1,4 +1,4 @@
-"""[issue 11] StereoRig.from_projection_matrices and the calibration readers
+"""StereoRig.from_projection_matrices and the calibration readers
 (KITTI calib.txt variants, OpenCV FileStorage YAML/XML)."""
 
 from __future__ import annotations
@@ -17,6 +17,8 @@ from gtsam_rotfit.stereo import (
     read_opencv_calib,
     triangulate,
 )
+
+from helpers import kitti_sequence
 
 # KITTI odometry sequence 00, grey cameras (calib.txt as published)
 K_KITTI = np.array([[718.856, 0.0, 607.1928], [0.0, 718.856, 185.2157], [0.0, 0.0, 1.0]])
@@ -157,9 +159,7 @@ def test_read_kitti_calib_labelled_unlabelled_and_raw(tmp_path):
 
 
 def test_read_kitti_calib_real_snippet():
-    p = Path("/work/data/KITTI_sequence_1/calib.txt")
-    if not p.is_file():
-        pytest.skip("the KITTI snippet is not on this machine")
+    p = kitti_sequence("KITTI_sequence_1") / "calib.txt"
     rig = read_calibration(p)
     assert rig.baseline == pytest.approx(3.798145e02 / 7.070912e02, rel=1e-9)
     assert rig.camera1.K[0, 0] == pytest.approx(707.0912)

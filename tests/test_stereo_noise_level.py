@@ -1,4 +1,4 @@
-"""[issue 11] The noise level sigma from optimal-correction residuals: consistency
+"""The noise level sigma from optimal-correction residuals: consistency
 against the known sigma, robustness to gross mismatches, integer (rounded) pixels,
 the rectified estimator's trend removal, and bad input."""
 

@@ -168,11 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="estimator (default fns; with --pose only gtsam-lm)")
     f.add_argument("--pose", action="store_true",
                    help="estimate a rigid motion r' = R r + t (GTSAM LM, 3N - 6 degrees of freedom)")
-    # --- similarity (issue 13) ---
     f.add_argument("--similarity", action="store_true",
                    help="estimate a similarity r' = s R r + t (7-parameter Helmert; exact ML by default, "
                    "--method svd for Umeyama, gtsam-lm; 3N - 7 degrees of freedom)")
-    # --- end similarity ---
     f.add_argument("--json", action="store_true", help="print machine-readable JSON")
     f.add_argument("--tol", type=_positive_float, default=None,
                    help=f"convergence tolerance of fns and renormalization (default {DEFAULT_TOL:g}); "
@@ -181,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"iteration limit of fns, renormalization and gtsam-lm's Levenberg-Marquardt "
                    f"(default {DEFAULT_MAX_ITER}); an error with svd")
 
-    # [issue 11] odometry: its options live in cli/odometry.py (argparse only at import)
+    # odometry: its options live in cli/odometry.py (argparse only at import)
     from .odometry import add_parser as _add_odometry
 
     _add_odometry(sub)

@@ -192,12 +192,10 @@ def _fit_options(method: str, args) -> dict:
 
 
 def fit(args) -> int:
-    # --- similarity (issue 13) ---
     if getattr(args, "similarity", False):
         from .fit_similarity import fit_similarity_command
 
         return fit_similarity_command(args, _locate)
-    # --- end similarity ---
     import warnings
 
     from ..core.exceptions import ConvergenceWarning, RotfitError
@@ -335,7 +333,7 @@ def _fit_text(r: dict) -> str:
 
 # --------------------------------------------------------------- odometry
 def odometry(args) -> int:
-    """[issue 11] ``gtsam-rotfit odometry``: see :mod:`.odometry`."""
+    """``gtsam-rotfit odometry``: see :mod:`.odometry`."""
     from .odometry import run
 
     return run(args)

@@ -25,7 +25,7 @@ SYMMETRY_RTOL = 1e-8
 PSD_RTOL = 1e-10
 # A summed covariance V0' + V0 is treated as singular when its condition
 # number exceeds ~1e13 (between 1.1e12 and 1e13: the test is
-# det / (c2 tr) <= SINGULAR_RTOL, see _linalg.relative_min_eigenvalue), beyond
+# det / (c2 tr) <= SINGULAR_RTOL, see core.linalg.relative_min_eigenvalue), beyond
 # which its inverse (accurate to ~eps * cond) keeps fewer than 2 digits.
 SINGULAR_RTOL = 1e-13
 

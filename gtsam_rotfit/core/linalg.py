@@ -4,8 +4,8 @@ A stack of N symmetric 3x3 matrices is stored as an array ``S`` of shape
 (6, N) with components ``(xx, yy, zz, xy, xz, yz)``; a stack of N vectors as
 shape (3, N). Every operation is a handful of element-wise operations on
 contiguous length-N rows, which is an order of magnitude faster in numpy than
-``np.linalg.inv`` or ``matmul`` on (N, 3, 3) stacks (measured: 0.05 ms per
-element-wise op vs 40 ms for ``inv`` at N = 1e5).
+``np.linalg.inv`` or ``matmul`` on (N, 3, 3) stacks (those loop over the
+N small matrices in LAPACK/BLAS calls).
 """
 
 from __future__ import annotations
@@ -196,9 +196,9 @@ def min_principal_minors(S: np.ndarray):
 
 
 # --------------------------------------------------------------------------
-# Kernels with preallocated outputs and Gram-matrix sums (issue 12): fewer
-# passes over the stacks and no (N,)-sized temporaries, whose page faults
-# cost more than the arithmetic at N = 1e5 on a loaded machine.
+# Kernels with preallocated outputs and Gram-matrix sums: fewer passes over
+# the stacks and no (N,)-sized temporaries (at large N their page faults cost
+# more than the arithmetic).
 
 #: The Levi-Civita symbol eps_ijk: ([x]x)_ij = -eps_ijk x_k.
 LEVI_CIVITA = np.zeros((3, 3, 3))
@@ -375,10 +375,8 @@ def transposed(a: np.ndarray, out: np.ndarray | None = None, block: int = 2048) 
 
 # OpenBLAS runs a matrix product on several threads once m n k exceeds
 # 65536 x 4, and a dot product beyond 10000 elements; on a shared 2-core
-# machine waking those threads costs more than the product (measured: the
-# pose estimator at N = 1e4 took 32 ms with 2 BLAS threads instead of 5 ms
-# with one, all of it in one 3N-element dot product; fns at 1e5 986 ms
-# instead of 129). Products over the N pairs therefore run in column blocks
+# machine waking those threads costs more than the product (several times
+# the single-threaded time of a 3N-element dot product). Products over the N pairs therefore run in column blocks
 # below that size (single-threaded, in cache, the same result to round-off)
 # and dot products by einsum (no BLAS).
 _BLAS_MNK = 200_000
@@ -426,9 +424,8 @@ class Arena:
     are dead then). The buffer takes the largest block's size after the
     first evaluation, and from the second on nothing is allocated: fresh
     arrays of a few hundred kB each cost their page faults on every call
-    once the process's heap is trimmed between calls, 2-3x the arithmetic
-    (measured: one 3334-pair block of the pose factor's Jacobian 1146 us
-    with fresh arrays, ~420 us in reused ones).
+    once the process's heap is trimmed between calls, more than the
+    arithmetic.
 
     An evaluation takes the arena by :meth:`lease` (``with arena.lease() as
     a``); a nested or concurrent lease of the same arena (the same factor in

@@ -192,7 +192,7 @@ class KCRBound:
     rms_angle: float
 
 
-# ---------------------------------------------------------------- similarity (issue 13)
+# ---------------------------------------------------------------- similarity
 # GTSAM's Similarity3 conventions, determined numerically (see
 # tests/test_similarity_factors.py::test_similarity3_tangent_convention):
 #
@@ -226,7 +226,7 @@ class SimilarityEstimate:
         Iterations used (0 for the closed form).
     converged : bool
         Whether the tolerance was met. A non-converged result is also
-        announced with a :class:`~gtsam_rotfit.exceptions.ConvergenceWarning`.
+        announced with a :class:`~gtsam_rotfit.core.exceptions.ConvergenceWarning`.
     method : str
         ``"umeyama"``, ``"ml"`` (numpy exact ML), ``"gtsam-lm"``, ``"gtsam-lm+gnc-tls"``,
         ``"gtsam-lm+robust"``.

@@ -32,9 +32,8 @@ except ImportError:  # pragma: no cover - depends on the install
 # (core/_fastcheck.c) where that is installed. The numpy tests cost ~20
 # passes over the (9, N) component rows, the collinearity screen two more,
 # and ~80 us of fixed costs; the compiled pass reads each pair once and sums
-# the scatters on the way. Measured (this 2-core machine, median): N = 3:
-# 14 us against 84; 1e3: 40 against 144; 1e5: 2.7 ms against 8.3 (fns there
-# 36-43 ms).
+# the scatters on the way, several times faster at every N
+# (benchmarks/bench_pose.py prints validation's share of fns).
 FUSED = _fastcheck is not None  # whether the compiled pass is installed (set False to force numpy)
 
 
@@ -120,7 +119,7 @@ def validate_pairs(r, r_prime, cov, cov_prime, *, min_points: int = 3, check_geo
     # The four stacks in one (18, N) allocation: numpy backs arrays of 4 MB
     # and more with transparent huge pages where the OS offers them (Linux),
     # one page fault per 2 MB instead of 512; at N = 1e5 the fresh pages of
-    # four separate stacks cost ~3 ms, as much as their checks.
+    # four separate stacks cost as much as their checks.
     out = np.empty((18, n))
     fused = _fused_inputs(a, r_prime, cov, cov_prime, n) if FUSED and _at_least(n, min_points) else None
     scatter = np.empty((2, 6))  # the compiled pass's sum r r^T and sum r' r'^T (sym6)
@@ -147,7 +146,7 @@ def _validate_numpy(a, r_prime, cov, cov_prime, min_points: int, out: np.ndarray
     if n < min_points or n == 0:
         raise ValueError(f"Expected at least {max(min_points, 1)} point pairs, got {n}")
     # one block-sized buffer for both sides' component rows and the sum's test
-    # (a fresh (10, N) one costs its page faults: ~2 ms at N = 1e5)
+    # (a fresh (10, N) one costs its page faults)
     parts = la.blocks(n, _BLOCK)
     scratch = np.empty((10, parts[0].stop))
     V = as_covariances(cov, "cov", n, scratch, out=out[6:12])

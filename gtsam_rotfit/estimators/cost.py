@@ -66,7 +66,7 @@ def cost_terms(data: PairData, R: np.ndarray, offset: int = 0) -> CostTerms:
 # Pairs per block of :func:`cost_summary` and :func:`cost`: the block's ~30
 # temporary rows stay in the CPU caches, and no (k, N) array is allocated
 # (at N = 1e5 the fresh pages of cost_terms' arrays, ~20 MB, cost more than
-# its arithmetic: 13 ms against ~4 ms).
+# its arithmetic).
 _BLOCK = 8192
 
 

@@ -102,9 +102,8 @@ class _Frame:
 
 # Pairs per block of an iteration: the block's ~24 temporary rows stay in the
 # CPU caches (the whole (6, N) stacks do not beyond N ~ 1e4); M, L and J are
-# sums over the pairs, accumulated block by block. Measured (4 iterations,
-# one thread): 78 ms instead of 102 at N = 1e5; up to twice this size one
-# block is faster (at 1e4, two blocks took 7.3 ms against 6.3).
+# sums over the pairs, accumulated block by block (at N up to about twice
+# this size one block is as fast: the split costs its fixed overheads).
 _BLOCK = 8192
 
 

@@ -52,7 +52,7 @@ _TRUST_FRACTION = 1e-3
 # Hessian indefinite) the Gauss-Newton step can be tens of radians; Exp wraps
 # such a vector around, so the line search then starts at an arbitrary
 # rotation, and a decrease of J there can put the iteration into another basin
-# (found: a 25.9 rad step from the SVD start accepted in full, ending at a
+# (a 25.9 rad step from the SVD start, accepted in full, can end at a
 # stationary point 0.9 rad from the optimum with J 3.5e4 times larger). The
 # iteration starts from a consistent estimate, so a quarter turn per step,
 # well inside the injectivity radius pi of Exp, costs nothing else.
@@ -100,8 +100,8 @@ def _preconditioned_step(data: PairData, R: np.ndarray, t, g: np.ndarray):
     the rotation about the direction of their centroid is determined
     |c| / spread times worse than about the others). Solving with F, or
     with a Hessian of that condition, loses the poorly determined axis
-    entirely (found: FNS and this safeguard stopping 35 degrees from R = I
-    with J = 3.6e4 where J(I) = 0). Instead, in the coordinates y with
+    entirely (the iteration can stop 35 degrees from the optimum, at a J
+    thousands of times the minimum's). Instead, in the coordinates y with
     w = P y, P = V Sigma^-1 from the SVD B = U Sigma V^T of a square root of F
     (accurate to eps cond(F)^(1/2)), the information is the identity; the
     Hessian there is differenced along the columns of P (one standard
@@ -115,9 +115,9 @@ def _preconditioned_step(data: PairData, R: np.ndarray, t, g: np.ndarray):
     # The difference step, in these coordinates: _FD_STEP, or larger where
     # the rotation matrix cannot resolve it. R is stored to ~eps rad about
     # every axis, ~eps sv[0] standard deviations about the best determined
-    # one (found: 1e-16 rad there was 1e-4 sd, below R's own rounding, and
-    # the differenced Hessian was noise, its Newton steps 0.02 sd that never
-    # shrank). The gradient then carries ~3 eps sv[0] of noise; a step
+    # one (1e-16 rad can be 1e-4 sd there, below R's own rounding: the
+    # differenced Hessian is then noise, and its Newton steps of ~0.02 sd
+    # never shrink). The gradient then carries ~3 eps sv[0] of noise; a step
     # _FD_NOISE times that keeps it at 1/(2 _FD_NOISE) of the difference,
     # while the step in radians (~_FD_NOISE 3 eps sv[0] / sv[j]) stays far
     # below the scale on which J departs from its quadratic model (~1 rad).

@@ -110,8 +110,8 @@ class _Workspace:
 
     The kernels below write into these with ``out=``: one allocation per
     solve instead of a few dozen (N,)-sized temporaries per evaluation, whose
-    page faults cost more than the arithmetic at N = 1e5 (measured: 3000
-    minor faults and 4 ms of system time for one ``core.linalg.inv`` at 1e5).
+    page faults cost more than the arithmetic at N = 1e5 (thousands of minor
+    faults for one ``core.linalg.inv`` there).
     The Hessian's buffers alias those of the weights, which are dead by then.
     """
 
@@ -334,7 +334,7 @@ def _initial_rotation(centred: PairData, initial):
 
 
 def _svd_start(centred: PairData) -> np.ndarray:
-    """The SVD estimate on the centred points (as _svd._svd_R, eq. 51-53, with
+    """The SVD estimate on the centred points (as estimators.svd, eq. 51-53, with
     the blockwise product)."""
     U, _, Vt = np.linalg.svd(la.gram(centred.rp, centred.r))  # eq. (51)-(52)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])

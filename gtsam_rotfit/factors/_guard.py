@@ -199,11 +199,10 @@ _COMPRESS_CHOLESKY_RTOL = 1e-8
 # Pairs per block of the compressed evaluation: the block's temporaries
 # (~30 rows of it) stay in the CPU caches, and the process's heap does not
 # grow and shrink by megabytes per call (glibc returns freed memory above its
-# trim threshold to the system, and every call then page-faults it back:
-# 2000 minor faults per fit_pose at N = 1e4 in one block, none in blocks of
-# 4096). Measured, fit_pose / pose_ml (benchmarks/bench_pose.py's scene,
-# medians): 1e4: 1.80 / 1.66 / 2.32 for blocks of 2048 / 4096 / 8192;
-# 3e4: 2.53 / 1.58 / 1.64; 1e5: 1.50 / 1.10 / 1.10.
+# trim threshold to the system, and every call then page-faults it back;
+# blocks of 4096 pairs stay below it). Smaller blocks pay the per-block
+# overhead, larger ones the cache misses; benchmarks/bench_pose.py reports
+# fit_pose / pose_ml, the ratio this size was chosen by.
 COMPRESS_BLOCK = 4096
 
 

@@ -94,14 +94,12 @@ def _robust_mode(robust):
 
 
 # Pairs from which fit_rotation / fit_pose use the compressed set factor
-# when its sums come from the numpy blocks: its rows cost ~40 us more to form
-# (a 3x3 / 6x6 eigenvalue test, Cholesky and solve) and save GTSAM's work on
-# 3N rows; with the compiled sums (whitening.COMPILED) they are the cheaper
-# at every N. Measured, one linearization and Gauss-Newton solve at a new
-# state (Rot3 / Pose3; full, compressed with numpy sums, compressed with
-# compiled sums; us): N = 10: 109, 160, 49 / 118, 173, 55; 121: 124, 173, 62 /
-# 142, 187, 65; 1000: 256, 302, 123 / 344, 381, 139; 3000: 1120, 634, 275 /
-# 818, 744, 304; 1e4: 3505, 1837, 843 / 3287, 2240, 958.
+# when its sums come from the numpy blocks: forming its rows has a fixed cost
+# per linearization (a 3x3 / 6x6 eigenvalue test, Cholesky and solve) and
+# saves GTSAM's work on 3N rows, which pays from about two thousand pairs on;
+# with the compiled sums (whitening.COMPILED) the compressed rows are the
+# cheaper at every N (per linearization and solve at a new state;
+# benchmarks/bench_factors.py times the fits).
 _COMPRESS_MIN_PAIRS = 2048
 
 

@@ -47,8 +47,8 @@ COMPILED = _fastnormal is not None
 
 # Sigma_a is treated as singular when a Cholesky pivot squared falls below
 # this fraction of trace/3: its condition number would exceed ~1e13, beyond
-# which the weights have no correct digits (same rule as _validation and
-# _cost).
+# which the weights have no correct digits (the rule of SINGULAR_RTOL in
+# core.covariance_checks, which validation and estimators.cost apply).
 PIVOT_RTOL = 1e-13
 
 
@@ -316,8 +316,8 @@ def _subtract_phi_congruence_matvec(M: np.ndarray, S: np.ndarray, z: np.ndarray,
     with M_i the rows of M and v_i = sum_{j<i} z_j M_j + z_i M_i / 2: a
     bilinear form of S whose six coefficients per row, P (3, 6, N), do not
     depend on the direction q; then one contraction over the six components
-    for all Q directions (measured: 21 us instead of 39 at N = 121, 194
-    instead of 242 at 4096, against the row-by-row products of A = M S)."""
+    for all Q directions (fewer passes over the data than the row-by-row
+    products of A = M S)."""
     m00, m11, m22, m10, m20, m21 = M
     z0, z1, z2 = z
     n = z.shape[1]
@@ -354,7 +354,8 @@ def _subtract_phi_congruence_matvec(M: np.ndarray, S: np.ndarray, z: np.ndarray,
     out -= np.einsum("qkn,ikn->qin", S, P, out=arena.take(*out.shape))
 
 
-# --- one pair, dense 3x3 (a Python callback per pair: fewer, larger numpy calls) ---
+# ------------------------------------------------ one pair, dense 3x3
+# (a Python callback per pair: fewer, larger numpy calls)
 
 # [E_k]x for the unit vectors E_k, stacked (3, 3, 3)
 SKEW_BASIS = np.array(

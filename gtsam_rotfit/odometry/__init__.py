@@ -1,4 +1,4 @@
-"""Stereo visual odometry on rectified image sequences (issue 11).
+"""Stereo visual odometry on rectified image sequences.
 
 Input and evaluation (numpy and OpenCV; no GTSAM):
 

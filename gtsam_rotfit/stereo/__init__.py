@@ -54,7 +54,7 @@ The subpackage, by concept (every name below is re-exported here, so
 :mod:`.scene`               :func:`paper_scene`, :class:`PaperScene`
 :mod:`.calibration`         :func:`read_calibration`, :func:`read_kitti_calib`,
                             :func:`read_opencv_calib`, :class:`CalibrationError`
-                            (KITTI ``calib.txt``, OpenCV ``FileStorage``) [issue 11]
+                            (KITTI ``calib.txt``, OpenCV ``FileStorage``)
 ``_kernels``, ``_inputs``   vectorized numerics; input checks
 ==========================  =====================================================
 
@@ -70,7 +70,7 @@ R. Hartley, P. Sturm, "Triangulation", CVIU 68(2), 1997.
 
 from .calibration import CalibrationError, read_calibration, read_kitti_calib, read_opencv_calib
 from .camera import Camera, StereoRig
-from .noise_level import (  # [issue 11] noise level
+from .noise_level import (
     QUANTIZATION_VARIANCE,
     NoiseLevel,
     estimate_noise_level,
@@ -89,12 +89,12 @@ __all__ = [
     "triangulate",
     "paper_scene",
     "PaperScene",
-    # [issue 11] calibration files
+    # calibration files
     "CalibrationError",
     "read_calibration",
     "read_kitti_calib",
     "read_opencv_calib",
-    # [issue 11] noise level
+    # noise level
     "NoiseLevel",
     "estimate_noise_level",
     "estimate_noise_level_rectified",

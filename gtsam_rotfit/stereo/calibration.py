@@ -1,6 +1,6 @@
 """Stereo calibration files: KITTI ``calib.txt`` and OpenCV ``cv2.FileStorage``.
 
-[issue 11] Re-exported from :mod:`gtsam_rotfit.stereo`.
+Re-exported from :mod:`gtsam_rotfit.stereo`.
 
 Readers returning a :class:`~gtsam_rotfit.stereo.StereoRig`:
 

@@ -291,7 +291,6 @@ class StereoRig:
         cam2 = Camera(K2, R.T, -R.T @ T, dist2, image_size)
         return cls(cam1, cam2, f0)
 
-    # [issue 11]
     @classmethod
     def from_projection_matrices(cls, P1, P2, image_size=None, *, f0: float = DEFAULT_F0) -> "StereoRig":
         """Rig from the 3x4 projection matrices of a rectified left-right pair.
