@@ -310,6 +310,22 @@ def _check_header(path, header: list[str], lineno: int, line: str = "", delimite
         raise FileFormatError(path, f"missing column{'s' if len(missing) > 1 else ''} {', '.join(missing)}", lineno)
 
 
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")  # a zip archive's first entry, or an empty one
+_NPY_MAGIC = b"\x93NUMPY"
+
+
+def _describe(head: bytes) -> str:
+    """What a file that starts with ``head`` looks like, in words."""
+    if not head:
+        return "an empty file"
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        return f"a binary file starting {head[:16]!r}"
+    first = text.lstrip("\ufeff").splitlines()[0] if text.strip() else ""
+    return f"a text file starting {first[:40]!r}"
+
+
 def read_npz(path) -> PointPairs:
     """Read the NPZ format (see the module docstring)."""
     path = Path(path)
@@ -320,10 +336,18 @@ def read_npz(path) -> PointPairs:
     # the file is opened here, not by np.load, which leaves its own handle
     # open when the archive turns out to be unreadable
     with fh:
+        head = fh.read(64)
+        fh.seek(0)
+        if not head.startswith(_ZIP_MAGIC) and not head.startswith(_NPY_MAGIC):
+            # np.load would try to unpickle it, and its error suggests allow_pickle: never do that
+            raise FileFormatError(path, f"expected a .npz archive made by numpy.savez, got {_describe(head)}, "
+                                        "which is not an NPZ archive")
         try:
             archive = np.load(fh, allow_pickle=False)
         except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
-            raise FileFormatError(path, f"expected a NumPy .npz archive, got an unreadable file ({exc})") from None
+            why = "" if "pickle" in str(exc) else f" ({exc})"
+            raise FileFormatError(path, f"expected a .npz archive made by numpy.savez, got a truncated or "
+                                        f"corrupt archive{why}") from None
         if not isinstance(archive, np.lib.npyio.NpzFile):
             raise FileFormatError(path, "expected a NumPy .npz archive (numpy.savez), got a single .npy array")
         with archive:

@@ -264,10 +264,14 @@ def test_fit_options_the_method_does_not_use_are_usage_errors(csv_file, argv, ma
 
 
 def test_fit_methods_are_the_experiments():
-    from gtsam_rotfit.cli.parser import FIT_METHODS, build_parser
+    from gtsam_rotfit.cli.fit import _estimator
+    from gtsam_rotfit.cli.fit_parser import FIT_METHODS
+    from gtsam_rotfit.cli.parser import build_parser
     from gtsam_rotfit.experiment import METHODS, PEERS
+    from gtsam_rotfit.experiment.config import estimator
 
     assert sorted(FIT_METHODS) == sorted(METHODS) and FIT_METHODS[0] == "fns"
+    assert all(_estimator(m, pose=False) is estimator(m) for m in FIT_METHODS)
     sub = build_parser()._subparsers._group_actions[0].choices
     assert tuple(sub["experiment"]._option_string_actions["--methods"].choices) == METHODS + PEERS
     assert tuple(sub["fit"]._option_string_actions["--method"].choices) == FIT_METHODS
@@ -339,12 +343,18 @@ def test_too_few_pairs(problem, tmp_path, capsys):
     assert status == 2 and "at least 3 point pairs, got 2" in err
 
 
-def test_degenerate_geometry_exit_1(tmp_path, capsys):
+def test_degenerate_geometry_is_bad_input_exit_2(tmp_path, capsys):
+    """Data whose geometry does not determine R are bad input (exit 2, as the
+    help says), and the message names the file once."""
     t = np.linspace(1, 2, 5)[:, None] * np.array([[1.0, 2.0, 3.0]])
     p = tmp_path / "line.csv"
     write_csv(p, t, t, np.eye(3) * 1e-4, np.eye(3) * 1e-4)
-    status, _, err = run(["fit", str(p)], capsys)
-    assert status == 1 and err.count("\n") == 1 and "one line through the origin" in err
+    q = tmp_path / "line.npz"
+    np.savez(q, r=t, r_prime=t, cov=np.eye(3) * 1e-4, cov_prime=np.eye(3) * 1e-4)
+    for path, extra in ((p, []), (q, []), (q, ["--pose"]), (q, ["--similarity"])):
+        status, out, err = run(["fit", str(path), *extra], capsys)
+        assert status == 2 and out == "" and err.count("\n") == 1, (extra, err)
+        assert "one line" in err and err.count(str(path)) == 1, err
 
 
 def _npz(path, **arrays):
@@ -360,8 +370,8 @@ def _npz(path, **arrays):
         ("covshape", "array 'cov': expected shape (25, 3, 3) or (3, 3), got (25, 3)"),
         ("nan", "array 'cov': expected finite numbers, got NaN or inf at index 4"),
         ("text", "array 'r': expected numbers"),
-        ("truncated", "unreadable"),
-        ("notzip", "unreadable"),
+        ("truncated", "truncated or corrupt archive"),
+        ("notzip", "not an NPZ archive"),
         ("empty", "empty arrays"),
     ],
 )
@@ -448,9 +458,9 @@ def test_plot_replots_saved_results(saved_results, tmp_path, capsys):
 
 
 def test_plot_without_matplotlib_says_what_to_install(saved_results, capsys, monkeypatch):
-    from gtsam_rotfit.cli import runner
+    from gtsam_rotfit.cli import plot
 
-    monkeypatch.setattr(runner, "_matplotlib_available", lambda: False)
+    monkeypatch.setattr(plot, "matplotlib_available", lambda: False)
     status, _, err = run(["plot", str(saved_results[0])], capsys)
     assert status == 1 and err.count("\n") == 1 and "pip install 'gtsam_rotfit[plot]'" in err
 

@@ -1,8 +1,9 @@
 """``gtsam-rotfit fit``: exit status, messages and CSV as people write it.
 
 Exit status (as ``fit --help`` says): 0 only for a converged estimate; 1 for
-a failed (degenerate) or non-converged estimation, whose report is still
-printed; 2 for bad input or usage. Each problem is said once, in the
+a failed or non-converged estimation, whose report is still printed; 2 for
+bad input or usage, including data whose geometry does not determine the
+motion (degenerate). Each problem is said once, in the
 command's words: no Python ``ConvergenceWarning`` line (file path, source
 line) above the report's ``note:``.
 """
@@ -80,17 +81,18 @@ def test_exit_1_console_script_prints_no_python_warning(csv_file):
     assert res.stderr.count("\n") == 1 and "converged: NO" in res.stdout
 
 
-def test_exit_1_for_degenerate_geometry_names_the_file_not_the_argument(tmp_path):
+def test_exit_2_for_degenerate_geometry_names_the_file_not_the_argument(tmp_path):
     t = np.linspace(1, 2, 5)[:, None] * np.array([[1.0, 2.0, 3.0]])
     p = tmp_path / "line.csv"
     write_csv(p, t, t, np.eye(3) * 1e-4, np.eye(3) * 1e-4)
     status, out, err = run_fit(p)
-    assert status == 1 and out == "" and err.count("\n") == 1
-    assert f"All points x,y,z of {p} lie on one line through the origin" in err and "`r`" not in err, err
+    assert status == 2 and out == "" and err.count("\n") == 1
+    assert f"{p}: All points x,y,z lie on one line through the origin" in err and "`r`" not in err, err
+    assert err.count(str(p)) == 1, err
     q = tmp_path / "line.npz"
     np.savez(q, r=t, r_prime=t, cov=np.eye(3) * 1e-4, cov_prime=np.eye(3) * 1e-4)
     status, _, err = run_fit(q)
-    assert status == 1 and f"All points 'r' of {q}" in err, err
+    assert status == 2 and f"{q}: All points 'r' lie" in err and err.count(str(q)) == 1, err
 
 
 def test_exit_2_for_bad_input_and_usage(tmp_path, csv_file, capsys):
@@ -280,3 +282,40 @@ def test_python_dash_m_runs_without_runpy_warning():
     assert out.returncode == 0, out.stderr
     assert out.stderr == ""
     assert out.stdout.startswith("gtsam-rotfit ")
+
+
+@pytest.mark.parametrize(
+    "content, got",
+    [
+        (b"x,y,z,xp,yp,zp\n1,2,3,1,2,3\n", "got a text file starting 'x,y,z,xp,yp,zp'"),
+        (b"", "got an empty file"),
+        (bytes(range(128, 160)), "got a binary file starting"),
+    ],
+)
+def test_npz_that_is_not_an_archive_is_said_so_never_allow_pickle(tmp_path, content, got):
+    """A file named .npz that is no archive: exit 2, one line saying it is not
+    an NPZ archive (numpy's own error advises allow_pickle: never pass that on)."""
+    p = tmp_path / "pairs.npz"
+    p.write_bytes(content)
+    status, out, err = run_fit(p)
+    assert status == 2 and out == "" and err.count("\n") == 1, err
+    assert f"{p}: expected a .npz archive made by numpy.savez, {got}" in err, err
+    assert "not an NPZ archive" in err and "pickle" not in err, err
+
+
+def test_max_iter_says_what_it_counts(tmp_path):
+    """--max-iter limits each stage of the estimator; the printed count is the
+    estimator's, summed over its stages, and the report says so (the help too)."""
+    rng = np.random.default_rng(3)
+    d = make_problem(rng, n=10)
+    p = tmp_path / "pairs.csv"
+    write_csv(p, d["r"], d["rp"], d["V"], d["Vp"])
+    status, out, _ = run_fit(p, "--max-iter", "1")
+    line = next(s for s in out.splitlines() if s.startswith("iterations: "))
+    assert "summed over the stages in the note; --max-iter 1 limits each" in line, line
+    status, out, _ = run_fit(p, "--max-iter", "1", "--json")
+    doc = json.loads(out)
+    assert doc["max_iter_per_stage"] == 1 and doc["iterations"] >= 1
+    res = subprocess.run([sys.executable, "-m", "gtsam_rotfit.cli", "fit", "--help"], capture_output=True,
+                         text=True, timeout=60)
+    assert "limits each stage" in res.stdout and "summed" in res.stdout, res.stdout

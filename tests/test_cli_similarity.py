@@ -72,7 +72,7 @@ def test_fit_similarity_degenerate_and_bad_files(tmp_path, capsys):
     p = tmp_path / "line.csv"
     write_csv(p, r, 2.0 * r + 1.0 + np.random.default_rng(0).normal(size=(n, 3)), V, V)
     status, _, err = run(["fit", "--similarity", str(p)], capsys)
-    assert status == 1 and "one line" in err and "unobservable" in err
+    assert status == 2 and "one line" in err and "unobservable" in err and err.count(str(p)) == 1
     V[3] = -V[3]
     q = tmp_path / "bad.csv"
     write_csv(q, np.random.default_rng(1).normal(size=(n, 3)), np.random.default_rng(2).normal(size=(n, 3)), V,

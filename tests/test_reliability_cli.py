@@ -9,9 +9,9 @@ hex, empty, quoted), lines dropped or duplicated, binary garbage -- and
 checks the contract of the command on every result:
 
 - the exit status is 0 (the file still holds a valid problem and the
-  estimate converged), 1 (well formed but the estimation cannot be done,
-  e.g. degenerate geometry, or did not converge) or 2 (bad input), never a
-  traceback or another status;
+  estimate converged), 1 (well formed but the estimation failed or did not
+  converge) or 2 (bad input, also degenerate geometry), never a traceback
+  or another status;
 - on failure stderr is exactly one line, "gtsam-rotfit fit: error:
   FILE...: message", and stdout is empty, except for a non-converged
   estimate (status 1), whose report is printed with "converged: NO";

@@ -1,6 +1,6 @@
 """``gtsam-rotfit fit --similarity``: r' = s R r + t from a point-pair file.
 
-Called by :func:`gtsam_rotfit.cli.runner.fit` when ``--similarity`` is given;
+Called by :func:`gtsam_rotfit.cli.fit.run` when ``--similarity`` is given;
 the file formats are those of ``fit`` (:mod:`gtsam_rotfit.io`).
 """
 
@@ -8,63 +8,32 @@ from __future__ import annotations
 
 import json
 import math
-import sys
-import warnings
 
 from ._errors import CommandError
+from ._fit_common import chi_square_check, estimating, fit_fields, fit_lines, not_converged, read_file
 
-__all__ = ["fit_similarity_command"]
+__all__ = ["run", "similarity_report", "similarity_text"]
 
 # --method for --similarity: the numpy exact ML by default (as fns is for a
 # rotation), Umeyama's closed form as the isotropic 'svd', or GTSAM LM.
 _METHODS = {None: "ml", "fns": "ml", "svd": "umeyama", "gtsam-lm": "gtsam-lm"}
 
 
-def fit_similarity_command(args, locate) -> int:
-    """Run ``fit --similarity``; ``locate(message, pairs, path)`` (the
-    runner's) turns "at index i" into the file line of pair i."""
-    from ..core.exceptions import ConvergenceWarning, RotfitError
-    from ..io import FileFormatError, read_pairs
-
+def run(args) -> int:
+    """Run ``fit --similarity`` (called by :func:`.fit.run`); returns the exit status."""
     if args.pose:
         raise CommandError("--pose and --similarity exclude each other (a pose is a similarity with s = 1)")
     if args.method not in _METHODS:
         raise CommandError(f"--similarity is estimated by fns (the exact ML, default), svd (Umeyama) or gtsam-lm, "
                            f"got --method {args.method}")
     method = _METHODS[args.method]
-    try:
-        pairs = read_pairs(args.file)
-    except FileFormatError as exc:
-        raise CommandError(str(exc)) from None
-    # the names of the data in the estimator's messages are the file's
-    rename = {"`r`": "x,y,z", "`r_prime`": "xp,yp,zp", "`cov`": "cov_*", "`cov_prime`": "covp_*"}
-    if pairs.lines is None:
-        rename = {"`r`": "'r'", "`r_prime`": "'r_prime'", "`cov`": "'cov'", "`cov_prime`": "'cov_prime'"}
-    sides = {k: rename[k] for k in ("`r`", "`r_prime`")}
-    data = (pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime)
-    # non-convergence is reported once, as for a rotation: by the report's
-    # "converged: NO" and note, and by the exit status
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", ConvergenceWarning)
-            est = _estimate(method, data, args)
-    except RotfitError as exc:
-        msg = str(exc)
-        for name, cols in sides.items():  # the estimator names its arguments; the user knows the file
-            msg = msg.replace(f"All points of {name}", f"All points {cols} of {args.file}")
-        raise CommandError(f"{args.file}: {msg}", status=1) from None
-    except ValueError as exc:
-        msg = str(exc)
-        for a, b in sorted(rename.items(), key=lambda kv: -len(kv[0])):
-            msg = msg.replace(a, b)
-        raise CommandError(locate(msg, pairs, args.file)) from None
-    report = similarity_report(est, len(pairs), str(args.file))
+    pairs = read_file(args.file)
+    with estimating(pairs, args.file):
+        est = _estimate(method, (pairs.r, pairs.r_prime, pairs.cov, pairs.cov_prime), args)
+    report = similarity_report(est, len(pairs), str(args.file), args.max_iter)
     print(json.dumps(report, indent=2) if args.json else similarity_text(report))
     if not est.converged:
-        sys.stdout.flush()
-        print(f"gtsam-rotfit fit: error: {args.file}: the estimation did not converge (see the note); "
-              "the estimate printed may be inaccurate", file=sys.stderr)
-        return 1
+        raise not_converged(args.file)
     return 0
 
 
@@ -77,13 +46,14 @@ def _estimate(method: str, data, args):
         from ..factors.similarity import fit_similarity
 
         return fit_similarity(*data)
-    return similarity_ml(*data, tol=1e-10 if args.tol is None else args.tol,
-                         max_iter=100 if args.max_iter is None else args.max_iter)
+    from .fit_parser import DEFAULT_MAX_ITER, DEFAULT_TOL
+
+    return similarity_ml(*data, tol=DEFAULT_TOL if args.tol is None else args.tol,
+                         max_iter=DEFAULT_MAX_ITER if args.max_iter is None else args.max_iter)
 
 
-def similarity_report(est, n: int, file: str) -> dict:
+def similarity_report(est, n: int, file: str, max_iter=None) -> dict:
     import numpy as np
-    from ._report import chi_square_check, fit_fields
 
     from ..core.rotation import logmap
 
@@ -113,7 +83,7 @@ def similarity_report(est, n: int, file: str) -> dict:
         "sigma_deg": None,
         "sigma_scale_ppm": None,
         "sigma_translation": None,
-        **fit_fields(est, two_j, dof, p, verdict),
+        **fit_fields(est, two_j, dof, p, verdict, max_iter),
     }
     if est.covariance is not None:
         C = np.asarray(est.covariance)
@@ -144,11 +114,4 @@ def similarity_text(r: dict) -> str:
         ]
     else:
         lines.append("  1-sigma: not available for this method")
-    lines += [
-        f"cost: J = {r['cost_J']:.6g}, 2J = {r['two_J']:.6g} against chi-square with 3N - 7 = {r['dof']} "
-        f"degrees of freedom: p = {r['p_value']:.3g}, {r['chi2_check']}",
-        f"iterations: {r['iterations']}, converged: {'yes' if r['converged'] else 'NO'}",
-    ]
-    if r["message"]:
-        lines.append(f"note: {r['message']}")
-    return "\n".join(lines)
+    return "\n".join(lines + fit_lines(r, "3N - 7"))

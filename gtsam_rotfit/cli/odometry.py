@@ -1,9 +1,9 @@
 """``gtsam-rotfit odometry``: stereo visual odometry on an image sequence.
 
-:func:`add_parser` (argparse only, for :mod:`.parser`) and :func:`run` (for
-:mod:`.runner`; imports the library, OpenCV, GTSAM and matplotlib when it runs).
-The engine is :func:`gtsam_rotfit.odometry.pipeline.run_odometry`; reading,
-metrics and plots are :mod:`gtsam_rotfit.odometry`'s.
+:func:`run` imports the library, OpenCV, GTSAM and matplotlib when it runs;
+the options are :mod:`.odometry_parser`'s. The engine is
+:func:`gtsam_rotfit.odometry.pipeline.run_odometry`; reading, metrics and
+plots are :mod:`gtsam_rotfit.odometry`'s.
 
 Exit status: 0 ok; 1 frames were lost or did not converge (the outputs are
 still written; the count is printed); 2 bad input (one line).
@@ -11,96 +11,9 @@ still written; the count is printed); 2 bad input (one line).
 
 from __future__ import annotations
 
-import argparse
-import math
-
-__all__ = ["add_parser", "run"]
-
-_DESCRIPTION = """\
-Stereo visual odometry on a rectified stereo sequence: features matched along
-the epipolar lines and over time, triangulated with their covariances by the
-optimal stereo noise model, motion by the robust ML pose fit and a windowed
-back-end. Writes the trajectory (KITTI and TUM formats), a per-frame report
-and, with ground truth, the errors (RPE, ATE) and a top-view picture."""
-
-_EPILOG = """\
-sequence layouts:
-  SEQUENCE/image_0/ image_1/ calib.txt [poses.txt] [times.txt]   (KITTI odometry, P0:/P1:)
-  SEQUENCE/image_l/ image_r/ calib.txt [poses.txt]               (unlabelled calib.txt too)
-  --left DIR --right DIR --calib FILE                            (KITTI text or OpenCV YAML/XML
-                                                                  with P1/P2 of stereoRectify)
-outputs in OUTPUT:
-  trajectory_kitti.txt, trajectory_tum.txt        the estimate (camera-to-world, left camera)
-  frame_to_frame_kitti.txt, frame_to_frame_tum.txt  chained frame-to-frame motions alone
-  frames.csv   per frame: converged, lost, inliers, matches, sigma, message
-  metrics.json RPE (deg/frame, m/frame RMS, evo_rpe --delta 1) and ATE (m RMS after SE(3)
-               alignment, evo_ape --align) with ground truth
-  trajectory.png  top view (x-z) against the ground truth
-evaluate with evo:  evo_ape kitti poses.txt OUTPUT/trajectory_kitti.txt --align
-exit status: 0 ok, 1 frames lost or not converged, 2 bad input or usage.
-"""
+__all__ = ["run"]
 
 
-def add_parser(sub) -> argparse.ArgumentParser:
-    """Add the ``odometry`` subcommand to the subparsers ``sub``; returns its parser."""
-    o = sub.add_parser(
-        "odometry",
-        help="stereo visual odometry on a rectified image sequence (KITTI layout)",
-        description=_DESCRIPTION,
-        epilog=_EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    o.add_argument("sequence", nargs="?", default=None, metavar="SEQUENCE",
-                   help="sequence folder (image_0/ image_1/ calib.txt, or image_l/ image_r/ calib.txt)")
-    o.add_argument("--left", default=None, metavar="DIR", help="folder of the left images (overrides SEQUENCE's)")
-    o.add_argument("--right", default=None, metavar="DIR", help="folder of the right images")
-    o.add_argument("--calib", default=None, metavar="FILE",
-                   help="calibration: KITTI calib.txt or OpenCV FileStorage YAML/XML (overrides SEQUENCE's)")
-    o.add_argument("--gt", default=None, metavar="POSES",
-                   help="ground truth, KITTI or TUM format, one pose per frame (default: SEQUENCE/poses.txt)")
-    o.add_argument("-o", "--output", default="odometry", metavar="OUTPUT", help="output folder (default: odometry)")
-    o.add_argument("-n", "--frames", type=_positive_int, default=None, metavar="N",
-                   help="use only the first N frames")
-    g = o.add_argument_group("engine (gtsam_rotfit.odometry.OdometryConfig)")
-    g.add_argument("--window", type=_non_negative_int, default=None, metavar="K",
-                   help="frames in the sliding-window back-end (0 or 1: frame-to-frame only; default 5)")
-    g.add_argument("--sigma", type=_positive_float, default=None, metavar="PX",
-                   help="pixel noise of the features (default: estimated per frame from the stereo residuals)")
-    g.add_argument("--max-features", type=_positive_int, default=None, metavar="N",
-                   help="landmarks kept per frame (default 1500)")
-    g.add_argument("--seed", type=int, default=None, help="seed of the RANSAC generator (default 0)")
-    o.add_argument("--no-plot", action="store_true", help="do not draw trajectory.png")
-    o.add_argument("--progress", dest="progress", action="store_true", default=None,
-                   help="show a progress bar (default: when stderr is a terminal)")
-    o.add_argument("--no-progress", dest="progress", action="store_false")
-    return o
-
-
-def _number(kind, minimum, what):
-    """An argparse type: ``kind(text)`` finite and >= ``minimum`` (> 0 for ``minimum=None``).
-
-    (Not the parser's helpers: :mod:`.parser` imports this module, so this
-    module does not import it back.)
-    """
-
-    def convert(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            v = None
-        if v is None or not math.isfinite(v) or (v <= 0 if minimum is None else v < minimum):
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
-        return v
-
-    return convert
-
-
-_positive_int = _number(int, None, "a positive integer")
-_non_negative_int = _number(int, 0, "a non-negative integer")
-_positive_float = _number(float, None, "a positive finite number")
-
-
-# ------------------------------------------------------------------- run
 def _config(args):
     """The OdometryConfig of the command-line options (None: all defaults)."""
     kw = {name: getattr(args, name) for name in ("window", "sigma", "max_features", "seed")
@@ -116,9 +29,9 @@ def _load(args):
     """Sequence, frame count and ground truth, or CommandError(status 2)."""
     from ..odometry.sequence import open_sequence
     from ..odometry.trajectory import check_length, read_trajectory
-    from ._errors import CommandError
+    from ._errors import CommandError, expected_failures
 
-    try:
+    with expected_failures():  # SequenceError, CalibrationError, TrajectoryError: one line
         seq = open_sequence(args.sequence, left=args.left, right=args.right, calib=args.calib)
         seq.check_files()
         n = len(seq) if args.frames is None else min(args.frames, len(seq))
@@ -129,8 +42,6 @@ def _load(args):
         if gt_path is not None:
             gt = check_length(read_trajectory(gt_path), len(seq), gt_path)[:n]
         stamps = seq.timestamps()[:n]
-    except ValueError as exc:  # SequenceError, CalibrationError, TrajectoryError: one line
-        raise CommandError(str(exc)) from None
     return seq, n, gt, gt_path, stamps
 
 
@@ -142,18 +53,15 @@ def run(args) -> int:
     from pathlib import Path
 
     from ..core.exceptions import ConvergenceWarning, RotfitError
-    from ..odometry.sequence import SequenceError
-    from ._errors import CommandError
+    from ._errors import FAILED, CommandError, expected_failures
     from .progress import ProgressBar
 
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise CommandError(f"expected an output folder, got the file {out}")
     seq, n, gt, gt_path, stamps = _load(args)
-    try:
+    with expected_failures():  # SequenceError: an unreadable first image
         w, h = seq.image_size
-    except SequenceError as exc:
-        raise CommandError(str(exc)) from None
     c1 = seq.rig.camera1
     src = seq.root if seq.root is not None else Path(seq.left[0]).parent
     print(
@@ -166,15 +74,13 @@ def run(args) -> int:
 
     show = sys.stderr.isatty() if args.progress is None else args.progress
     progress = ProgressBar("odometry") if show else None
-    try:
-        with warnings.catch_warnings():
-            # lost / non-converged frames are counted and reported below, per frame in frames.csv
-            warnings.simplefilter("ignore", ConvergenceWarning)
-            result = run_odometry(seq.head(n), seq.rig, _config(args), progress=progress)
-    except ValueError as exc:  # SequenceError: an image found unreadable when loaded; bad images
-        raise CommandError(str(exc)) from None
-    except RotfitError as exc:
-        raise CommandError(f"the odometry failed: {exc}", status=1) from None
+    # bad input (SequenceError: an image found unreadable when loaded; bad images) or a failure
+    failed = expected_failures(lambda e: f"the odometry failed: {e}" if isinstance(e, RotfitError) else str(e),
+                               degenerate=FAILED)
+    with failed, warnings.catch_warnings():
+        # lost / non-converged frames are counted and reported below, per frame in frames.csv
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        result = run_odometry(seq.head(n), seq.rig, _config(args), progress=progress)
 
     out.mkdir(parents=True, exist_ok=True)
     paths = _write(out, result, stamps)
@@ -203,7 +109,7 @@ def run(args) -> int:
     if lost or failed:
         raise CommandError(
             f"{len(lost)} of {n} frames lost{_list(lost)}, {len(failed)} not converged{_list(failed)}",
-            status=1,
+            status=FAILED,
         )
     return 0
 
