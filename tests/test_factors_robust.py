@@ -11,6 +11,8 @@ threshold rejects ~1% (at most 4 of 80 with probability > 0.99, binomial).
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import warnings
 
 import gtsam
@@ -189,3 +191,38 @@ def test_cauchy_kernel_clean_fit_is_not_flagged(f):
     np.testing.assert_array_equal(kept, est.inliers)
     lo, hi, _ = kept_chi_square_range(int(kept.sum()), 6 if hasattr(est, "t") else 3, chi2.ppf(0.99, 3))
     assert lo <= d2[kept].sum() <= hi
+
+
+# ---- chi-square and gamma quantiles without scipy.stats
+def test_quantiles_are_scipy_stats_bit_for_bit():
+    """The thresholds from scipy.special are scipy.stats' numbers exactly (the
+    same expressions; scipy.stats is only imported here, by the test)."""
+    from scipy.stats import chi2, gamma
+
+    from gtsam_rotfit.factors import robust
+
+    q = np.array([1e-6, 0.005, 0.01, 0.5, 0.9, 0.95, 0.99, 0.995, 0.999, 1 - 1e-9])
+    for dof in (1, 2, 3, 5, 7, 30, 297):
+        assert np.array_equal(robust.chi2_quantile(q, dof), chi2.ppf(q, dof))
+        x = chi2.ppf(q, dof)
+        assert np.array_equal(robust._chi2_cdf(x, dof), chi2.cdf(x, dof))
+    for shape, scale in ((0.7, 2.0), (14.6, 0.19), (300.0, 3.1)):
+        assert np.array_equal(robust._gamma_quantile(q, shape, scale), gamma.ppf(q, shape, scale=scale))
+    for p in (0.9, 0.99, 0.999):
+        assert robust.GncTlsParams(inlier_probability=p).c2 == float(chi2.ppf(p, 3))
+    for m, dim, c2 in ((10, 3, 11.34), (200, 6, 7.81), (5000, 6, 16.27)):
+        F = [chi2.cdf(c2, k) for k in (3, 5, 7)]
+        mean1, var1 = 3.0 * F[1] / F[0], 15.0 * F[2] / F[0] - (3.0 * F[1] / F[0]) ** 2
+        shrink = (3 * m - dim) / (3.0 * m)
+        mean, var = m * mean1 * shrink, m * var1 * shrink
+        want = gamma.ppf([0.5 * 1e-3, 1 - 0.5 * 1e-3], mean**2 / var, scale=var / mean)
+        lo, hi, _ = robust.kept_chi_square_range(m, dim, c2, 1e-3)
+        assert (lo, hi) == (float(want[0]), float(want[1]))
+
+
+def test_the_fits_do_not_import_scipy_stats():
+    """scipy.stats costs most of a second to import: the fits use scipy.special."""
+    code = ("import sys\nimport gtsam_rotfit as gr\ngr.fit_pose, gr.fit_rotation, gr.fit_similarity, gr.GncTlsParams\n"
+            "print('scipy.stats' in sys.modules)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and res.stdout.strip() == "False", res.stderr + res.stdout

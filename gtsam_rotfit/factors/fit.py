@@ -48,7 +48,6 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
 
 from ..core.exceptions import ConvergenceWarning
 from ..core.results import PoseEstimate, RotationEstimate
@@ -62,7 +61,7 @@ from .lm import (
     _graph, _lm_params, _marginal, _optimize, default_lm_params, linear_error, roundoff_floor, stationarity,
 )
 from .pose import PosePointPairFactor, PosePointSetFactor
-from .robust import _KEPT_CHI2_ALPHA, GncTlsParams, gnc_tls, kept_chi_square_range
+from .robust import _KEPT_CHI2_ALPHA, GncTlsParams, chi2_quantile, gnc_tls, kept_chi_square_range
 from .rotation import PointPairFactor, PointSetFactor
 from . import whitening
 
@@ -225,7 +224,7 @@ def _solve_with(problem: _Problem, x0, robust, lm: LM, min_pairs: int, at_optimu
         converged = True
         method = "gtsam-lm+robust"
         x = problem.get(values)
-        c2 = chi2.ppf(_KERNEL_INLIER_PROBABILITY, 3)
+        c2 = chi2_quantile(_KERNEL_INLIER_PROBABILITY, 3)
         d2 = problem.distances(x)
         inliers = d2 <= c2
         notes.append(

@@ -33,9 +33,28 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from scipy.stats import chi2, gamma
+from scipy.special import chdtr, gammaincinv
 
-__all__ = ["GncTlsParams", "gnc_tls", "tls_weights", "kept_chi_square_range"]
+__all__ = ["GncTlsParams", "gnc_tls", "tls_weights", "kept_chi_square_range", "chi2_quantile"]
+
+
+# The chi-square and gamma quantiles and distribution function from
+# scipy.special (scipy.stats' chi2 and gamma compute these same expressions,
+# so the numbers are the same bit for bit; importing scipy.stats costs most
+# of a second).
+def chi2_quantile(q, dof):
+    """The q-quantile of chi-square(dof): scipy.stats.chi2.ppf(q, dof)."""
+    return 2.0 * gammaincinv(0.5 * dof, q)
+
+
+def _chi2_cdf(x, dof):
+    """scipy.stats.chi2.cdf(x, dof)."""
+    return chdtr(dof, x)
+
+
+def _gamma_quantile(q, shape, scale):
+    """scipy.stats.gamma.ppf(q, shape, scale=scale)."""
+    return gammaincinv(shape, q) * scale
 
 
 @dataclass(frozen=True)
@@ -83,7 +102,7 @@ class GncTlsParams:
         """The threshold c^2 on the squared Mahalanobis distance."""
         if self.threshold is not None:
             return float(self.threshold)
-        return float(chi2.ppf(self.inlier_probability, 3))
+        return float(chi2_quantile(self.inlier_probability, 3))
 
 
 def tls_weights(d2: np.ndarray, mu: float, c2: float) -> np.ndarray:
@@ -207,11 +226,11 @@ def kept_chi_square_range(m: int, dim: int, c2: float, alpha: float = _KEPT_CHI2
     dof = 3 * m - dim
     if dof <= 0:
         return float("nan"), float("nan"), dof
-    F3, F5, F7 = chi2.cdf(c2, 3), chi2.cdf(c2, 5), chi2.cdf(c2, 7)
+    F3, F5, F7 = _chi2_cdf(c2, 3), _chi2_cdf(c2, 5), _chi2_cdf(c2, 7)
     mean1 = 3.0 * F5 / F3
     var1 = 15.0 * F7 / F3 - mean1**2
     shrink = dof / (3.0 * m)
     mean, var = m * mean1 * shrink, m * var1 * shrink
     shape, scale = mean**2 / var, var / mean
-    lo, hi = gamma.ppf([0.5 * alpha, 1.0 - 0.5 * alpha], shape, scale=scale)
+    lo, hi = _gamma_quantile(np.array([0.5 * alpha, 1.0 - 0.5 * alpha]), shape, scale)
     return float(lo), float(hi), dof
