@@ -51,7 +51,9 @@ class RotationEstimate:
         chi-square with 3N - 3 degrees of freedom when the covariances are
         absolute). For the isotropic method without covariances: 0.5 sum |e_a|^2.
     iterations : int
-        Iterations used (0 for closed forms).
+        Iterations used, summed over the estimator's stages (FNS or
+        renormalization, then its Newton safeguard where it runs; LM for the
+        GTSAM fits); 0 for closed forms.
     converged : bool
         Whether the tolerance was met. A non-converged result is also announced
         with a :class:`~gtsam_rotfit.core.exceptions.ConvergenceWarning`.
@@ -59,7 +61,7 @@ class RotationEstimate:
         ``"svd"``, ``"renormalization"``, ``"fns"``, ``"gtsam-lm"``, ...
     covariance : ndarray, shape (3, 3) or None
         Covariance of the rotation in GTSAM's Rot3 tangent convention (right
-        perturbation R Exp(delta)), when the estimator provides one.
+        perturbation R Exp(delta)), rad^2, when the estimator provides one.
     message : str
         Human-readable detail (e.g. which safeguard was used, why it stopped).
     inliers : ndarray of bool, shape (N,), or None
@@ -123,9 +125,11 @@ class PoseEstimate:
         ``"gtsam-lm"``, ``"gtsam-lm+gnc-tls"``, ``"gtsam-lm+robust"``,
         ``"pose-ml"``.
     covariance : ndarray, shape (6, 6) or None
-        Covariance in GTSAM's Pose3 tangent (omega, v), T_hat = T Exp(xi), from
-        ``gtsam.Marginals`` at the estimate (for ``"pose-ml"``: the inverse
-        Fisher information at the estimate).
+        Covariance in GTSAM's Pose3 tangent (omega, v), T_hat = T Exp(xi)
+        (rad^2 for omega, the points' units squared for v, which is t's
+        perturbation in the body frame), from ``gtsam.Marginals`` at the
+        estimate (for ``"pose-ml"``: the inverse Fisher information at the
+        estimate).
     message : str
         Human-readable detail.
     inliers : ndarray of bool, shape (N,), or None
@@ -178,7 +182,8 @@ class KCRBound:
     Attributes
     ----------
     rms : float
-        Bound on the RMS of |Delta q| (eq. 48-50): sqrt(tr M^-).
+        Bound on the RMS of |Delta q| (eq. 48-50): sqrt(tr M^-) (a quaternion
+        difference, dimensionless; about half the angle in radians).
     covariance : ndarray, shape (3, 3)
         Lower bound on the covariance of the rotation error delta in GTSAM's
         Rot3 tangent (R_hat = R Exp(delta)), radians^2.

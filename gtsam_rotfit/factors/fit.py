@@ -310,23 +310,37 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         fit as their covariances say (:func:`kept_chi_square_range`) and
         leave more dof than parameters.
     params : gtsam.LevenbergMarquardtParams, optional
-        Default :func:`default_lm_params`.
-    initial : (3, 3) array, gtsam.Rot3 or quaternion (w, x, y, z), optional
-        Start; default the FNS estimate.
+        Levenberg-Marquardt's settings (iteration limit, tolerances, damping);
+        default :func:`default_lm_params`. The fit stops at a stationary point
+        (``STATIONARITY_TOL``) whatever LM's own tolerances say.
+    initial : array-like, shape (3, 3), gtsam.Rot3 or array-like, shape (4,), optional
+        Start of LM: a rotation matrix, a ``gtsam.Rot3`` or a unit quaternion
+        (w, x, y, z). Default: the FNS estimate, which LM then only verifies
+        (one linearization, 0 iterations) unless a robust option is on.
 
     Returns
     -------
     RotationEstimate
-        ``method`` is ``"gtsam-lm"`` (``"+gnc-tls"``, ``"+robust"``);
-        ``covariance`` the 3x3 ``gtsam.Marginals`` covariance in the Rot3
-        right tangent; ``cost`` the minimized graph error (for GNC: J over the
-        inliers; for a kernel: the robust cost); ``inliers`` for the robust
-        options.
+        Frozen dataclass with fields ``R`` (3, 3) rotation matrix; ``q`` (4,)
+        unit quaternion (w, x, y, z), w >= 0; ``cost`` the minimized cost J
+        (for GNC: J over the inliers; for a kernel: the robust cost);
+        ``iterations`` LM iterations (summed over the GNC rounds);
+        ``converged`` whether LM reached a stationary point (and GNC settled);
+        ``method`` ``"gtsam-lm"``, ``"gtsam-lm+gnc-tls"`` or
+        ``"gtsam-lm+robust"``; ``covariance`` (3, 3) ``gtsam.Marginals``
+        covariance in the Rot3 right tangent (R_hat = R Exp(delta)), rad^2;
+        ``message`` what the solver did and why it stopped; ``inliers`` (N,)
+        bool for the robust options, else None.
 
     Raises
     ------
-    ValueError, DegenerateGeometryError
-        Bad input, as :func:`~gtsam_rotfit.fns`.
+    ValueError
+        Bad input: shapes, non-finite values, covariances that are not
+        symmetric positive semidefinite, fewer than 3 pairs, a bad
+        ``robust``, ``params`` or ``initial``.
+    DegenerateGeometryError
+        All points of a side on one line through the origin (the rotation
+        about that line is unobservable).
 
     Warns
     -----
@@ -427,17 +441,57 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     Parameters
     ----------
     r, r_prime : array-like, shape (N, 3)
-        N >= 3 pairs, not all on one line.
+        Points before and after the motion, r' = R r + t; N >= 3 pairs, not
+        all on one line.
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
-    robust, params
-        As :func:`fit_rotation`.
-    initial : gtsam.Pose3 or 4x4 array, optional
+        Absolute covariances of r and r' (one (3, 3) matrix: the same for
+        every pair), in the points' units squared.
+    robust : None, 'gnc-tls', GncTlsParams or gtsam.noiseModel.mEstimator.Base
+        None: plain ML. ``'gnc-tls'`` or a :class:`~gtsam_rotfit.GncTlsParams`:
+        graduated non-convexity with a truncated least-squares loss on the
+        set factor; the result is the ML estimate from the pairs it keeps.
+        A gtsam mEstimator kernel (e.g. ``mEstimator.Cauchy.Create(3.0)``,
+        acting on the Mahalanobis distance): N per-pair factors with that
+        kernel; past the kernel's breakdown point its answer is flagged
+        (``converged=False``), as in :func:`fit_rotation`.
+    params : gtsam.LevenbergMarquardtParams, optional
+        Levenberg-Marquardt's settings (iteration limit, tolerances, damping);
+        default :func:`default_lm_params`.
+    initial : gtsam.Pose3 or array-like, shape (4, 4), optional
+        Start of LM, the motion (R, t) as a ``gtsam.Pose3`` or a homogeneous
+        matrix [[R, t], [0, 1]] in the caller's frame. Default: the numpy
+        exact-ML pose.
 
     Returns
     -------
     PoseEstimate
-        ``covariance`` in GTSAM's Pose3 tangent (omega, v), in the caller's
-        frame.
+        Frozen dataclass with fields ``R`` (3, 3) rotation matrix; ``t`` (3,)
+        translation in the points' units; ``cost`` the minimized cost (2 cost
+        ~ chi-square(3N - 6) for absolute covariances); ``iterations`` LM
+        iterations (0 when LM only verified the numpy optimum; summed over
+        the GNC rounds); ``converged`` whether LM reached a stationary point
+        (and GNC settled); ``method`` ``"gtsam-lm"``, ``"gtsam-lm+gnc-tls"``
+        or ``"gtsam-lm+robust"``; ``covariance`` (6, 6) in GTSAM's Pose3
+        tangent (omega, v), T_hat = T Exp(xi), in the caller's frame;
+        ``message`` what the solver did and why it stopped; ``inliers`` (N,)
+        bool for the robust options, else None. Properties ``q``, ``pose3``,
+        ``matrix`` (4, 4), ``rotvec``.
+
+    Raises
+    ------
+    ValueError
+        Bad input: shapes, non-finite values, covariances that are not
+        symmetric positive semidefinite, fewer than 3 pairs, a bad
+        ``robust``, ``params`` or ``initial``.
+    DegenerateGeometryError
+        All points of a side on one line (the rotation about it is
+        unobservable).
+
+    Warns
+    -----
+    ConvergenceWarning
+        As :func:`fit_rotation`: no stationary point, GNC not settled, or a
+        robust kernel's kept pairs inconsistent with the covariances.
 
     Notes
     -----

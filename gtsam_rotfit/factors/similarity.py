@@ -447,25 +447,38 @@ def fit_similarity(r, r_prime, cov, cov_prime, *, robust=None, params=None, init
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
         Absolute covariances of r and r'.
     robust : None, 'gnc-tls', GncTlsParams or gtsam.noiseModel.mEstimator.Base
-        As :func:`~gtsam_rotfit.fit_pose`: GNC-TLS on the set factor, or N
-        per-pair factors with an M-estimator kernel.
+        None: plain ML. ``'gnc-tls'`` or a :class:`~gtsam_rotfit.GncTlsParams`:
+        graduated non-convexity with a truncated least-squares loss on the
+        set factor (the ML estimate from the pairs it keeps). A gtsam
+        mEstimator kernel (acting on the Mahalanobis distance): N per-pair
+        factors with that kernel.
     params : gtsam.LevenbergMarquardtParams, optional
-        Default :func:`gtsam_rotfit.factors.fit.default_lm_params`.
+        Levenberg-Marquardt's settings (iteration limit, tolerances, damping);
+        default :func:`gtsam_rotfit.factors.fit.default_lm_params`.
     initial : gtsam.Similarity3, SimilarityEstimate or 4x4 [[s R, t], [0, 1]], optional
         Start; default the ``similarity_ml`` estimate.
 
     Returns
     -------
     SimilarityEstimate
-        ``method`` ``"gtsam-lm"`` (``"+gnc-tls"``, ``"+robust"``);
-        ``covariance`` the ``gtsam.Marginals`` covariance in the Similarity3
-        tangent (omega, u, lambda) of the returned similarity; ``inliers`` for
-        the robust options.
+        Frozen dataclass with fields ``R`` (3, 3) rotation matrix; ``s``
+        scale > 0; ``t`` (3,) translation in the units of r'; ``cost`` the
+        minimized cost (2 cost ~ chi-square(3N - 7) for absolute covariances);
+        ``iterations`` LM iterations; ``converged``; ``method`` ``"gtsam-lm"``
+        (``"+gnc-tls"``, ``"+robust"``); ``covariance`` (7, 7) the
+        ``gtsam.Marginals`` covariance in the Similarity3 tangent
+        (omega, u, lambda) of the returned similarity; ``message``;
+        ``inliers`` (N,) bool for the robust options, else None.
 
     Raises
     ------
-    ValueError, DegenerateGeometryError
-        As :func:`~gtsam_rotfit.similarity_ml`.
+    ValueError
+        Bad input: shapes, non-finite values, covariances that are not
+        symmetric positive semidefinite, fewer than 3 pairs, a bad
+        ``robust``, ``params`` or ``initial``.
+    DegenerateGeometryError
+        A side's points all coincident or on one line (scale or a rotation
+        unobservable).
 
     Warns
     -----
