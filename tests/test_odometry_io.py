@@ -436,3 +436,31 @@ def test_plot_trajectory(tmp_path):
     p = plot_trajectory(tmp_path / "t.png", {"estimate": P, "other": Q}, Q, title="test")
     img = cv2.imread(str(p))
     assert img is not None and img.shape[0] > 200 and img.shape[1] > 200
+
+
+def test_top_view_of_a_straight_path_is_a_strip_and_aligned_as_the_ate():
+    """A straight 60 m path: the view spans the path plus a margin, not +-30 m
+    sideways; the estimates are drawn SE(3)-aligned to the ground truth, as
+    the ATE is computed (the same number)."""
+    from gtsam_rotfit.core.rotation import expmap
+    from gtsam_rotfit.odometry.plot import MARGIN, MIN_ASPECT, top_view, view_limits
+
+    F = 61
+    G = np.tile(np.eye(4), (F, 1, 1))
+    G[:, 2, 3] = np.linspace(0.0, 60.0, F)
+    G[:, 0, 3] = 0.02 * np.sin(np.arange(F) / 5.0)
+    R = expmap(np.array([0.0, 0.05, 0.0]))  # the estimate's heading off by 3 degrees, and shifted
+    P = G.copy()
+    P[:, :3, :3] = R
+    P[:, :3, 3] = G[:, :3, 3] @ R.T + np.array([1.0, 0.0, 2.0])
+    curves, Q = top_view({"estimate": P}, G)
+    xz, ate = curves["estimate"]
+    np.testing.assert_allclose(xz, Q, atol=1e-9)  # a rigid copy aligns onto the ground truth
+    assert ate == pytest.approx(absolute_trajectory_error(P, G, align=True).rms, abs=1e-12) and ate < 1e-9
+    (x0, x1), (z0, z1) = view_limits(np.concatenate([xz, Q]))
+    long_side = 60.04
+    assert z0 == pytest.approx(-MARGIN * long_side, abs=0.01) and z1 == pytest.approx(60 + MARGIN * long_side, abs=0.01)
+    assert x1 - x0 == pytest.approx((MIN_ASPECT + 2 * MARGIN) * long_side, rel=1e-3)  # about +-6 m, not +-30
+    raw, _ = top_view({"estimate": P}, G, align=False)
+    np.testing.assert_array_equal(raw["estimate"][0], P[:, [0, 2], 3])
+    assert raw["estimate"][1] is None

@@ -28,7 +28,8 @@ outputs in OUTPUT:
   frames.csv   per frame: converged, lost, inliers, matches, sigma, message
   metrics.json RPE (deg/frame, m/frame RMS, evo_rpe --delta 1) and ATE (m RMS after SE(3)
                alignment, evo_ape --align) with ground truth
-  trajectory.png  top view (x-z) against the ground truth
+  trajectory.png  top view (x-z) against the ground truth, the estimates SE(3)-aligned to it
+                  as for the ATE
 evaluate with evo:  evo_ape kitti poses.txt OUTPUT/trajectory_kitti.txt --align
 exit status: 0 ok, 1 frames lost or not converged, 2 bad input or usage.
 """
