@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -38,6 +38,7 @@ from ..stereo.noise_level import estimate_noise_level
 from . import frontend as fe
 from .backend import SlidingWindow
 from .motion import MotionEstimate, estimate_motion
+from .results import FrameCorrespondences, FrameReport, OdometryResult
 from .sequence import check_rectified
 
 __all__ = ["OdometryConfig", "OdometryResult", "FrameReport", "FrameCorrespondences", "run_odometry"]
@@ -128,100 +129,6 @@ class OdometryConfig:
         for name in ("flag_probability", "inlier_probability"):
             if not 0 < getattr(self, name) < 1:
                 raise ValueError(f"Expected `{name}` in (0, 1), got {getattr(self, name)!r}")
-
-
-@dataclass(frozen=True)
-class FrameReport:
-    """What happened at one frame.
-
-    Attributes
-    ----------
-    index : int
-    converged : bool
-        The frame-to-frame ML fit converged (True for the first frame and for
-        a tracking restart, which have nothing to fit; False for lost frames).
-    lost : bool
-        No motion could be estimated; the pose was carried (constant velocity).
-    inliers : int
-        Correspondences kept by the robust fit.
-    matches : int
-        Temporal correspondences (tracked landmarks with a stereo point in both frames).
-    sigma : float
-        Pixel noise used for this frame's covariances (estimated or given).
-    message : str
-    """
-
-    index: int
-    converged: bool
-    lost: bool
-    inliers: int
-    matches: int
-    sigma: float
-    message: str
-
-
-@dataclass(frozen=True, eq=False)
-class FrameCorrespondences:
-    """The temporal correspondences of one frame (``keep_correspondences``).
-
-    ``r_ref``/``cov_ref``: landmarks in the reference frame ``ref_index``;
-    ``r``/``cov``: in this frame; ``x_left``: their left pixels in this frame;
-    ``inliers``: of the frame-to-frame fit; ``T``: the fitted motion (pose of
-    this frame in the reference frame); ``sigma``, ``sigma_ref``: the pixel
-    noise of the covariances of this frame and of the reference;
-    ``covariance``: the 6x6 ML covariance of ``T`` (GTSAM Pose3 tangent).
-    """
-
-    index: int
-    ref_index: int
-    r_ref: np.ndarray
-    cov_ref: np.ndarray
-    r: np.ndarray
-    cov: np.ndarray
-    x_left: np.ndarray
-    inliers: np.ndarray
-    T: np.ndarray
-    cost: float
-    sigma: float = float("nan")
-    sigma_ref: float = float("nan")
-    covariance: np.ndarray | None = None
-
-
-@dataclass(frozen=True, eq=False)
-class OdometryResult:
-    """Result of :func:`run_odometry`.
-
-    Attributes
-    ----------
-    poses : ndarray (F, 4, 4)
-        Camera-to-world poses of the left camera, ``poses[0]`` = identity,
-        after the windowed back-end (= ``frame_to_frame`` when ``window`` < 2).
-    frame_to_frame : ndarray (F, 4, 4)
-        The poses chained from the frame-to-frame estimates alone.
-    frames : tuple of FrameReport
-    sigma : float
-        The pixel noise estimated from every frame's stereo residuals pooled
-        (px); the given ``config.sigma`` if fixed.
-    time : float
-        Wall-clock seconds.
-    timings : dict
-        Seconds spent in the ``"frontend"`` (features, matching,
-        triangulation), ``"motion"`` (frame-to-frame fits) and ``"backend"``.
-    correspondences : tuple of FrameCorrespondences or None
-    """
-
-    poses: np.ndarray
-    frame_to_frame: np.ndarray
-    frames: tuple
-    sigma: float
-    time: float = 0.0
-    timings: dict = field(default_factory=dict)
-    correspondences: tuple | None = field(default=None)
-
-    @property
-    def lost(self) -> np.ndarray:
-        """Indices of the lost frames."""
-        return np.array([f.index for f in self.frames if f.lost], dtype=np.int64)
 
 
 @dataclass(eq=False)
@@ -334,62 +241,113 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         Once at the end if any frame was lost or its fit did not converge
         (details in ``frames``).
     """
+    cfg = _checked_config(config, rig)
+    total = len(frames) if hasattr(frames, "__len__") else None
+    t_start = time.perf_counter()
+    run = _Run(rig, cfg)
+    for i, left, right in _frames_iter(frames):
+        run.frame(i, left, right)
+        if progress is not None:
+            progress(i + 1, total)
+    if not run.f2f:
+        raise ValueError("Expected at least one (left, right) frame, got none")
+    f2f = np.array(run.f2f)
+    poses = _smoothed_poses(f2f, run.window, run.carried)
+    sigma = _run_sigma(cfg, run.eng.residuals)
+    bad = [r.index for r in run.reports if r.lost or not r.converged]
+    if bad:
+        warnings.warn(f"run_odometry: {len(bad)} frames lost or not converged (frames {bad[:10]}); see `frames`",
+                      ConvergenceWarning, stacklevel=2)
+    return OdometryResult(poses, f2f, tuple(run.reports), sigma, time.perf_counter() - t_start, run.tm,
+                          tuple(run.corr) if cfg.keep_correspondences else None)
+
+
+def _checked_config(config, rig) -> OdometryConfig:
+    """The configuration (default ``OdometryConfig()``), after checking it and the rig."""
     cfg = OdometryConfig() if config is None else config
     if not isinstance(cfg, OdometryConfig):
         raise ValueError(f"Expected `config` to be an OdometryConfig or None, got {type(cfg).__name__}")
     if not isinstance(rig, StereoRig):
         raise ValueError(f"Expected `rig` to be a StereoRig, got {type(rig).__name__}")
     check_rectified(rig, "`rig`")   # camera 1 at the origin: points in its frame
-    total = len(frames) if hasattr(frames, "__len__") else None
-    t_start = time.perf_counter()
-    eng = _Engine(rig, cfg)
-    window = SlidingWindow(size=cfg.window, max_iterations=cfg.backend_iterations) if cfg.window >= 2 else None
+    return cfg
 
-    f2f = []          # chained frame-to-frame poses
-    reports = []
-    corr = []
-    carried = {}      # lost frame -> (predecessor index, relative motion)
-    ref = None
-    velocity = np.eye(4)   # last frame-to-frame motion (one frame)
-    have_velocity = False
-    shape = None
-    tm = {"frontend": 0.0, "motion": 0.0, "backend": 0.0}
-    clock = time.perf_counter
-    for i, left, right in _frames_iter(frames):
-        t0 = clock()
-        if shape is None:
-            shape = left.shape
-        if left.shape != shape or right.shape != shape:
-            raise ValueError(f"Expected every image of size {shape}, got {left.shape} / {right.shape} at frame {i}")
-        if ref is None:
-            pose = np.eye(4) if i == 0 else f2f[-1] @ velocity
-            ref, s = eng.new_ref(i, left, right)
-            tm["frontend"] += clock() - t0
-            f2f.append(pose)
-            ok = len(ref.ids) >= cfg.min_inliers
-            if i == 0 and ok:
-                reports.append(FrameReport(i, True, False, 0, 0, s, f"first frame: {len(ref.ids)} stereo landmarks"))
-            elif i == 0:
-                reports.append(FrameReport(i, False, True, 0, 0, s,
-                                           f"first frame: only {len(ref.ids)} stereo landmarks; identity pose"))
-            else:
-                reports.append(FrameReport(i, False, True, 0, 0, s, f"tracking restart ({len(ref.ids)} landmarks); "
-                                           "pose carried by constant velocity"))
-            if ok:
-                if window is not None:
-                    t0 = clock()
-                    window.reset()
-                    window.add(i, pose, ref.ids, ref.points, ref.cov)
-                    tm["backend"] += clock() - t0
-            else:
-                carried[i] = (i - 1, velocity) if i > 0 else None
-                ref = None
-            if progress is not None:
-                progress(i + 1, total)
-            continue
 
-        gap = i - ref.index
-        T_pred = np.linalg.matrix_power(velocity, gap)   # pose of frame i in ref, predicted
+class _Run:
+    """The state of one run, frame by frame: the chained frame-to-frame
+    poses, the reports, the reference frame, the constant-velocity model and
+    the back-end. :meth:`frame` takes the next frame through the steps
+    (a new reference, or tracking, motion, and the lost or accepted frame's
+    bookkeeping)."""
+
+    def __init__(self, rig: StereoRig, cfg: OdometryConfig):
+        self.cfg = cfg
+        self.eng = _Engine(rig, cfg)
+        self.window = SlidingWindow(size=cfg.window, max_iterations=cfg.backend_iterations) if cfg.window >= 2 else None
+        self.f2f = []          # chained frame-to-frame poses
+        self.reports = []
+        self.corr = []
+        self.carried = {}      # lost frame -> (predecessor index, relative motion)
+        self.ref = None
+        self.velocity = np.eye(4)   # last frame-to-frame motion (one frame)
+        self.have_velocity = False
+        self.shape = None
+        self.tm = {"frontend": 0.0, "motion": 0.0, "backend": 0.0}
+
+    def frame(self, i, left, right):
+        """Take frame i through the steps."""
+        t0 = time.perf_counter()
+        if self.shape is None:
+            self.shape = left.shape
+        if left.shape != self.shape or right.shape != self.shape:
+            raise ValueError(f"Expected every image of size {self.shape}, got {left.shape} / {right.shape} at frame {i}")
+        if self.ref is None:
+            self.start_reference(i, left, right, t0)
+            return
+        gap = i - self.ref.index
+        T_pred = np.linalg.matrix_power(self.velocity, gap)   # pose of frame i in ref, predicted
+        m, is_tracked, ref_rows = self.track(left, right, T_pred)
+        n_match = int(is_tracked.sum())
+        t1 = time.perf_counter()
+        self.tm["frontend"] += t1 - t0
+        mot, why = self.motion(m, is_tracked, ref_rows, n_match, T_pred)
+        self.tm["motion"] += time.perf_counter() - t1
+        if mot is None:
+            self.lost(i, gap, n_match, m.sigma, why)
+        else:
+            self.accept(i, left, gap, mot, m, is_tracked, ref_rows, n_match)
+
+    def start_reference(self, i, left, right, t0):
+        """A new reference at frame i (the first frame, or a tracking restart)."""
+        cfg, window = self.cfg, self.window
+        pose = np.eye(4) if i == 0 else self.f2f[-1] @ self.velocity
+        ref, s = self.eng.new_ref(i, left, right)
+        self.ref = ref
+        self.tm["frontend"] += time.perf_counter() - t0
+        self.f2f.append(pose)
+        ok = len(ref.ids) >= cfg.min_inliers
+        if i == 0 and ok:
+            self.reports.append(FrameReport(i, True, False, 0, 0, s, f"first frame: {len(ref.ids)} stereo landmarks"))
+        elif i == 0:
+            self.reports.append(FrameReport(i, False, True, 0, 0, s,
+                                            f"first frame: only {len(ref.ids)} stereo landmarks; identity pose"))
+        else:
+            self.reports.append(FrameReport(i, False, True, 0, 0, s, f"tracking restart ({len(ref.ids)} landmarks); "
+                                            "pose carried by constant velocity"))
+        if ok:
+            if window is not None:
+                t0 = time.perf_counter()
+                window.reset()
+                window.add(i, pose, ref.ids, ref.points, ref.cov)
+                self.tm["backend"] += time.perf_counter() - t0
+        else:
+            self.carried[i] = (i - 1, self.velocity) if i > 0 else None
+            self.ref = None
+
+    def track(self, left, right, T_pred):
+        """The front-end on a new frame: the stereo matches of its landmarks,
+        which of them are tracked from the reference, and their rows there."""
+        cfg, eng, ref = self.cfg, self.eng, self.ref
         # 1. temporal tracks from the reference, started at the prediction
         pc = (ref.points - T_pred[:3, 3]) @ T_pred[:3, :3]
         front = pc[:, 2] > 0.1
@@ -403,50 +361,54 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         m, used = eng.stereo(left, right, x_all)
         is_tracked = used < len(tr)
         ref_rows = tr[used[is_tracked]]            # rows of ref for tracked landmarks with stereo
-        n_match = int(is_tracked.sum())
-        t1 = clock()
-        tm["frontend"] += t1 - t0
+        return m, is_tracked, ref_rows
+
+    def motion(self, m, is_tracked, ref_rows, n_match, T_pred):
+        """The motion from the reference (RANSAC + ML fit), or None and why not."""
+        cfg, ref = self.cfg, self.ref
         try:
             if n_match < max(cfg.min_inliers, 3):
                 raise DegenerateGeometryError(f"only {n_match} tracked landmarks with stereo (min {cfg.min_inliers})")
             mot: MotionEstimate = estimate_motion(
                 m.points[is_tracked], ref.points[ref_rows], m.covariances[is_tracked], ref.cov[ref_rows],
-                inlier_probability=cfg.inlier_probability, ransac_iterations=cfg.ransac_iterations, rng=eng.rng,
+                inlier_probability=cfg.inlier_probability, ransac_iterations=cfg.ransac_iterations, rng=self.eng.rng,
                 R0=T_pred[:3, :3], t0=T_pred[:3, 3], min_inliers=cfg.min_inliers, robust=cfg.robust)
         except (DegenerateGeometryError, np.linalg.LinAlgError, ValueError) as exc:
             # (a ValueError: data the fit refuses, e.g. covariances not numerically
             # positive definite; reported with its message, the run goes on)
-            mot = None
-            why = f"{type(exc).__name__}: {exc}"
-        tm["motion"] += clock() - t1
-        if mot is None:
-            # lost: carry the pose by constant velocity; keep the reference
-            f2f.append(f2f[-1] @ velocity)
-            carried[i] = (i - 1, velocity)
-            reports.append(FrameReport(i, False, True, 0, n_match, m.sigma,
-                                       f"lost ({why}); pose carried by constant velocity"
-                                       + ("" if have_velocity else " (no motion yet: identity)")))
-            if gap >= cfg.max_gap:
-                ref = None   # restart tracking at the next frame
-                if window is not None:
-                    window.reset()
-            if progress is not None:
-                progress(i + 1, total)
-            continue
+            return None, f"{type(exc).__name__}: {exc}"
+        return mot, ""
 
+    def lost(self, i, gap, n_match, sigma, why):
+        """Frame i lost: its pose carried by constant velocity; the reference kept."""
+        self.f2f.append(self.f2f[-1] @ self.velocity)
+        self.carried[i] = (i - 1, self.velocity)
+        self.reports.append(FrameReport(i, False, True, 0, n_match, sigma,
+                                        f"lost ({why}); pose carried by constant velocity"
+                                        + ("" if self.have_velocity else " (no motion yet: identity)")))
+        if gap >= self.cfg.max_gap:
+            self.ref = None   # restart tracking at the next frame
+            if self.window is not None:
+                self.window.reset()
+
+    def accept(self, i, left, gap, mot, m, is_tracked, ref_rows, n_match):
+        """Frame i's motion accepted: its pose and report, and it becomes the
+        reference (inlier tracks with their ids, and new landmarks) in the
+        back-end."""
+        cfg, eng, ref, window = self.cfg, self.eng, self.ref, self.window
         T_rel = mot.T
-        pose = f2f[ref.index] @ T_rel
-        f2f.append(pose)
+        pose = self.f2f[ref.index] @ T_rel
+        self.f2f.append(pose)
         if gap == 1:
-            velocity, have_velocity = T_rel, True
-        reports.append(FrameReport(i, mot.converged, False, mot.n_inliers, n_match, m.sigma,
-                                   f"{mot.message}; 2J/(3n-6) = {mot.consistency:.3g}"
-                                   + (f"; tracked across {gap - 1} lost frame(s)" if gap > 1 else "")))
+            self.velocity, self.have_velocity = T_rel, True
+        self.reports.append(FrameReport(i, mot.converged, False, mot.n_inliers, n_match, m.sigma,
+                                        f"{mot.message}; 2J/(3n-6) = {mot.consistency:.3g}"
+                                        + (f"; tracked across {gap - 1} lost frame(s)" if gap > 1 else "")))
         if cfg.keep_correspondences:
-            corr.append(FrameCorrespondences(i, ref.index, ref.points[ref_rows], ref.cov[ref_rows],
-                                             m.points[is_tracked], m.covariances[is_tracked],
-                                             m.x_left[is_tracked], mot.inliers, T_rel, mot.cost, m.sigma,
-                                             ref.sigma, mot.covariance))
+            self.corr.append(FrameCorrespondences(i, ref.index, ref.points[ref_rows], ref.cov[ref_rows],
+                                                  m.points[is_tracked], m.covariances[is_tracked],
+                                                  m.x_left[is_tracked], mot.inliers, T_rel, mot.cost, m.sigma,
+                                                  ref.sigma, mot.covariance))
         # landmarks of the new reference: inlier tracks (ids kept) + new ones
         keep = np.zeros(len(m), bool)
         keep[np.flatnonzero(is_tracked)[mot.inliers]] = True
@@ -456,44 +418,40 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         ids[new] = np.arange(eng.next_id, eng.next_id + int(new.sum()))
         eng.next_id += int(new.sum())
         keep |= new
-        ref = _Ref(i, left, m.x_left[keep], ids[keep], m.points[keep], m.covariances[keep], m.sigma)
+        self.ref = ref = _Ref(i, left, m.x_left[keep], ids[keep], m.points[keep], m.covariances[keep], m.sigma)
         if window is not None:
-            t0 = clock()
+            t0 = time.perf_counter()
             window.add(i, pose, ref.ids, ref.points, ref.cov)
-            tm["backend"] += clock() - t0
+            self.tm["backend"] += time.perf_counter() - t0
             if not window.last_converged:
-                r = reports[-1]
-                reports[-1] = FrameReport(r.index, r.converged, r.lost, r.inliers, r.matches, r.sigma,
-                                          r.message + "; " + window.last_message)
-        if progress is not None:
-            progress(i + 1, total)
+                r = self.reports[-1]
+                self.reports[-1] = FrameReport(r.index, r.converged, r.lost, r.inliers, r.matches, r.sigma,
+                                               r.message + "; " + window.last_message)
 
-    if not f2f:
-        raise ValueError("Expected at least one (left, right) frame, got none")
-    f2f = np.array(f2f)
-    if window is not None:
-        est = window.poses()
-        poses = f2f.copy()
-        for k in range(len(f2f)):
-            if k in est:
-                poses[k] = est[k]
-            elif k in carried and carried[k] is not None:
-                prev, vel = carried[k]
-                poses[k] = poses[prev] @ vel
-        # re-anchor at the first frame (the back-end holds its first pose)
-        poses = np.einsum("ij,fjk->fik", _invert(poses[0]), poses)
-    else:
-        poses = f2f.copy()
+
+def _smoothed_poses(f2f, window, carried):
+    """The run's poses: the back-end's where it holds them, carried ones by
+    their constant velocity, re-anchored at the first frame (without a
+    back-end: the frame-to-frame chain)."""
+    if window is None:
+        return f2f.copy()
+    est = window.poses()
+    poses = f2f.copy()
+    for k in range(len(f2f)):
+        if k in est:
+            poses[k] = est[k]
+        elif k in carried and carried[k] is not None:
+            prev, vel = carried[k]
+            poses[k] = poses[prev] @ vel
+    # re-anchor at the first frame (the back-end holds its first pose)
+    return np.einsum("ij,fjk->fik", _invert(poses[0]), poses)
+
+
+def _run_sigma(cfg, residuals) -> float:
+    """The pixel noise of the run: the configured one, or estimated from all
+    frames' stereo residuals (nan without any)."""
     if cfg.sigma is not None:
-        sigma = float(cfg.sigma)
-    elif eng.residuals:
-        sigma = estimate_noise_level(np.concatenate(eng.residuals), flag_probability=cfg.flag_probability).sigma
-    else:
-        sigma = float("nan")
-    bad = [r.index for r in reports if r.lost or not r.converged]
-    if bad:
-        warnings.warn(f"run_odometry: {len(bad)} frames lost or not converged (frames {bad[:10]}); see `frames`",
-                      ConvergenceWarning, stacklevel=2)
-    return OdometryResult(poses, f2f, tuple(reports), sigma, time.perf_counter() - t_start, tm,
-                          tuple(corr) if cfg.keep_correspondences else None)
-
+        return float(cfg.sigma)
+    if residuals:
+        return estimate_noise_level(np.concatenate(residuals), flag_probability=cfg.flag_probability).sigma
+    return float("nan")
