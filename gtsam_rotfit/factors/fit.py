@@ -299,48 +299,34 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
         Absolute covariances of r and r'.
     robust : None, 'gnc-tls', GncTlsParams or gtsam.noiseModel.mEstimator.Base
-        None: plain ML. ``'gnc-tls'`` or a :class:`~gtsam_rotfit.GncTlsParams`:
-        graduated non-convexity with a truncated least-squares loss on the
-        set factor; the result is the ML estimate from the pairs it keeps.
-        A gtsam mEstimator kernel (e.g. ``mEstimator.Cauchy.Create(3.0)``,
-        acting on the Mahalanobis distance): N per-pair factors with that
-        kernel (about 25x slower; needs a start in the basin, which FNS on
-        contaminated data may not be). Past the kernel's breakdown point
-        its answer is flagged (``converged=False``): the pairs it keeps must
-        fit as their covariances say (:func:`kept_chi_square_range`) and
-        leave more dof than parameters.
+        None: plain ML. ``'gnc-tls'`` or a :class:`~gtsam_rotfit.GncTlsParams`: graduated
+        non-convexity with a truncated least-squares loss on the set factor (the ML estimate from
+        the pairs it keeps). A gtsam mEstimator kernel (e.g. ``mEstimator.Cauchy.Create(3.0)``, on
+        the Mahalanobis distance): N per-pair factors with it (slower; needs a start in the basin).
+        Past its breakdown point the answer is flagged (``converged=False``): the kept pairs must fit
+        as their covariances say (:func:`kept_chi_square_range`) and leave more dof than parameters.
     params : gtsam.LevenbergMarquardtParams, optional
-        Levenberg-Marquardt's settings (iteration limit, tolerances, damping);
-        default :func:`default_lm_params`. The fit stops at a stationary point
-        (``STATIONARITY_TOL``) whatever LM's own tolerances say.
+        LM's settings (iteration limit, tolerances, damping); default :func:`default_lm_params`.
     initial : array-like, shape (3, 3), gtsam.Rot3 or array-like, shape (4,), optional
-        Start of LM: a rotation matrix, a ``gtsam.Rot3`` or a unit quaternion
-        (w, x, y, z). Default: the FNS estimate, which LM then only verifies
-        (one linearization, 0 iterations) unless a robust option is on.
+        Start of LM: rotation matrix, ``gtsam.Rot3`` or unit quaternion (w, x, y, z). Default: the
+        FNS estimate, which LM then only verifies (0 iterations) unless a robust option is on.
 
     Returns
     -------
     RotationEstimate
-        Frozen dataclass with fields ``R`` (3, 3) rotation matrix; ``q`` (4,)
-        unit quaternion (w, x, y, z), w >= 0; ``cost`` the minimized cost J
-        (for GNC: J over the inliers; for a kernel: the robust cost);
-        ``iterations`` LM iterations (summed over the GNC rounds);
-        ``converged`` whether LM reached a stationary point (and GNC settled);
-        ``method`` ``"gtsam-lm"``, ``"gtsam-lm+gnc-tls"`` or
-        ``"gtsam-lm+robust"``; ``covariance`` (3, 3) ``gtsam.Marginals``
-        covariance in the Rot3 right tangent (R_hat = R Exp(delta)), rad^2;
-        ``message`` what the solver did and why it stopped; ``inliers`` (N,)
-        bool for the robust options, else None.
+        ``R`` (3, 3) rotation; ``q`` (4,) its quaternion (w, x, y, z), w >= 0; ``cost`` the minimized
+        J (GNC: over the inliers; kernel: the robust cost); ``iterations`` LM's (summed over GNC
+        rounds); ``converged`` (a stationary point; GNC settled); ``method`` ``"gtsam-lm"``
+        (``"+gnc-tls"``, ``"+robust"``); ``covariance`` (3, 3) from ``gtsam.Marginals`` in the Rot3
+        right tangent, rad^2; ``message`` what the solver did; ``inliers`` (N,) bool or None.
 
     Raises
     ------
     ValueError
-        Bad input: shapes, non-finite values, covariances that are not
-        symmetric positive semidefinite, fewer than 3 pairs, a bad
-        ``robust``, ``params`` or ``initial``.
+        Bad input (shapes, non-finite values, covariances not symmetric PSD, fewer than 3 pairs,
+        a bad ``robust``, ``params`` or ``initial``).
     DegenerateGeometryError
-        All points of a side on one line through the origin (the rotation
-        about that line is unobservable).
+        All points of a side on one line through the origin.
 
     Warns
     -----
@@ -441,57 +427,39 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     Parameters
     ----------
     r, r_prime : array-like, shape (N, 3)
-        Points before and after the motion, r' = R r + t; N >= 3 pairs, not
-        all on one line.
+        Points before and after the motion, r' = R r + t; N >= 3, not all on one line.
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
-        Absolute covariances of r and r' (one (3, 3) matrix: the same for
-        every pair), in the points' units squared.
+        Absolute covariances of r and r' (one (3, 3): the same for every pair).
     robust : None, 'gnc-tls', GncTlsParams or gtsam.noiseModel.mEstimator.Base
-        None: plain ML. ``'gnc-tls'`` or a :class:`~gtsam_rotfit.GncTlsParams`:
-        graduated non-convexity with a truncated least-squares loss on the
-        set factor; the result is the ML estimate from the pairs it keeps.
-        A gtsam mEstimator kernel (e.g. ``mEstimator.Cauchy.Create(3.0)``,
-        acting on the Mahalanobis distance): N per-pair factors with that
-        kernel; past the kernel's breakdown point its answer is flagged
-        (``converged=False``), as in :func:`fit_rotation`.
+        None: plain ML; ``'gnc-tls'`` / :class:`~gtsam_rotfit.GncTlsParams`: GNC with a truncated
+        least-squares loss on the set factor; an mEstimator kernel (on the Mahalanobis distance):
+        N per-pair factors with it, flagged past its breakdown point (see :func:`fit_rotation`).
     params : gtsam.LevenbergMarquardtParams, optional
-        Levenberg-Marquardt's settings (iteration limit, tolerances, damping);
-        default :func:`default_lm_params`.
+        LM's settings (iteration limit, tolerances, damping); default :func:`default_lm_params`.
     initial : gtsam.Pose3 or array-like, shape (4, 4), optional
-        Start of LM, the motion (R, t) as a ``gtsam.Pose3`` or a homogeneous
-        matrix [[R, t], [0, 1]] in the caller's frame. Default: the numpy
-        exact-ML pose.
+        Start of LM, [[R, t], [0, 1]] in the caller's frame. Default: the numpy exact-ML pose.
 
     Returns
     -------
     PoseEstimate
-        Frozen dataclass with fields ``R`` (3, 3) rotation matrix; ``t`` (3,)
-        translation in the points' units; ``cost`` the minimized cost (2 cost
-        ~ chi-square(3N - 6) for absolute covariances); ``iterations`` LM
-        iterations (0 when LM only verified the numpy optimum; summed over
-        the GNC rounds); ``converged`` whether LM reached a stationary point
-        (and GNC settled); ``method`` ``"gtsam-lm"``, ``"gtsam-lm+gnc-tls"``
-        or ``"gtsam-lm+robust"``; ``covariance`` (6, 6) in GTSAM's Pose3
-        tangent (omega, v), T_hat = T Exp(xi), in the caller's frame;
-        ``message`` what the solver did and why it stopped; ``inliers`` (N,)
-        bool for the robust options, else None. Properties ``q``, ``pose3``,
-        ``matrix`` (4, 4), ``rotvec``.
+        ``R`` (3, 3) rotation; ``t`` (3,) translation (the points' units); ``cost`` the minimized
+        cost (2 cost ~ chi-square(3N - 6)); ``iterations`` LM's (0 when it only verified the numpy
+        optimum; summed over GNC rounds); ``converged`` (a stationary point; GNC settled);
+        ``method`` ``"gtsam-lm"`` (``"+gnc-tls"``, ``"+robust"``); ``covariance`` (6, 6) in the Pose3
+        tangent (omega, v), T_hat = T Exp(xi), caller's frame; ``message`` what the solver did;
+        ``inliers`` (N,) bool or None. Properties ``q``, ``pose3``, ``matrix`` (4, 4), ``rotvec``.
 
     Raises
     ------
     ValueError
-        Bad input: shapes, non-finite values, covariances that are not
-        symmetric positive semidefinite, fewer than 3 pairs, a bad
-        ``robust``, ``params`` or ``initial``.
+        Bad input, as :func:`fit_rotation`.
     DegenerateGeometryError
-        All points of a side on one line (the rotation about it is
-        unobservable).
+        All points of a side on one line (a rotation about it is unobservable).
 
     Warns
     -----
     ConvergenceWarning
-        As :func:`fit_rotation`: no stationary point, GNC not settled, or a
-        robust kernel's kept pairs inconsistent with the covariances.
+        No stationary point, GNC not settled, or a kernel's kept pairs inconsistent with the covariances.
 
     Notes
     -----

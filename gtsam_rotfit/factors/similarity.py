@@ -447,38 +447,27 @@ def fit_similarity(r, r_prime, cov, cov_prime, *, robust=None, params=None, init
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
         Absolute covariances of r and r'.
     robust : None, 'gnc-tls', GncTlsParams or gtsam.noiseModel.mEstimator.Base
-        None: plain ML. ``'gnc-tls'`` or a :class:`~gtsam_rotfit.GncTlsParams`:
-        graduated non-convexity with a truncated least-squares loss on the
-        set factor (the ML estimate from the pairs it keeps). A gtsam
-        mEstimator kernel (acting on the Mahalanobis distance): N per-pair
-        factors with that kernel.
+        None: plain ML; ``'gnc-tls'`` / :class:`~gtsam_rotfit.GncTlsParams`: GNC with a truncated
+        least-squares loss on the set factor; an mEstimator kernel: N per-pair factors with it.
     params : gtsam.LevenbergMarquardtParams, optional
-        Levenberg-Marquardt's settings (iteration limit, tolerances, damping);
-        default :func:`gtsam_rotfit.factors.fit.default_lm_params`.
+        LM's settings; default :func:`gtsam_rotfit.factors.fit.default_lm_params`.
     initial : gtsam.Similarity3, SimilarityEstimate or 4x4 [[s R, t], [0, 1]], optional
         Start; default the ``similarity_ml`` estimate.
 
     Returns
     -------
     SimilarityEstimate
-        Frozen dataclass with fields ``R`` (3, 3) rotation matrix; ``s``
-        scale > 0; ``t`` (3,) translation in the units of r'; ``cost`` the
-        minimized cost (2 cost ~ chi-square(3N - 7) for absolute covariances);
-        ``iterations`` LM iterations; ``converged``; ``method`` ``"gtsam-lm"``
-        (``"+gnc-tls"``, ``"+robust"``); ``covariance`` (7, 7) the
-        ``gtsam.Marginals`` covariance in the Similarity3 tangent
-        (omega, u, lambda) of the returned similarity; ``message``;
-        ``inliers`` (N,) bool for the robust options, else None.
+        ``R`` (3, 3); ``s`` > 0; ``t`` (3,) in r' units; ``cost`` (2 cost ~ chi-square(3N - 7));
+        ``iterations`` LM's; ``converged``; ``method`` ``"gtsam-lm"`` (``"+gnc-tls"``, ``"+robust"``);
+        ``covariance`` (7, 7) from ``gtsam.Marginals`` in the Similarity3 tangent (omega, u, lambda);
+        ``message``; ``inliers`` (N,) bool or None.
 
     Raises
     ------
     ValueError
-        Bad input: shapes, non-finite values, covariances that are not
-        symmetric positive semidefinite, fewer than 3 pairs, a bad
-        ``robust``, ``params`` or ``initial``.
+        Bad input (shapes, non-finite values, covariances not symmetric PSD, fewer than 3 pairs).
     DegenerateGeometryError
-        A side's points all coincident or on one line (scale or a rotation
-        unobservable).
+        A side's points all coincident or on one line.
 
     Warns
     -----
