@@ -189,3 +189,30 @@ def test_no_deprecated_aliases_of_an_unreleased_layout():
     assert not (REPO / "gtsam_rotfit" / "_moved.py").exists()
     with pytest.raises(ImportError):
         importlib.import_module("gtsam_rotfit.fit")
+
+
+_REPO_PATH = re.compile(r"\b(?:tests|gtsam_rotfit|benchmarks|examples|docs)/[\w/]+\.(?:py|md|c)\b")
+_PACKAGE_PATH = re.compile(r"(?<![\w/])(?:cli|core|estimators|factors|odometry|stereo|experiment|testing)/\w+\.(?:py|c)\b")
+
+
+def missing_files(text: str, exists) -> list[str]:
+    """The repository files ``text`` names (``tests/test_x.py``, or
+    ``factors/lm.py`` inside the package) for which ``exists(path)`` is false."""
+    named = set(_REPO_PATH.findall(text)) | {"gtsam_rotfit/" + p for p in _PACKAGE_PATH.findall(text)}
+    return sorted(p for p in named if not exists(p))
+
+
+def test_the_file_check_finds_a_planted_name():
+    exists = {"gtsam_rotfit/factors/lm.py", "tests/test_cli.py"}.__contains__
+    assert missing_files("see factors/lm.py and tests/test_cli.py", exists) == []
+    assert missing_files("its options live in cli/runner.py (tests/test_old.py)", exists) == [
+        "gtsam_rotfit/cli/runner.py", "tests/test_old.py"]
+
+
+def test_named_files_exist():
+    """Comments, docstrings and docs name only files that exist."""
+    bad = []
+    for path in _files():
+        text = path.read_text(encoding="utf-8", errors="replace")
+        bad += [f"{path.relative_to(REPO)}: {p}" for p in missing_files(text, lambda p: (REPO / p).exists())]
+    assert not bad, "\n".join(bad)
