@@ -55,7 +55,8 @@ import numpy as np
 
 from gtsam_rotfit.core.exceptions import ConvergenceWarning
 from gtsam_rotfit.odometry.metrics import absolute_trajectory_error, relative_pose_error
-from gtsam_rotfit.odometry.motion import kabsch, mahalanobis2, ransac_motion
+from gtsam_rotfit.core.alignment import umeyama_alignment
+from gtsam_rotfit.odometry.motion import mahalanobis2, ransac_motion
 from gtsam_rotfit.odometry.pipeline import OdometryConfig, run_odometry
 from gtsam_rotfit.odometry.sequence import open_sequence
 from gtsam_rotfit.stereo import StereoRig
@@ -126,7 +127,7 @@ def svd(c, threshold, rng):
     R, t, mask = ransac_motion(c.r, c.r_ref, None, None, threshold=0.0, iterations=200, rng=rng,
                                isotropic=threshold)
     if mask.sum() >= 3:
-        R, t = kabsch(c.r[mask], c.r_ref[mask])
+        R, t, _ = umeyama_alignment(c.r[mask], c.r_ref[mask], check_rank=False)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
     return T, mask

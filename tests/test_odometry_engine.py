@@ -13,7 +13,8 @@ import pytest
 from gtsam_rotfit.core.exceptions import ConvergenceWarning, DegenerateGeometryError
 from gtsam_rotfit.odometry import frontend as fe
 from gtsam_rotfit.odometry import synthetic as syn
-from gtsam_rotfit.odometry.motion import estimate_motion, gauss_newton_motion, kabsch, mahalanobis2
+from gtsam_rotfit.core.alignment import umeyama_alignment
+from gtsam_rotfit.odometry.motion import estimate_motion, gauss_newton_motion, mahalanobis2
 from gtsam_rotfit.odometry.pipeline import OdometryConfig, run_odometry
 from gtsam_rotfit.stereo import StereoRig, triangulate
 
@@ -163,20 +164,20 @@ def test_motion_estimate_against_an_independent_solve(robust):
         estimate_motion(r[:5], rp[:5], np.array(a.covariances)[:5], np.array(b.covariances)[:5])
 
 
-def test_batched_gauss_newton_and_kabsch():
-    """Kabsch recovers an exact motion; the batched Gauss-Newton steps converge to the
-    anisotropic ML motion from the Kabsch start (vs mahalanobis2 being stationary)."""
+def test_batched_gauss_newton_and_alignment():
+    """The batched rigid alignment recovers an exact motion; the batched Gauss-Newton steps converge to the
+    anisotropic ML motion from the alignment's start (vs mahalanobis2 being stationary)."""
     rng = np.random.default_rng(5)
     R = cv2.Rodrigues(np.array([0.2, -0.1, 0.3]))[0]
     t = np.array([1.0, 2.0, 3.0])
     A = rng.normal(size=(2, 6, 3))
-    Rk, tk = kabsch(A, A @ R.T + t)
+    Rk, tk, _ = umeyama_alignment(A, A @ R.T + t)
     np.testing.assert_allclose(Rk, np.broadcast_to(R, Rk.shape), atol=1e-12)
     np.testing.assert_allclose(tk, np.broadcast_to(t, tk.shape), atol=1e-12)
     L = rng.normal(size=(2, 6, 3, 3)) * [1, 1, 5]
     cov = L @ np.swapaxes(L, -1, -2) + 0.01 * np.eye(3)
     Bp = A @ R.T + t + rng.normal(0, 0.1, A.shape)
-    R0, t0 = kabsch(A, Bp)
+    R0, t0, _ = umeyama_alignment(A, Bp)
     R1, t1 = gauss_newton_motion(R0, t0, A, Bp, cov * 0, cov, iterations=8)
     for h in range(2):
         f0 = mahalanobis2(R1[h], t1[h], A[h], Bp[h], cov[h] * 0, cov[h]).sum()

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .alignment import rotation_from_cross_covariance
+
 
 def skew(v) -> np.ndarray:
     """[v]x, the matrix with [v]x u = v x u."""
@@ -76,7 +78,7 @@ def logmap(R) -> np.ndarray:
 
 
 def project_to_rotation(M) -> np.ndarray:
-    """Nearest proper rotation (Frobenius) to a 3x3 matrix."""
-    U, _, Vt = np.linalg.svd(M)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    return U @ D @ Vt
+    """Nearest proper rotation (Frobenius) to a 3x3 matrix: the rotation
+    step of the alignment (:func:`.alignment.rotation_from_cross_covariance`),
+    without its rank check."""
+    return rotation_from_cross_covariance(M, check_rank=False)[0]

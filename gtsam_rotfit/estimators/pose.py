@@ -74,6 +74,7 @@ from ..core.rotation import expmap, skew
 from ..core.validation import SINGULAR_RTOL, PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
 from .cost import INFO_RTOL
 from .iteration import check_params
+from .svd import svd_rotation_matrix
 
 __all__ = ["pose_ml"]
 
@@ -334,11 +335,8 @@ def _initial_rotation(centred: PairData, initial):
 
 
 def _svd_start(centred: PairData) -> np.ndarray:
-    """The SVD estimate on the centred points (as _svd._svd_R, eq. 51-53, with
-    the blockwise product)."""
-    U, _, Vt = np.linalg.svd(la.gram(centred.rp, centred.r))  # eq. (51)-(52)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
-    return U @ D @ Vt  # eq. (53)
+    """The SVD estimate on the centred points (eq. 51-53)."""
+    return svd_rotation_matrix(centred.r, centred.rp)
 
 
 def _fns_start(centred: PairData) -> np.ndarray:

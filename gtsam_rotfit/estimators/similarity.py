@@ -40,6 +40,7 @@ import warnings
 import numpy as np
 
 from ..core import linalg as la
+from ..core.alignment import umeyama_alignment
 from .cost import SingularCovarianceError
 from .iteration import check_params
 from ..core.rotation import expmap
@@ -135,17 +136,8 @@ def _newton(P, R, sigma, tol, max_iter):
 # --------------------------------------------------------------- Umeyama
 def _umeyama(x: np.ndarray, xp: np.ndarray):
     """(R, s, t) minimizing sum |x'_a - s R x_a - t|^2 for (3, N) points
-    (Umeyama 1991, eq. 40-42)."""
-    mu, mup = x.mean(axis=1, keepdims=True), xp.mean(axis=1, keepdims=True)
-    X, Y = x - mu, xp - mup
-    n = x.shape[1]
-    Sxy = (Y @ X.T) / n  # eq. (38)
-    U, D, Vt = np.linalg.svd(Sxy)
-    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])  # eq. (39)
-    R = U @ S @ Vt  # eq. (40)
-    var = la.dot_sum(X, X) / n  # eq. (36)
-    s = float(np.trace(np.diag(D) @ S) / var)  # eq. (42)
-    t = mup[:, 0] - s * (R @ mu[:, 0])  # eq. (41)
+    (Umeyama 1991, eq. 34-43)."""
+    R, t, s = umeyama_alignment(x.T, xp.T, with_scale=True)
     return R, s, t
 
 

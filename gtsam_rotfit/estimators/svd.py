@@ -6,7 +6,8 @@ import numpy as np
 
 from .cost import cost
 from ..core import linalg as la
-from ..core.rotation import matrix_to_quat, project_to_rotation
+from ..core.alignment import rotation_from_cross_covariance
+from ..core.rotation import matrix_to_quat
 from ..core.validation import as_points, validate_pairs, check_observable, PairData
 from ..core.results import RotationEstimate
 
@@ -16,8 +17,11 @@ __all__ = ["svd_rotation", "svd_rotation_matrix"]
 def svd_rotation_matrix(r: np.ndarray, rp: np.ndarray) -> np.ndarray:
     """The isotropic estimate from (3, N) points r, rp: the rotation nearest to
     N = sum_a r'_a r_a^T (eq. 51), U diag(1, 1, det(U V^T)) V^T from the SVD
-    N = U S V^T (eq. 52-53)."""
-    return project_to_rotation(la.gram(rp, r))  # eq. (51)-(53); la.gram: no threaded BLAS
+    N = U S V^T (eq. 52-53), the alignment's rotation step about the origin.
+
+    No rank check: the callers check observability first (or use it as a
+    start that is judged by its cost)."""
+    return rotation_from_cross_covariance(la.gram(rp, r), check_rank=False)[0]  # eq. (51)-(53); la.gram: no threaded BLAS
 
 
 def svd_rotation(r, r_prime, cov=None, cov_prime=None) -> RotationEstimate:

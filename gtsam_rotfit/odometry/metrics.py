@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.alignment import umeyama_alignment
 from ..core.results import frozen_array as _frozen
 from .trajectory import as_poses
 
@@ -174,53 +175,6 @@ def relative_pose_error(estimate, reference, delta: int = 1) -> RelativePoseErro
     return RelativePoseError(rotation_angle_deg(E[:, :3, :3]), np.linalg.norm(E[:, :3, 3], axis=1), delta)
 
 
-def umeyama_alignment(source, target, with_scale: bool = False):
-    """Least-squares rigid (or similarity) transform taking ``source`` onto ``target``.
-
-    Minimizes sum_i |target_i - (s R source_i + t)|^2 (Umeyama 1991, eq. 34-42).
-
-    Parameters
-    ----------
-    source, target : array-like, shape (N, 3)
-    with_scale : bool, default False
-        Estimate s too (else s = 1).
-
-    Returns
-    -------
-    R : ndarray, shape (3, 3)
-    t : ndarray, shape (3,)
-    s : float
-
-    Raises
-    ------
-    ValueError
-        Fewer than 2 points, or all source points at one place (with scale) --
-        a rotation from fewer than 3 non-collinear points is not unique; it is
-        then the SVD's choice, as in evo.
-    """
-    x = np.asarray(source, dtype=np.float64)
-    y = np.asarray(target, dtype=np.float64)
-    if x.ndim != 2 or x.shape[1] != 3 or x.shape != y.shape or len(x) < 2:
-        raise ValueError(f"Expected `source` and `target` of the same shape (N, 3), N >= 2, got {x.shape} and {y.shape}")
-    mx, my = x.mean(axis=0), y.mean(axis=0)
-    xc, yc = x - mx, y - my
-    var_x = float(np.mean(np.sum(xc * xc, axis=1)))               # eq. (36)
-    S = (yc.T @ xc) / len(x)                                       # eq. (38): covariance Sigma_xy
-    U, d, Vt = np.linalg.svd(S)
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:                  # eq. (39)-(40)
-        D[2, 2] = -1.0
-    R = U @ D @ Vt                                                 # eq. (40)
-    if with_scale:
-        if not var_x > 0:
-            raise ValueError("Expected source points at more than one place to estimate a scale, got one point")
-        s = float(np.trace(np.diag(d) @ D) / var_x)                # eq. (42)
-    else:
-        s = 1.0
-    t = my - s * R @ mx                                            # eq. (41)
-    return R, t, s
-
-
 def absolute_trajectory_error(estimate, reference, *, align: bool = True,
                               correct_scale: bool = False) -> AbsoluteTrajectoryError:
     """Absolute trajectory error (translation part), as ``evo_ape --align``.
@@ -231,7 +185,10 @@ def absolute_trajectory_error(estimate, reference, *, align: bool = True,
         Camera-to-world poses, one per frame.
     align : bool, default True
         Align the estimated positions to the reference ones by SE(3) first
-        (:func:`umeyama_alignment`); False compares the poses as given.
+        (:func:`umeyama_alignment`); False compares the poses as given. For
+        positions on one line (a straight drive) the rotation about the line
+        is undetermined and does not change the errors: it is then the
+        SVD's choice (so is ``aligned``'s rotation about that line).
     correct_scale : bool, default False
         Align by a similarity (monocular trajectories).
 
@@ -241,7 +198,9 @@ def absolute_trajectory_error(estimate, reference, *, align: bool = True,
     """
     P, Q = _pair(estimate, reference)
     if align or correct_scale:
-        R, t, s = umeyama_alignment(P[:, :3, 3], Q[:, :3, 3], with_scale=correct_scale)
+        # A straight trajectory leaves the rotation about its line undetermined;
+        # the errors do not depend on it, so the SVD's choice is used there.
+        R, t, s = umeyama_alignment(P[:, :3, 3], Q[:, :3, 3], with_scale=correct_scale, check_rank=False)
     else:
         R, t, s = np.eye(3), np.zeros(3), 1.0
     A = P.copy()

@@ -20,9 +20,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
+from ..core.alignment import umeyama_alignment
 from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
 
-__all__ = ["MotionEstimate", "kabsch", "ransac_motion", "estimate_motion", "mahalanobis2"]
+__all__ = ["MotionEstimate", "ransac_motion", "estimate_motion", "mahalanobis2"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,35 +66,12 @@ class MotionEstimate:
         return float(2.0 * self.cost / (3 * n - 6)) if n > 2 else float("nan")
 
 
-def kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None):
-    """Batched least-squares rigid motion B ~ R A + t (Kabsch/Umeyama without scale).
-
-    Parameters
-    ----------
-    A, B : ndarray (..., m, 3)
-    w : ndarray (..., m) or None
-        Non-negative weights.
-
-    Returns
-    -------
-    R : ndarray (..., 3, 3)
-    t : ndarray (..., 3)
-    """
-    if w is None:
-        w = np.ones(A.shape[:-1])
-    ws = w.sum(axis=-1, keepdims=True)
-    ca = (w[..., None] * A).sum(axis=-2) / ws
-    cb = (w[..., None] * B).sum(axis=-2) / ws
-    Ac, Bc = A - ca[..., None, :], B - cb[..., None, :]
-    H = np.einsum("...m,...mi,...mj->...ij", w, Ac, Bc)  # sum w a b^T
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
-    D = np.zeros(H.shape)
-    D[..., 0, 0] = 1.0
-    D[..., 1, 1] = 1.0
-    D[..., 2, 2] = d
-    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
-    t = cb - np.einsum("...ij,...j->...i", R, ca)
+def _rigid_alignment(A: np.ndarray, B: np.ndarray):
+    """Batched least-squares rigid motions B ~ R A + t of (..., m, 3) samples
+    (:func:`gtsam_rotfit.core.alignment.umeyama_alignment` without scale and
+    without the rank check: a collinear sample gives the SVD's choice, a
+    hypothesis scored like any other)."""
+    R, t, _ = umeyama_alignment(A, B, check_rank=False)
     return R, t
 
 
@@ -164,9 +142,9 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
                   isotropic: float | None = None, sample_size: int = 3, refine: int = 2):
     """RANSAC over minimal-sample hypotheses, scored on all pairs at once.
 
-    Hypotheses: Kabsch on ``sample_size`` random pairs, then (anisotropic
+    Hypotheses: the rigid alignment (Umeyama without scale) of ``sample_size`` random pairs, then (anisotropic
     scoring) ``refine`` batched Gauss-Newton steps on the same pairs with their
-    full covariances (:func:`gauss_newton_motion`): isotropic Kabsch on stereo
+    full covariances (:func:`gauss_newton_motion`): the isotropic alignment of stereo
     points is biased by the depth errors (a 0.4 degree rotation error on KITTI
     samples, which moves a 50 m point by 0.35 m laterally, many lateral
     standard deviations). The prediction (R0, t0), if given, is one more
@@ -186,7 +164,7 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
     rng : numpy.random.Generator or None
     R0, t0 : predicted motion or None
     isotropic : float or None
-        If given, plain Kabsch hypotheses scored by the Euclidean distance
+        If given, plain rigid-alignment hypotheses scored by the Euclidean distance
         |e_a| <= ``isotropic`` (the isotropic 3-D to 3-D baseline).
     sample_size : int, default 3
     refine : int, default 2
@@ -195,7 +173,7 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
     -------
     R, t, inliers
         The best hypothesis refined on its inliers (Gauss-Newton with the
-        covariances, or Kabsch when isotropic) and re-scored.
+        covariances, or the rigid alignment when isotropic) and re-scored.
     """
     rng = np.random.default_rng(0) if rng is None else rng
     n = len(r)
@@ -204,7 +182,7 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
     m = int(min(sample_size, n))
     # m distinct indices per hypothesis: the m smallest of n uniform keys
     idx = np.argpartition(rng.random((iterations, n)), m - 1, axis=1)[:, :m]
-    Rh, th = kabsch(r[idx], rp[idx])                                  # (H, 3, 3), (H, 3)
+    Rh, th = _rigid_alignment(r[idx], rp[idx])                                  # (H, 3, 3), (H, 3)
     if isotropic is None:
         if refine:
             Rh, th = gauss_newton_motion(Rh, th, r[idx], rp[idx], cov[idx], covp[idx], refine)
@@ -239,7 +217,7 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
                                          covp[mask][None], 2)
             R, t = Rb[0], tb[0]
         else:
-            R, t = kabsch(r[mask], rp[mask])
+            R, t = _rigid_alignment(r[mask], rp[mask])
         new = score(rp - r @ R.T - t) <= thr
         if np.array_equal(new, mask):
             break
