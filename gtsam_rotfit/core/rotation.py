@@ -13,7 +13,14 @@ from .alignment import rotation_from_cross_covariance
 
 
 def skew(v) -> np.ndarray:
-    """[v]x, the matrix with [v]x u = v x u."""
+    """[v]x, the matrix with [v]x u = v x u; for a stack v (..., 3), the
+    stack (..., 3, 3)."""
+    if np.ndim(v) > 1:
+        s = np.asarray(v)
+        z = np.zeros(s.shape[:-1])
+        return np.stack([np.stack([z, -s[..., 2], s[..., 1]], -1),
+                         np.stack([s[..., 2], z, -s[..., 0]], -1),
+                         np.stack([-s[..., 1], s[..., 0], z], -1)], -2)
     x, y, z = v
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
@@ -58,8 +65,17 @@ def matrix_to_quat(R) -> np.ndarray:
 
 
 def expmap(w) -> np.ndarray:
-    """Rotation matrix exp([w]x) (Rodrigues)."""
+    """Rotation matrix exp([w]x) (Rodrigues); for a stack w (..., 3), the
+    stack (..., 3, 3)."""
     w = np.asarray(w, dtype=float)
+    if w.ndim > 1:
+        th = np.linalg.norm(w, axis=-1)[..., None, None]
+        K = skew(w)
+        small = th < 1e-8
+        ths = np.where(small, 1.0, th)
+        a = np.where(small, 1.0, np.sin(ths) / ths)
+        b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
+        return np.eye(3) + a * K + b * (K @ K)
     th = float(np.linalg.norm(w))
     K = skew(w)
     if th < 1e-8:
@@ -82,3 +98,14 @@ def project_to_rotation(M) -> np.ndarray:
     step of the alignment (:func:`.alignment.rotation_from_cross_covariance`),
     without its rank check."""
     return rotation_from_cross_covariance(M, check_rank=False)[0]
+
+
+def invert_rigid(T) -> np.ndarray:
+    """Inverses [[R^T, -R^T t], [0, 1]] of rigid transforms (..., 4, 4)."""
+    T = np.asarray(T, dtype=float)
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out

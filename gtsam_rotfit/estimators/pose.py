@@ -74,6 +74,7 @@ from ..core.rotation import expmap, skew
 from ..core.validation import SINGULAR_RTOL, PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
 from .cost import INFO_RTOL
 from .iteration import check_params
+from .roundoff import STATIONARITY_TOL
 from .svd import svd_rotation_matrix
 
 __all__ = ["pose_ml"]
@@ -87,10 +88,8 @@ _MAX_STEP = np.pi / 4
 # asking J to decrease (as newton._TRUST_FRACTION).
 _TRUST_FRACTION = 1e-3
 # At the round-off floor the Newton step stops shrinking before reaching
-# ``tol``; it then counts as converged when it is below this many standard
-# deviations of the estimate (fit.STATIONARITY_TOL, the criterion of the
-# GTSAM fits): far below any statistical meaning.
-_FLOOR_SD = 1e-6
+# ``tol``; it then counts as converged when it is below STATIONARITY_TOL
+# standard deviations of the estimate (the criterion of the GTSAM fits).
 # Full-Newton phase: the exact Hessian is recomputed while the last step
 # exceeded this (rad). Below it the Hessian of the previous iterate is reused
 # (a chord step): H changes by O(|w|) relative per step of w (the geometry
@@ -279,7 +278,7 @@ def _newton(data: PairData, R: np.ndarray, tol: float, max_iter: int, ws: _Works
         trusted = step < _TRUST_FRACTION * sd
         # An exact Newton step from this very iterate that no longer shrinks
         # (quadratic convergence would at least halve it) is round-off.
-        if fresh and exact and trusted and step > 0.5 * prev and step < _FLOOR_SD * sd:
+        if fresh and exact and trusted and step > 0.5 * prev and step < STATIONARITY_TOL * sd:
             return R, terms, it, True, f"at the round-off floor (remaining step {step:.2g} rad, {step / sd:.2g} sd)"
         alpha = min(1.0, _MAX_STEP / step)
         J_old = terms.J

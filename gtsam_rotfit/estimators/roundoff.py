@@ -28,12 +28,21 @@ from ..core import linalg as la
 from ..core.validation import PairData
 from .cost import DENSE_INFO_RTOL, FACTOR_INFO_RTOL, far_from_origin
 
-__all__ = ["FLOOR_FACTOR", "roundoff_floor", "residual_roundoff_bound", "step_floor", "step_floor_from"]
+__all__ = ["FLOOR_FACTOR", "STATIONARITY_TOL", "roundoff_floor", "residual_roundoff_bound", "step_floor", "step_floor_from"]
 
 # The floor is an RMS value; the step's round-off is a sum of many terms, so
 # nearly Gaussian: 10 RMS is never exceeded in practice (and covers the unit
 # constants of the first-order model).
 FLOOR_FACTOR = 10.0
+
+# The convergence criterion of every fit that measures its step in standard
+# deviations of the estimate (GTSAM's LM and its polish, pose_ml at its
+# round-off floor): the estimate counts as converged when the remaining
+# Gauss-Newton step sqrt(delta^T H delta) is below this, far below any
+# statistical meaning -- or below the round-off floor of the step where that
+# is larger (:func:`roundoff_floor`: ~eps |r| / sigma, i.e. 1e-7 standard
+# deviations already for coordinates 1e8 times the noise sd).
+STATIONARITY_TOL = 1e-6
 
 
 def roundoff_floor(data: PairData, R: np.ndarray, t=None, weights=None) -> tuple[float, float]:

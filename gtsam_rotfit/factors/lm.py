@@ -9,7 +9,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from ..estimators.roundoff import FLOOR_FACTOR, roundoff_floor
+from ..estimators.roundoff import FLOOR_FACTOR, STATIONARITY_TOL, roundoff_floor
 
 __all__ = ["default_lm_params", "roundoff_floor", "stationarity", "STATIONARITY_TOL"]
 
@@ -22,12 +22,6 @@ def linear_error(gfg, values) -> float:
     return float(gfg.error(values.zeroVectors()))
 
 
-# The estimate counts as converged when the remaining Gauss-Newton step is
-# below this many standard deviations of the estimate (sqrt(delta^T H delta)),
-# far below any statistical meaning -- or below the round-off floor of the
-# step where that is larger (:func:`roundoff_floor`: ~eps |r| / sigma, i.e.
-# 1e-7 standard deviations already for coordinates 1e8 times the noise sd).
-STATIONARITY_TOL = 1e-6
 # Polish until the step is below this (it then changes nothing measurable),
 # or below the round-off floor, whichever is larger.
 _POLISH_TOL = 1e-10

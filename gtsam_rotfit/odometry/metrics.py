@@ -34,6 +34,7 @@ import numpy as np
 
 from ..core.alignment import umeyama_alignment
 from ..core.results import frozen_array as _frozen
+from ..core.rotation import invert_rigid
 from .trajectory import as_poses
 
 __all__ = [
@@ -44,16 +45,6 @@ __all__ = [
     "umeyama_alignment",
     "rotation_angle_deg",
 ]
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    """Inverses of rigid transforms (..., 4, 4)."""
-    out = np.zeros_like(T)
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
 
 
 def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
@@ -169,9 +160,9 @@ def relative_pose_error(estimate, reference, delta: int = 1) -> RelativePoseErro
     delta = int(delta)
     if len(P) <= delta:
         raise ValueError(f"Expected more than delta = {delta} poses, got {len(P)}")
-    dP = _inv(P[:-delta]) @ P[delta:]
-    dQ = _inv(Q[:-delta]) @ Q[delta:]
-    E = _inv(dQ) @ dP
+    dP = invert_rigid(P[:-delta]) @ P[delta:]
+    dQ = invert_rigid(Q[:-delta]) @ Q[delta:]
+    E = invert_rigid(dQ) @ dP
     return RelativePoseError(rotation_angle_deg(E[:, :3, :3]), np.linalg.norm(E[:, :3, 3], axis=1), delta)
 
 

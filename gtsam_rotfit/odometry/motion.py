@@ -21,6 +21,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..core.alignment import umeyama_alignment
+from ..core.rotation import expmap, skew
 from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
 
 __all__ = ["MotionEstimate", "ransac_motion", "estimate_motion", "mahalanobis2"]
@@ -83,24 +84,6 @@ def mahalanobis2(R, t, r, rp, cov, covp) -> np.ndarray:
     return np.einsum("ai,ai->a", e, np.linalg.solve(S, e[..., None])[..., 0])
 
 
-def _skew_batch(s):
-    z = np.zeros(s.shape[:-1])
-    return np.stack([np.stack([z, -s[..., 2], s[..., 1]], -1),
-                     np.stack([s[..., 2], z, -s[..., 0]], -1),
-                     np.stack([-s[..., 1], s[..., 0], z], -1)], -2)
-
-
-def _so3_exp(w):
-    """Batched Rodrigues, w (..., 3) -> (..., 3, 3)."""
-    th = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = _skew_batch(w)
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0, np.sin(ths) / ths)
-    b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
 def gauss_newton_motion(R, t, r, rp, cov, covp, iterations: int = 3):
     """Batched Gauss-Newton steps on the anisotropic cost for many motions at once.
 
@@ -124,7 +107,7 @@ def gauss_newton_motion(R, t, r, rp, cov, covp, iterations: int = 3):
         s = np.einsum("hij,haj->hai", R, r)
         e = rp - s - t[:, None]
         W = np.linalg.inv(covp + np.einsum("hij,hajk,hlk->hail", R, cov, R))
-        J = np.concatenate([_skew_batch(s), np.broadcast_to(-np.eye(3), s.shape + (3,))], axis=-1)  # (H,m,3,6)
+        J = np.concatenate([skew(s), np.broadcast_to(-np.eye(3), s.shape + (3,))], axis=-1)  # (H,m,3,6)
         JW = np.einsum("haki,hakl->hail", J, W)                       # J^T W, (H, m, 6, 3)
         A = np.einsum("haik,hakj->hij", JW, J)
         g = np.einsum("haik,hak->hi", JW, e)
@@ -133,7 +116,7 @@ def gauss_newton_motion(R, t, r, rp, cov, covp, iterations: int = 3):
             d = -np.linalg.solve(A, g[..., None])[..., 0]
         except np.linalg.LinAlgError:
             break
-        R = _so3_exp(d[:, :3]) @ R
+        R = expmap(d[:, :3]) @ R
         t = t + d[:, 3:]
     return R, t
 
@@ -232,12 +215,13 @@ def _pose(R, t):
     return T
 
 
-# The ML fit counts as converged for odometry when the remaining
-# Gauss-Newton step is below this many standard deviations of the estimate
-# (fit_pose's own 1e-6 is stricter than LM's round-off floor reaches on
-# some frames, ~5e-6; 1e-3 standard deviations is far below any effect on
-# a trajectory).
-STATIONARITY_TOL = 1e-3
+# A frame's ML fit that stopped short of fit_pose's own convergence criterion
+# (the remaining Gauss-Newton step below STATIONARITY_TOL = 1e-6 standard
+# deviations) is still accepted as a motion when that step is below this:
+# the same measure, a looser meaning. LM's round-off floor reaches only
+# ~5e-6 on some frames, and 1e-3 standard deviations is far below any effect
+# on a trajectory.
+MOTION_ACCEPT_TOL = 1e-3
 
 
 def _stationary(R, t, r, rp, cov, covp) -> float:
@@ -311,7 +295,7 @@ def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransa
         raise DegenerateGeometryError(f"Expected at least {min_inliers} inliers of the ML fit, got {int(mask.sum())}")
     if not converged:
         step = _stationary(R, t, r[mask], rp[mask], cov[mask], covp[mask])
-        if step <= STATIONARITY_TOL:
+        if step <= MOTION_ACCEPT_TOL:
             converged = True
             notes.append(f"ML fit stationary to {step:.2g} standard deviations")
         else:

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
+from ..core.rotation import invert_rigid
 from ..stereo import StereoRig
 from ..stereo.noise_level import estimate_noise_level
 from . import frontend as fe
@@ -235,13 +236,6 @@ class _Ref:
     points: np.ndarray   # (M, 3)
     cov: np.ndarray      # (M, 3, 3)
     sigma: float = float("nan")
-
-
-def _invert(T):
-    Ti = np.eye(4)
-    Ti[:3, :3] = T[:3, :3].T
-    Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return Ti
 
 
 class _Engine:
@@ -481,7 +475,7 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
                 prev, vel = carried[k]
                 poses[k] = poses[prev] @ vel
         # re-anchor at the first frame (the back-end holds its first pose)
-        poses = np.einsum("ij,fjk->fik", _invert(poses[0]), poses)
+        poses = np.einsum("ij,fjk->fik", invert_rigid(poses[0]), poses)
     else:
         poses = f2f.copy()
     if cfg.sigma is not None:
