@@ -74,7 +74,7 @@ def _estimate(method: str, data, args):
     if method == "umeyama":
         return umeyama_similarity(*data)
     if method == "gtsam-lm":
-        from ..factors.similarity import fit_similarity
+        from ..factors.fit_similarity import fit_similarity
 
         return fit_similarity(*data)
     return similarity_ml(*data, tol=1e-10 if args.tol is None else args.tol,

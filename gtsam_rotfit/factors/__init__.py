@@ -10,17 +10,21 @@
                             :class:`PointSetBetweenFactor` (two Pose3)
 :mod:`.fit`                 :func:`fit_rotation`, :func:`fit_pose`: LM with
                             Marginals covariances
+:mod:`.fit_similarity`      :func:`fit_similarity`, the same for Similarity3
+:mod:`.problem`             the fits' solver and what it needs from a problem
+                            (:class:`~.problem.FitProblem`)
+:mod:`.lm`                  GTSAM's LM, polish, stationarity and marginals
 :mod:`.robust`              GNC-TLS (:class:`GncTlsParams`)
 :mod:`.similarity`          :class:`SimilarityPointSetFactor`,
                             :class:`SimilarityPointSetBetweenFactor` (and
-                            one-pair versions) on Similarity3 keys,
-                            :func:`fit_similarity`
+                            one-pair versions) on Similarity3 keys
 :mod:`.whitening`           whitened residuals and their exact Jacobians
 ``_guard``                  the guarded bridge to ``gtsam.CustomFactor``
 ==========================  ==================================================
 """
 
 from .fit import fit_pose, fit_rotation
+from .fit_similarity import fit_similarity
 from .pose import PointPairBetweenFactor, PointSetBetweenFactor, PosePointPairFactor, PosePointSetFactor
 from .robust import GncTlsParams
 from .rotation import PointPairFactor, PointSetFactor
@@ -29,7 +33,6 @@ from .similarity import (
     SimilarityPointPairFactor,
     SimilarityPointSetBetweenFactor,
     SimilarityPointSetFactor,
-    fit_similarity,
 )
 
 __all__ = [

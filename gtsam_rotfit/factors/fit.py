@@ -37,61 +37,33 @@ O(|e_a| / |r_a|) with random sign that the Fisher information of the KCR bound
 first order in the noise; both match the Monte Carlo spread of the estimates
 (see the tests, and ``docs/derivations.md``, section 8).
 
-Steps 4-6 (LM, polish, stationarity, Marginals) are in
-:mod:`gtsam_rotfit.factors.lm`.
+Steps 3-6 are :func:`.problem.solve` over the :class:`RigidProblem` of the
+pairs (the graph, stationarity and covariance there; LM and its polish in
+:mod:`.lm`).
 """
 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
 
 from ..core.exceptions import ConvergenceWarning
 from ..core.results import PoseEstimate, RotationEstimate
 from ..core.rotation import matrix_to_quat, skew
 from ..core.validation import PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
-from ..estimators.cost import far_from_origin
 from ..estimators.pose import centre_pose_data
-from ..estimators.roundoff import FLOOR_FACTOR, step_floor_from
-from .lm import (
-    LM, _FAR_POLISH_TRUST, _KEY, _POLISH_TOL, STATIONARITY_TOL,
-    _graph, _lm_params, _marginal, _optimize, default_lm_params, linear_error, roundoff_floor, stationarity,
-)
+from .lm import KEY, STATIONARITY_TOL, default_lm_params, lm_params, roundoff_floor, stationarity
 from .pose import PosePointPairFactor, PosePointSetFactor
-from .robust import _KEPT_CHI2_ALPHA, GncTlsParams, gnc_tls, kept_chi_square_range
+from .problem import robust_mode, solve
 from .rotation import PointPairFactor, PointSetFactor
 from . import whitening
 
-# (default_lm_params, roundoff_floor, stationarity and STATIONARITY_TOL live in
-# .lm; they are named here too, where the fits' callers have found them)
-__all__ = ["fit_rotation", "fit_pose", "default_lm_params", "kept_chi_square_range", "roundoff_floor",
-           "stationarity", "STATIONARITY_TOL", "centre_pose_data", "pose_from_centred"]
-
-# Pairs whose squared Mahalanobis distance exceeds this quantile of
-# chi-square(3) are reported as outliers by the robust-kernel option.
-_KERNEL_INLIER_PROBABILITY = 0.99
-
-
-def _robust_mode(robust):
-    if robust is None:
-        return None
-    if isinstance(robust, str):
-        if robust.lower() in ("gnc-tls", "gnc", "tls"):
-            return GncTlsParams()
-        raise ValueError(f"Expected `robust` to be None, 'gnc-tls', a GncTlsParams or a gtsam mEstimator, got {robust!r}")
-    if isinstance(robust, GncTlsParams):
-        return robust
-    if isinstance(robust, (gtsam.noiseModel.mEstimator.Base, gtsam.noiseModel.Robust)):
-        return robust
-    raise TypeError(
-        "Expected `robust` to be None, 'gnc-tls', a GncTlsParams or a gtsam.noiseModel.mEstimator kernel, "
-        f"got {type(robust).__name__}"
-    )
-
+# (default_lm_params, stationarity and STATIONARITY_TOL are lm's; named here
+# too, where the fits' callers find them)
+__all__ = ["fit_rotation", "fit_pose", "RigidProblem", "default_lm_params", "stationarity", "STATIONARITY_TOL",
+           "centroid_pose", "pose_from_centred"]
 
 # Pairs from which fit_rotation / fit_pose use the compressed set factor
 # when its sums come from the numpy blocks: its rows cost ~40 us more to form
@@ -110,22 +82,26 @@ def _compressed(n: int) -> bool:
     return whitening.COMPILED or n >= _COMPRESS_MIN_PAIRS
 
 
-class _Problem:
-    """What differs between rotation and pose estimation."""
+class RigidProblem:
+    """The rotation (gtsam.Rot3) or pose (gtsam.Pose3) problem of the pairs,
+    as :class:`.problem.FitProblem` declares."""
 
     def __init__(self, data: PairData, pose: bool):
         self.data = data
-        self.pose = pose
+        self.translation = pose
         self.dim = 6 if pose else 3  # parameters of the estimate (tangent dimension)
         self.set_cls = PosePointSetFactor if pose else PointSetFactor
         self.pair_cls = PosePointPairFactor if pose else PointPairFactor
         # compressed rows (the same error, steps and marginals as the 3N
         # whitened rows; GTSAM copies and eliminates dim + 1 rows) where they
         # are the cheaper (_compressed)
-        self.base = self.set_cls._from_data(_KEY, data, compressed=_compressed(data.n))
+        self.base = self.set_cls._from_data(KEY, data, compressed=_compressed(data.n))
 
     def get(self, values):
-        return values.atPose3(_KEY) if self.pose else values.atRot3(_KEY)
+        return values.atPose3(KEY) if self.translation else values.atRot3(KEY)
+
+    def rotation(self, state) -> np.ndarray:
+        return state.rotation().matrix() if self.translation else state.matrix()
 
     def distances(self, x) -> np.ndarray:
         return 2.0 * self.base.pair_errors(x)
@@ -137,7 +113,7 @@ class _Problem:
         def f(values):
             x = self.get(values)
             w = weights(x) if callable(weights) else weights
-            if self.pose:
+            if self.translation:
                 return roundoff_floor(self.data, x.rotation().matrix(), np.asarray(x.translation()), w)
             return roundoff_floor(self.data, x.matrix(), None, w)
 
@@ -146,142 +122,9 @@ class _Problem:
     def pair_factors(self, loss):
         d = self.data
         return [
-            self.pair_cls._from_data(_KEY, d.pairs(slice(a, a + 1)), loss)
+            self.pair_cls._from_data(KEY, d.pairs(slice(a, a + 1)), loss)
             for a in range(d.n)
         ]
-
-
-def _kernel_weights(kernel, problem: _Problem):
-    """estimate -> the M-estimator's IRLS weight of each pair at its
-    Mahalanobis distance (one Python call per pair, as the per-pair factors)."""
-
-    def w(x):
-        d = np.sqrt(problem.distances(x))
-        return np.array([kernel.weight(float(v)) for v in d]) if hasattr(kernel, "weight") else None
-
-    return w
-
-
-@dataclass(frozen=True)
-class _Solution:
-    """What :func:`_solve` found: the state (gtsam.Rot3 or gtsam.Pose3) and
-    the fields of the estimate."""
-
-    state: object
-    cost: float
-    iterations: int
-    converged: bool
-    covariance: np.ndarray | None
-    message: str
-    inliers: np.ndarray | None
-    method: str
-
-
-def _solve(problem: _Problem, x0, robust, lm, min_pairs: int, at_optimum: bool = False) -> _Solution:
-    """Build the graph for ``robust``, run LM (and GNC), check stationarity and
-    compute the marginal covariance. ``at_optimum``: x0 is the numpy ML
-    estimate (fns, pose_ml), which LM then only verifies unless a robust
-    option is on (:func:`.lm._optimize`)."""
-    return _solve_with(problem, x0, robust, LM(lm, _graph([problem.base]), x0), min_pairs, at_optimum)
-
-
-def _solve_with(problem: _Problem, x0, robust, lm: LM, min_pairs: int, at_optimum: bool):
-    # (the pose is solved around the centroids, where the same holds at low
-    # noise: e.g. 1e-5 relative noise, LM stopping 5e-6 sd short)
-    trust = _FAR_POLISH_TRUST if problem.pose or far_from_origin(problem.data) else 0.0
-    mode = _robust_mode(robust)
-    robust_kernel = mode is not None and not isinstance(mode, GncTlsParams)
-    notes = []
-    inliers = None
-    if mode is None:
-        graph = _graph([problem.base])
-        values, iters, s, steps, floor, gfg = _optimize(graph, x0, lm, problem.floor_of(), trust, at_optimum)
-        converged = True
-        method = "gtsam-lm"
-    elif isinstance(mode, GncTlsParams):
-        total = [0]
-
-        def solve(w, x, at_opt=False):
-            g = _graph([problem.base.with_weights(w)])
-            vals, it, _, _, _, _ = _optimize(g, x, lm, problem.floor_of(w), trust, at_opt)
-            total[0] += it
-            return problem.get(vals)
-
-        x_ls = solve(np.ones(problem.data.n), x0, at_optimum)
-        res = gnc_tls(solve, problem.distances, x_ls, problem.data.n, mode, min_pairs)
-        w_in = res.inliers.astype(float)
-        graph = _graph([problem.base.with_weights(w_in)])
-        # res.state already solves these weights (gnc_tls's last solve, unless
-        # it had too few pairs): LM only verifies it then
-        values, iters, s, steps, floor, gfg = _optimize(graph, res.state, lm, problem.floor_of(w_in), trust,
-                                                        res.final_solved)
-        iters += total[0]
-        converged = res.converged
-        inliers = res.inliers
-        notes.append(res.message)
-        method = "gtsam-lm+gnc-tls"
-    else:
-        graph = _graph(problem.pair_factors(mode))
-        values, iters, s, steps, floor, gfg = _optimize(graph, x0, lm, problem.floor_of(_kernel_weights(mode, problem)),
-                                                        trust)
-        converged = True
-        method = "gtsam-lm+robust"
-        x = problem.get(values)
-        c2 = chi2.ppf(_KERNEL_INLIER_PROBABILITY, 3)
-        d2 = problem.distances(x)
-        inliers = d2 <= c2
-        notes.append(
-            f"robust kernel: {int(np.count_nonzero(~inliers))} of {problem.data.n} pairs beyond the "
-            f"{_KERNEL_INLIER_PROBABILITY} chi-square(3) quantile reported as outliers"
-        )
-        # the kept pairs must fit as the covariances say (past the kernel's
-        # breakdown point they do not: kept_chi_square_range)
-        m = int(np.count_nonzero(inliers))
-        dim = problem.dim
-        lo, hi, dof = kept_chi_square_range(m, dim, c2)
-        chi = float(np.sum(d2[inliers]))
-        if dof <= dim:
-            # the fit's dim parameters absorb as many of the 3m residual
-            # components as are left to test them: a wrong estimate fits that
-            # few pairs (chosen among the outliers) as well as a right one
-            converged = False
-            notes.append(
-                f"only {m} pairs kept ({dof} dof for {dim} parameters), too few for their chi-square to confirm "
-                "the estimate: past the kernel's breakdown point?"
-            )
-        elif not lo <= chi <= hi:
-            converged = False
-            notes.append(
-                f"the kept pairs do not fit as their covariances say: 2J over the {m} kept pairs is {chi:.4g}, "
-                f"outside [{lo:.4g}, {hi:.4g}] (the {1 - _KEPT_CHI2_ALPHA:g} range for {dof} dof of "
-                f"chi-square(3) truncated at {c2:.3g} per pair): past the kernel's breakdown point, "
-                "or misstated covariances"
-            )
-    # (for GNC, iters sums the inner solves and says nothing about the budget)
-    hit_max = iters >= lm.params.getMaxIterations() and not isinstance(mode, GncTlsParams)
-    floor_tol = FLOOR_FACTOR * floor
-    at_floor = np.isfinite(s) and _POLISH_TOL < s <= floor_tol
-    notes.insert(0, f"LM: {iters} iterations{' (the maximum)' if hit_max else ''}, "
-                    f"{steps} Gauss-Newton polish steps, remaining step {s:.2g} standard deviations"
-                    + (f" (at the round-off floor {floor_tol:.2g} of these data: stopped there)" if at_floor else ""))
-    # (the rule of FNS's Newton stop, estimators.roundoff.step_floor, from the
-    # floor already evaluated with this fit's weights)
-    R_est = problem.get(values).rotation() if problem.pose else problem.get(values)
-    tol = max(STATIONARITY_TOL, step_floor_from(problem.data, R_est.matrix(), floor, problem.pose))
-    # (the linearization at the estimate has the error already, for the set
-    # factor's unit noise model; a robust kernel's cost is not 0.5 |b|^2)
-    J = linear_error(gfg, values) if gfg is not None and not robust_kernel else graph.error(values)
-    if not (s <= tol and np.isfinite(J)):
-        converged = False
-        why = "the linearized system is indeterminate" if not np.isfinite(s) else (
-            f"the Gauss-Newton step is {s:.3g} > {tol:.3g} standard deviations"
-            + (" (the round-off floor of these data)" if floor_tol > STATIONARITY_TOL else ""))
-        notes.append(f"not stationary: {why}")
-    cov, note = _marginal(graph, values, gfg)
-    message = "; ".join(notes) + note
-    if not converged:
-        warnings.warn(f"{message}; the result may be inaccurate", ConvergenceWarning, stacklevel=3)
-    return _Solution(problem.get(values), J, iters, converged, cov, message, inliers, method)
 
 
 def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None) -> RotationEstimate:
@@ -310,7 +153,7 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         kernel (about 25x slower; needs a start in the basin, which FNS on
         contaminated data may not be). Past the kernel's breakdown point
         its answer is flagged (``converged=False``): the pairs it keeps must
-        fit as their covariances say (:func:`kept_chi_square_range`) and
+        fit as their covariances say (:func:`.robust.kept_chi_square_range`) and
         leave more dof than parameters.
     params : gtsam.LevenbergMarquardtParams, optional
         Default :func:`default_lm_params`.
@@ -340,8 +183,8 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         the covariances.
     """
     data = validate_pairs(r, r_prime, cov, cov_prime)  # includes the collinearity check
-    lm = _lm_params(params)
-    _robust_mode(robust)  # fail fast on a bad argument
+    lm = lm_params(params)
+    robust_mode(robust)  # fail fast on a bad argument
     if initial is None:
         from ..estimators.fns import fns_from_data
 
@@ -350,9 +193,9 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
             R0 = np.array(fns_from_data(data).R)
     else:
         R0 = as_rotation_matrix(initial, "initial")
-    problem = _Problem(data, pose=False)
+    problem = RigidProblem(data, pose=False)
     # from the FNS optimum LM only verifies (one linearization) unless a robust option is on
-    sol = _solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3, at_optimum=initial is None)
+    sol = solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3, at_optimum=initial is None)
     R, msg = sol.state.matrix(), sol.message
     from ..estimators.iteration import rotation_note
 
@@ -454,8 +297,8 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     centred, c, cp = centre_pose_data(data)
     # a pose is unobservable when the points are collinear (any line)
     check_sides_not_collinear(centred.r, centred.rp, centred=True)
-    lm = _lm_params(params)
-    _robust_mode(robust)
+    lm = lm_params(params)
+    robust_mode(robust)
     if initial is None:
         # the exact ML pose in numpy on the same validated, centred pairs
         from ..estimators.pose import solve_centred
@@ -472,8 +315,8 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
             raise ValueError(f"Expected `initial` to be a gtsam.Pose3 or a 4x4 matrix, got shape {a.shape}")
         R0 = as_rotation_matrix(a[:3, :3], "initial")
         t0 = pose_to_centred(R0, a[:3, 3], c, cp)
-    problem = _Problem(centred, pose=True)
-    sol = _solve(problem, gtsam.Pose3(gtsam.Rot3(R0), t0), robust, lm, min_pairs=3, at_optimum=initial is None)
+    problem = RigidProblem(centred, pose=True)
+    sol = solve(problem, gtsam.Pose3(gtsam.Rot3(R0), t0), robust, lm, min_pairs=3, at_optimum=initial is None)
     T = sol.state
     R, t, C = pose_from_centred(T.rotation().matrix(), np.asarray(T.translation()), sol.covariance, c, cp)
     return PoseEstimate(R=R, t=t, cost=sol.cost, iterations=sol.iterations, converged=sol.converged,

@@ -11,7 +11,11 @@ import numpy as np
 
 from ..estimators.roundoff import FLOOR_FACTOR, STATIONARITY_TOL, roundoff_floor
 
-__all__ = ["default_lm_params", "roundoff_floor", "stationarity", "STATIONARITY_TOL"]
+# The interface of the fits (factors.fit, factors.fit_similarity): the key of
+# their one state, LM's settings and its run (LM, optimize), the graph, the
+# stationarity measure and criterion, and the marginal covariance.
+__all__ = ["KEY", "LM", "POLISH_TOL", "FAR_POLISH_TRUST", "STATIONARITY_TOL", "default_lm_params", "lm_params",
+           "graph_of", "optimize", "stationarity", "roundoff_floor", "linear_error", "marginal_covariance"]
 
 
 def linear_error(gfg, values) -> float:
@@ -24,9 +28,9 @@ def linear_error(gfg, values) -> float:
 
 # Polish until the step is below this (it then changes nothing measurable),
 # or below the round-off floor, whichever is larger.
-_POLISH_TOL = 1e-10
+POLISH_TOL = 1e-10
 _MAX_POLISH = 20  # plain LS needs 1-2; IRLS (robust kernels) converges only linearly
-_KEY = gtsam.symbol("x", 0)
+KEY = gtsam.symbol("x", 0)
 
 
 def default_lm_params() -> gtsam.LevenbergMarquardtParams:
@@ -43,7 +47,8 @@ def default_lm_params() -> gtsam.LevenbergMarquardtParams:
     return p
 
 
-def _lm_params(params):
+def lm_params(params):
+    """``params``, or :func:`default_lm_params` when it is None (validated)."""
     if params is None:
         return default_lm_params()
     if not isinstance(params, gtsam.LevenbergMarquardtParams):
@@ -51,7 +56,8 @@ def _lm_params(params):
     return params
 
 
-def _graph(factors) -> gtsam.NonlinearFactorGraph:
+def graph_of(factors) -> gtsam.NonlinearFactorGraph:
+    """A graph of ``factors``."""
     g = gtsam.NonlinearFactorGraph()
     for f in factors:
         g.add(f)
@@ -60,7 +66,7 @@ def _graph(factors) -> gtsam.NonlinearFactorGraph:
 
 def _values(value) -> gtsam.Values:
     v = gtsam.Values()
-    v.insert(_KEY, value)
+    v.insert(KEY, value)
     return v
 
 
@@ -169,7 +175,7 @@ _HESSIAN_RTOL = 1e-8
 def _polish(graph, values, floor_of, trust: float = 0.0):
     """Gauss-Newton steps from the LM result while they do not raise the
     error beyond its round-off (steps below ``trust`` standard deviations are
-    taken regardless), until the step is below _POLISH_TOL or the round-off
+    taken regardless), until the step is below POLISH_TOL or the round-off
     floor (evaluated once, at the LM result). Returns (values, s, steps,
     floor, gfg), gfg the linearization at the returned values."""
     s, delta, gfg = _stationarity(graph, values)
@@ -181,7 +187,7 @@ def _polish(graph, values, floor_of, trust: float = 0.0):
     # reweighted)
     exact = _linear_error_is_exact(graph)
     J0 = linear_error(gfg, values) if exact else None
-    while np.isfinite(s) and s > max(_POLISH_TOL, FLOOR_FACTOR * floor) and steps < _MAX_POLISH:
+    while np.isfinite(s) and s > max(POLISH_TOL, FLOOR_FACTOR * floor) and steps < _MAX_POLISH:
         cand = values.retract(delta)
         lin = None
         if exact:
@@ -212,7 +218,7 @@ def _polish(graph, values, floor_of, trust: float = 0.0):
 # exact there to ~1e-3 of the relative noise, and nothing measurable can get
 # worse. Used for rotations far from the origin and for the centred pose
 # (where low noise shows the same); elsewhere the polish is unchanged.
-_FAR_POLISH_TRUST = 1e-3
+FAR_POLISH_TRUST = 1e-3
 
 
 class LM:
@@ -237,7 +243,7 @@ class LM:
             return values, int(opt.iterations())
 
 
-def _optimize(graph, initial_value, lm: LM, floor_of, trust: float = 0.0, at_optimum: bool = False):
+def optimize(graph, initial_value, lm: LM, floor_of, trust: float = 0.0, at_optimum: bool = False):
     """LM (and the polish) from ``initial_value``. Returns (values,
     iterations, s, polish steps, floor, gfg), gfg a linearization at the
     returned values (None when LM used its whole budget).
@@ -279,7 +285,7 @@ def _gtsam_failure(exc: Exception) -> str:
 _JACOBIAN_RTOL = 1e-13
 
 
-def _marginal(graph, values, gfg=None):
+def marginal_covariance(graph, values, gfg=None):
     """The marginal covariance of the key at ``values`` and a note, from
     ``gfg`` (a linearization at ``values``; one is made when not given) by
     :func:`_covariance_of`. (gtsam.Marginals is not asked: for one key it is

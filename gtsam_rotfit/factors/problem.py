@@ -1,0 +1,233 @@
+"""The solver of the fits: what it needs from a problem (:class:`FitProblem`)
+and what it does with one (:func:`solve`).
+
+:func:`solve` builds the graph for the robust option (the problem's set
+factor; its per-pair factors with a kernel; GNC-TLS over the set factor),
+runs LM and its polish (:mod:`.lm`), checks stationarity against
+``STATIONARITY_TOL`` or the round-off floor of the data, and computes the
+marginal covariance. A problem is one unknown (gtsam.Rot3, gtsam.Pose3 or
+gtsam.Similarity3 at :data:`.lm.KEY`) and the pairs that determine it; the
+rotation and pose problems are in :mod:`.fit`, the similarity problem in
+:mod:`.fit_similarity`.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import gtsam
+import numpy as np
+from scipy.stats import chi2
+
+from ..core.exceptions import ConvergenceWarning
+from ..core.validation import PairData
+from ..estimators.cost import far_from_origin
+from ..estimators.roundoff import FLOOR_FACTOR, step_floor_from
+from .lm import (
+    FAR_POLISH_TRUST, LM, POLISH_TOL, STATIONARITY_TOL, graph_of, linear_error, marginal_covariance, optimize,
+)
+from .robust import _KEPT_CHI2_ALPHA, GncTlsParams, gnc_tls, kept_chi_square_range
+
+__all__ = ["FitProblem", "Solution", "solve", "robust_mode"]
+
+
+class FitProblem(Protocol):
+    """What :func:`solve` needs from a problem.
+
+    Attributes
+    ----------
+    data : PairData
+        The pairs (in the frame the problem is solved in).
+    dim : int
+        Parameters of the unknown (tangent dimension): 3, 6 or 7; the
+        robust kernels' kept-pairs chi-square range counts them.
+    translation : bool
+        Whether the unknown has a translation (pose, similarity). Those are
+        solved about the centroids, where the polish trusts steps below
+        ``FAR_POLISH_TRUST`` standard deviations (as for data far from the
+        origin), and the round-off floor of the step counts the
+        translation's columns.
+    base : gtsam.NonlinearFactor
+        The set factor of all pairs; ``base.with_weights(w)`` the same with
+        per-pair weights (GNC-TLS).
+    """
+
+    data: PairData
+    dim: int
+    translation: bool
+    base: object
+
+    def get(self, values: gtsam.Values):
+        """The unknown in ``values``."""
+
+    def rotation(self, state) -> np.ndarray:
+        """The rotation matrix (3, 3) of the unknown ``state``."""
+
+    def distances(self, state) -> np.ndarray:
+        """Squared Mahalanobis distances (N,) of the pairs at ``state``."""
+
+    def floor_of(self, weights=None) -> Callable:
+        """values -> :func:`.lm.roundoff_floor` at that estimate (weights: an
+        array, or a callable of the estimate for robust kernels)."""
+
+    def pair_factors(self, loss) -> list:
+        """One factor per pair with the robust kernel ``loss``."""
+
+
+# Pairs whose squared Mahalanobis distance exceeds this quantile of
+# chi-square(3) are reported as outliers by the robust-kernel option.
+_KERNEL_INLIER_PROBABILITY = 0.99
+
+
+def robust_mode(robust):
+    """The robust option: None, a GncTlsParams or a gtsam kernel (validated)."""
+    if robust is None:
+        return None
+    if isinstance(robust, str):
+        if robust.lower() in ("gnc-tls", "gnc", "tls"):
+            return GncTlsParams()
+        raise ValueError(f"Expected `robust` to be None, 'gnc-tls', a GncTlsParams or a gtsam mEstimator, got {robust!r}")
+    if isinstance(robust, GncTlsParams):
+        return robust
+    if isinstance(robust, (gtsam.noiseModel.mEstimator.Base, gtsam.noiseModel.Robust)):
+        return robust
+    raise TypeError(
+        "Expected `robust` to be None, 'gnc-tls', a GncTlsParams or a gtsam.noiseModel.mEstimator kernel, "
+        f"got {type(robust).__name__}"
+    )
+
+
+
+def _kernel_weights(kernel, problem: FitProblem):
+    """estimate -> the M-estimator's IRLS weight of each pair at its
+    Mahalanobis distance (one Python call per pair, as the per-pair factors)."""
+
+    def w(x):
+        d = np.sqrt(problem.distances(x))
+        return np.array([kernel.weight(float(v)) for v in d]) if hasattr(kernel, "weight") else None
+
+    return w
+
+
+@dataclass(frozen=True)
+class Solution:
+    """What :func:`solve` found: the state (gtsam.Rot3 or gtsam.Pose3) and
+    the fields of the estimate."""
+
+    state: object
+    cost: float
+    iterations: int
+    converged: bool
+    covariance: np.ndarray | None
+    message: str
+    inliers: np.ndarray | None
+    method: str
+
+
+def solve(problem: FitProblem, x0, robust, lm, min_pairs: int, at_optimum: bool = False) -> Solution:
+    """Build the graph for ``robust``, run LM (and GNC), check stationarity and
+    compute the marginal covariance. ``at_optimum``: x0 is the numpy ML
+    estimate (fns, pose_ml), which LM then only verifies unless a robust
+    option is on (:func:`.lm.optimize`)."""
+    return _solve_with(problem, x0, robust, LM(lm, graph_of([problem.base]), x0), min_pairs, at_optimum)
+
+
+def _solve_with(problem: FitProblem, x0, robust, lm: LM, min_pairs: int, at_optimum: bool):
+    # (the pose is solved around the centroids, where the same holds at low
+    # noise: e.g. 1e-5 relative noise, LM stopping 5e-6 sd short)
+    trust = FAR_POLISH_TRUST if problem.translation or far_from_origin(problem.data) else 0.0
+    mode = robust_mode(robust)
+    robust_kernel = mode is not None and not isinstance(mode, GncTlsParams)
+    notes = []
+    inliers = None
+    if mode is None:
+        graph = graph_of([problem.base])
+        values, iters, s, steps, floor, gfg = optimize(graph, x0, lm, problem.floor_of(), trust, at_optimum)
+        converged = True
+        method = "gtsam-lm"
+    elif isinstance(mode, GncTlsParams):
+        total = [0]
+
+        def solve_weighted(w, x, at_opt=False):
+            g = graph_of([problem.base.with_weights(w)])
+            vals, it, _, _, _, _ = optimize(g, x, lm, problem.floor_of(w), trust, at_opt)
+            total[0] += it
+            return problem.get(vals)
+
+        x_ls = solve_weighted(np.ones(problem.data.n), x0, at_optimum)
+        res = gnc_tls(solve_weighted, problem.distances, x_ls, problem.data.n, mode, min_pairs)
+        w_in = res.inliers.astype(float)
+        graph = graph_of([problem.base.with_weights(w_in)])
+        # res.state already solves these weights (gnc_tls's last solve, unless
+        # it had too few pairs): LM only verifies it then
+        values, iters, s, steps, floor, gfg = optimize(graph, res.state, lm, problem.floor_of(w_in), trust,
+                                                        res.final_solved)
+        iters += total[0]
+        converged = res.converged
+        inliers = res.inliers
+        notes.append(res.message)
+        method = "gtsam-lm+gnc-tls"
+    else:
+        graph = graph_of(problem.pair_factors(mode))
+        values, iters, s, steps, floor, gfg = optimize(graph, x0, lm, problem.floor_of(_kernel_weights(mode, problem)),
+                                                        trust)
+        converged = True
+        method = "gtsam-lm+robust"
+        x = problem.get(values)
+        c2 = chi2.ppf(_KERNEL_INLIER_PROBABILITY, 3)
+        d2 = problem.distances(x)
+        inliers = d2 <= c2
+        notes.append(
+            f"robust kernel: {int(np.count_nonzero(~inliers))} of {problem.data.n} pairs beyond the "
+            f"{_KERNEL_INLIER_PROBABILITY} chi-square(3) quantile reported as outliers"
+        )
+        # the kept pairs must fit as the covariances say (past the kernel's
+        # breakdown point they do not: kept_chi_square_range)
+        m = int(np.count_nonzero(inliers))
+        dim = problem.dim
+        lo, hi, dof = kept_chi_square_range(m, dim, c2)
+        chi = float(np.sum(d2[inliers]))
+        if dof <= dim:
+            # the fit's dim parameters absorb as many of the 3m residual
+            # components as are left to test them: a wrong estimate fits that
+            # few pairs (chosen among the outliers) as well as a right one
+            converged = False
+            notes.append(
+                f"only {m} pairs kept ({dof} dof for {dim} parameters), too few for their chi-square to confirm "
+                "the estimate: past the kernel's breakdown point?"
+            )
+        elif not lo <= chi <= hi:
+            converged = False
+            notes.append(
+                f"the kept pairs do not fit as their covariances say: 2J over the {m} kept pairs is {chi:.4g}, "
+                f"outside [{lo:.4g}, {hi:.4g}] (the {1 - _KEPT_CHI2_ALPHA:g} range for {dof} dof of "
+                f"chi-square(3) truncated at {c2:.3g} per pair): past the kernel's breakdown point, "
+                "or misstated covariances"
+            )
+    # (for GNC, iters sums the inner solves and says nothing about the budget)
+    hit_max = iters >= lm.params.getMaxIterations() and not isinstance(mode, GncTlsParams)
+    floor_tol = FLOOR_FACTOR * floor
+    at_floor = np.isfinite(s) and POLISH_TOL < s <= floor_tol
+    notes.insert(0, f"LM: {iters} iterations{' (the maximum)' if hit_max else ''}, "
+                    f"{steps} Gauss-Newton polish steps, remaining step {s:.2g} standard deviations"
+                    + (f" (at the round-off floor {floor_tol:.2g} of these data: stopped there)" if at_floor else ""))
+    # (the rule of FNS's Newton stop, estimators.roundoff.step_floor, from the
+    # floor already evaluated with this fit's weights)
+    R_est = problem.rotation(problem.get(values))
+    tol = max(STATIONARITY_TOL, step_floor_from(problem.data, R_est, floor, problem.translation))
+    # (the linearization at the estimate has the error already, for the set
+    # factor's unit noise model; a robust kernel's cost is not 0.5 |b|^2)
+    J = linear_error(gfg, values) if gfg is not None and not robust_kernel else graph.error(values)
+    if not (s <= tol and np.isfinite(J)):
+        converged = False
+        why = "the linearized system is indeterminate" if not np.isfinite(s) else (
+            f"the Gauss-Newton step is {s:.3g} > {tol:.3g} standard deviations"
+            + (" (the round-off floor of these data)" if floor_tol > STATIONARITY_TOL else ""))
+        notes.append(f"not stationary: {why}")
+    cov, note = marginal_covariance(graph, values, gfg)
+    message = "; ".join(notes) + note
+    if not converged:
+        warnings.warn(f"{message}; the result may be inaccurate", ConvergenceWarning, stacklevel=3)
+    return Solution(problem.get(values), J, iters, converged, cov, message, inliers, method)
