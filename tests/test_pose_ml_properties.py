@@ -6,7 +6,7 @@ returns finite values, and when converged equals the independent ML solve
 with all points kept (``ml_points_pose``).
 
 Tolerance: the estimator stops when its Newton step is below tol = 1e-10 rad,
-or at the round-off floor below 1e-6 standard deviations (_pose_ml._FLOOR_SD);
+or at the round-off floor below 1e-6 standard deviations (STATIONARITY_TOL);
 plus 10 x (the round-off floor of the stationary point + the reference's own
 last step) + 4 eps, as the fits' property tests. The translation: the same in
 its own standard deviation, plus the rotation difference times the lever arm
@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 
 import gtsam_rotfit as gr
 from gtsam_rotfit import pose_ml
-from gtsam_rotfit.estimators.pose import _FLOOR_SD
+from gtsam_rotfit.estimators.roundoff import STATIONARITY_TOL
 
 from reliability_helpers import EPS, angle_between, full_covs, make_hard_problem, ml_points_pose, roundoff_floor
 from test_reliability_properties import _describe, _settings, hard_problems
@@ -56,13 +56,13 @@ def check_pose_ml(params):
     floor = roundoff_floor(p["r"], p["rp"], V, Vp, R_ref)
     sd_R, sd_t = float(np.sqrt(np.trace(C[:3, :3]))), float(np.sqrt(np.trace(C[3:, 3:])))
     d = angle_between(est.R, R_ref)
-    assert d <= TOL + _FLOOR_SD * sd_R + 10 * (floor + last) + 4 * EPS, (d, sd_R, floor, last, est.message)
+    assert d <= TOL + STATIONARITY_TOL * sd_R + 10 * (floor + last) + 4 * EPS, (d, sd_R, floor, last, est.message)
     # t(R) = c'_w - R c_w with c_w a weighted centroid of the r_a: a rotation
     # difference d moves it by at most d max|r_a| (the lever arm)
     lever = float(np.linalg.norm(p["r"], axis=1).max())
     scale_t = max(np.abs(rp).max(), np.abs(t).max())
     dt = np.linalg.norm(est.t - t_ref)
-    assert dt <= (TOL + _FLOOR_SD) * sd_t + (d + 10 * (floor + last)) * lever + 1e3 * EPS * scale_t, \
+    assert dt <= (TOL + STATIONARITY_TOL) * sd_t + (d + 10 * (floor + last)) * lever + 1e3 * EPS * scale_t, \
         (dt, sd_t, d, lever, est.message)
 
 

@@ -15,7 +15,11 @@
                             information, observability checks
 :mod:`.iteration`           the guards, anchors and second start shared by FNS
                             and renormalization
-:mod:`.newton`              the safeguarded Newton iteration on SO(3)
+:mod:`.safeguarded_newton`  the safeguarded Newton loop (cap, line search,
+                            trust) over a small problem protocol, used by
+                            :mod:`.newton`, :mod:`.pose` and :mod:`.similarity`
+:mod:`.newton`              the Newton step of J(R) on SO(3) (the fallback of
+                            FNS and renormalization)
 :mod:`.cost`                J(R) in its rotation form, gradient, information
 :mod:`.quaternion_form`     eq. (13)-(19) in the frame of an anchor rotation
 ==========================  ==================================================

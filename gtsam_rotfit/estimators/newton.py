@@ -17,7 +17,8 @@ axis), below the round-off floor of the step in standard deviations
 nothing about that distance and never counts.
 Within a small fraction of the statistical uncertainty the quadratic model is
 trusted without a line search: J cannot resolve such steps in floating point
-(its round-off, ~eps cond(Sigma_a) J, exceeds the decrease).
+(its round-off, ~eps cond(Sigma_a) J, exceeds the decrease). The loop, its
+line search and step cap are :func:`.safeguarded_newton.minimize`'s.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from .cost import (
     information_left,
 )
 from .roundoff import FLOOR_FACTOR, step_floor
+from . import safeguarded_newton as sn
 
 # Difference step, as a fraction of the rotation's standard deviation
 # sqrt(tr F^-1): truncation error ~(h/sd)^2, round-off ~eps / (h/sd), both
@@ -41,23 +43,6 @@ _FD_STEP = 1e-4
 # See _preconditioned_step: the difference step is at least this many times
 # the gradient's noise from the rounding of R.
 _FD_NOISE = 1e3
-
-# Below this fraction of sd the quadratic model of J is exact to ~1e-3
-# relative, while the decrease it predicts is below (1/2) 1e-6, less than the
-# round-off of J once eps cond(Sigma_a) J exceeds it (e.g. condition 1e7 and
-# J ~ 10): the full step is taken there.
-_TRUST_FRACTION = 1e-3
-
-# Longest rotation tried in one step (rad). Far from the optimum (J large, the
-# Hessian indefinite) the Gauss-Newton step can be tens of radians; Exp wraps
-# such a vector around, so the line search then starts at an arbitrary
-# rotation, and a decrease of J there can put the iteration into another basin
-# (found: a 25.9 rad step from the SVD start accepted in full, ending at a
-# stationary point 0.9 rad from the optimum with J 3.5e4 times larger). The
-# iteration starts from a consistent estimate, so a quarter turn per step,
-# well inside the injectivity radius pi of Exp, costs nothing else.
-_MAX_STEP = np.pi / 4
-
 
 # The round-off floor is evaluated (one pass over the data) only once the
 # step is below this many standard deviations; no floor comes near it.
@@ -161,36 +146,40 @@ class NewtonResult:
                 if self.floor > 0 else "")
 
 
-def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int = 100) -> NewtonResult:
-    """Safeguarded Newton from ``R``; see the module docstring."""
-    t = cost_terms(data, R)
-    for it in range(1, max_iter + 1):
-        try:
-            w, sd, step_sd = newton_step(data, R, t)
-        except np.linalg.LinAlgError:
-            return NewtonResult(R, t, it, False)
+class _RotationProblem:
+    """J(R) as a :class:`.safeguarded_newton.NewtonProblem`: state R, terms
+    :class:`.cost.CostTerms`, left increments R -> Exp(w) R."""
+
+    def __init__(self, data: PairData, tol: float):
+        self.data, self.tol = data, tol
+
+    def evaluate(self, R):
+        return cost_terms(self.data, R)
+
+    def retract(self, R, w):
+        return expmap(w) @ R
+
+    def step(self, R, t) -> sn.Step:
+        w, sd, step_sd = newton_step(self.data, R, t)
         step = float(np.linalg.norm(w))
-        floor, J_slack = step_floor(data, R) if step >= tol and step_sd < _FLOOR_CHECK else (0.0, 0.0)
+        floor, J_slack = step_floor(self.data, R) if step >= self.tol and step_sd < _FLOOR_CHECK else (0.0, 0.0)
         # A step at the round-off floor, or one whose predicted decrease of J
         # (step_sd^2 / 2) is below J's own round-off, is taken in full, as a
         # trusted one: J cannot judge it, and a line search on it would halve
-        # the step at random (found far from the origin: steps of 1e-3 sd
-        # that never shrank, J's round-off 2e-3 against a decrease of 5e-7).
-        trusted = (step < _TRUST_FRACTION * sd or step_sd <= floor
+        # the step at random (far from the origin: steps of 1e-3 sd that
+        # never shrank, J's round-off 2e-3 against a decrease of 5e-7).
+        trusted = (step < sn.TRUST_FRACTION * sd or step_sd <= floor
                    or 0.5 * step_sd**2 <= FLOOR_FACTOR * J_slack)
-        alpha = min(1.0, _MAX_STEP / step) if step > 0 else 1.0
-        while True:
-            R_new = expmap(alpha * w) @ R
-            t_new = cost_terms(data, R_new)
-            # accept a decrease, or a change at round-off level near the optimum
-            if trusted or t_new.J <= t.J + 1e-13 * abs(t.J):
-                break
-            alpha *= 0.5
-            if alpha * step < 1e-3 * tol:
-                return NewtonResult(R, t, it, False)  # J does not decrease along a step it should resolve
-        R, t = R_new, t_new
-        if step < tol:
-            return NewtonResult(R, t, it, True)
-        if step_sd <= floor:
-            return NewtonResult(R, t, it, True, floor)
-    return NewtonResult(R, t, max_iter, False)
+        # converged after this step: below tol, or at the round-off floor
+        # (then reported: floor > 0)
+        return sn.Step(w, step, trusted, sn.step_cap(step), final=step < self.tol or step_sd <= floor, info=floor)
+
+    def accepted(self, step, alpha) -> None:
+        pass
+
+
+def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int = 100) -> NewtonResult:
+    """Safeguarded Newton (:func:`.safeguarded_newton.minimize`) from ``R``;
+    see the module docstring."""
+    out = sn.minimize(_RotationProblem(data, tol), R, tol=tol, max_iter=max_iter)
+    return NewtonResult(out.x, out.terms, out.iterations, out.converged, out.info if out.converged else 0.0)

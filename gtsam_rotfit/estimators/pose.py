@@ -75,18 +75,11 @@ from ..core.validation import SINGULAR_RTOL, PairData, as_rotation_matrix, check
 from .cost import INFO_RTOL
 from .iteration import check_params
 from .roundoff import STATIONARITY_TOL
+from . import safeguarded_newton as sn
 from .svd import svd_rotation_matrix
 
 __all__ = ["pose_ml"]
 
-# Longest rotation tried in one step (rad), well inside the injectivity
-# radius pi of Exp (see newton._MAX_STEP for the failure this prevents).
-_MAX_STEP = np.pi / 4
-# Below this fraction of the rotation's standard deviation sqrt(tr H^-1) the
-# quadratic model is exact to ~1e-3 relative while the decrease it predicts
-# (< 1e-6 / 2) is below the round-off of J: the full step is taken without
-# asking J to decrease (as newton._TRUST_FRACTION).
-_TRUST_FRACTION = 1e-3
 # At the round-off floor the Newton step stops shrinking before reaching
 # ``tol``; it then counts as converged when it is below STATIONARITY_TOL
 # standard deviations of the estimate (the criterion of the GTSAM fits).
@@ -239,64 +232,80 @@ def _reduced(F: np.ndarray) -> np.ndarray:
     return 0.5 * (S + S.T)
 
 
+class _PoseProblem:
+    """J_red(R) as a :class:`.safeguarded_newton.NewtonProblem`: state R, the
+    terms in the workspace ``ws``, left increments R -> Exp(w) R.
+
+    The step: the exact Hessian (the Gauss-Newton information where it is
+    not positive definite), reused for a chord step after a small full step
+    that contracted well; converged, without taking the step, when it is
+    below ``tol`` or, for an exact Newton step that no longer shrinks, below
+    STATIONARITY_TOL standard deviations (the round-off floor)."""
+
+    def __init__(self, data: PairData, tol: float, ws: _Workspace):
+        self.data, self.tol, self.ws = data, tol, ws
+        self.reuse = False  # whether the previous Hessian serves this iterate (a chord step)
+        self.prev = np.inf
+        self.fresh = self.exact = False
+        self.H_inv, self.sd = None, np.nan
+
+    def evaluate(self, R):
+        return pose_terms(self.data, R, self.ws)
+
+    def retract(self, R, w):
+        return expmap(w) @ R
+
+    def step(self, R, terms) -> sn.Step:
+        ws = self.ws
+        g, G = gradient(ws)
+        self.fresh = fresh = not self.reuse
+        if fresh:
+            H = hessian(terms, ws, G)
+            try:
+                np.linalg.cholesky(H)
+                self.exact = True
+            except np.linalg.LinAlgError:  # far from the optimum: Gauss-Newton information
+                H, self.exact = _reduced(fisher(terms, ws, ws.s)), False
+            with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+                try:
+                    self.H_inv = np.linalg.inv(H)
+                except np.linalg.LinAlgError:
+                    raise np.linalg.LinAlgError("the Hessian is singular") from None
+                self.sd = float(np.sqrt(np.trace(self.H_inv)))  # the rotation's standard deviation (rad)
+        sd = self.sd
+        w = -self.H_inv @ g
+        if not (np.isfinite(w).all() and np.isfinite(sd)):
+            raise np.linalg.LinAlgError("the Hessian is numerically singular")
+        step = float(np.linalg.norm(w))
+        if step < self.tol:
+            return sn.Step(w, step, True, 1.0, stop=True, info="")
+        trusted = step < sn.TRUST_FRACTION * sd
+        # An exact Newton step from this very iterate that no longer shrinks
+        # (quadratic convergence would at least halve it) is round-off.
+        if fresh and self.exact and trusted and step > 0.5 * self.prev and step < STATIONARITY_TOL * sd:
+            return sn.Step(w, step, True, 1.0, stop=True,
+                           info=f"at the round-off floor (remaining step {step:.2g} rad, {step / sd:.2g} sd)")
+        return sn.Step(w, step, trusted, sn.step_cap(step))
+
+    def accepted(self, st: sn.Step, alpha: float) -> None:
+        # the next iterate reuses H only after a small full step that
+        # contracted well (the chord iteration then keeps Newton's pace)
+        step = st.size
+        self.reuse = alpha == 1.0 and self.exact and step <= _REUSE_STEP and step <= 0.1 * self.prev
+        self.prev = step if alpha == 1.0 else np.inf
+
+
 def _newton(data: PairData, R: np.ndarray, tol: float, max_iter: int, ws: _Workspace):
-    """Safeguarded Newton on J_red from R. Returns (R, terms, iterations,
-    converged, note), ws holding the terms at R. Safeguards as
-    :mod:`.newton`: line search on J, the Gauss-Newton
-    information where H is not positive definite, at most _MAX_STEP per
-    step, trusted steps below _TRUST_FRACTION sd.
+    """Safeguarded Newton (:func:`.safeguarded_newton.minimize`) on J_red
+    from R. Returns (R, terms, iterations, converged, note), ws holding the
+    terms at R.
 
     Converged means that the Newton step at the returned R, the distance to
     the stationary point predicted from the exact gradient, is below
     ``tol``: R is returned without that last step (it changes nothing
     measurable), which saves one evaluation."""
-    terms = pose_terms(data, R, ws)
-    reuse = False  # whether the previous Hessian serves this iterate (a chord step)
-    prev = np.inf
-    for it in range(1, max_iter + 1):
-        g, G = gradient(ws)
-        fresh = not reuse
-        if fresh:
-            H = hessian(terms, ws, G)
-            try:
-                np.linalg.cholesky(H)
-                exact = True
-            except np.linalg.LinAlgError:  # far from the optimum: Gauss-Newton information
-                H, exact = _reduced(fisher(terms, ws, ws.s)), False
-            with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-                try:
-                    H_inv = np.linalg.inv(H)
-                except np.linalg.LinAlgError:
-                    return R, terms, it, False, "the Hessian is singular"
-                sd = float(np.sqrt(np.trace(H_inv)))  # the rotation's standard deviation (rad)
-        w = -H_inv @ g
-        if not (np.isfinite(w).all() and np.isfinite(sd)):
-            return R, terms, it, False, "the Hessian is numerically singular"
-        step = float(np.linalg.norm(w))
-        if step < tol:
-            return R, terms, it, True, ""
-        trusted = step < _TRUST_FRACTION * sd
-        # An exact Newton step from this very iterate that no longer shrinks
-        # (quadratic convergence would at least halve it) is round-off.
-        if fresh and exact and trusted and step > 0.5 * prev and step < STATIONARITY_TOL * sd:
-            return R, terms, it, True, f"at the round-off floor (remaining step {step:.2g} rad, {step / sd:.2g} sd)"
-        alpha = min(1.0, _MAX_STEP / step)
-        J_old = terms.J
-        while True:
-            R_new = expmap(alpha * w) @ R
-            terms = pose_terms(data, R_new, ws)
-            # accept a decrease, or a change at round-off level near the optimum
-            if trusted or terms.J <= J_old + 1e-13 * abs(J_old):
-                break
-            alpha *= 0.5
-            if alpha * step < 1e-3 * tol:
-                return R, pose_terms(data, R, ws), it, False, "J does not decrease along the Newton step"
-        R = R_new
-        # the next iterate reuses H only after a small full step that
-        # contracted well (the chord iteration then keeps Newton's pace)
-        reuse = alpha == 1.0 and exact and step <= _REUSE_STEP and step <= 0.1 * prev
-        prev = step if alpha == 1.0 else np.inf
-    return R, terms, max_iter, False, "maximum number of iterations reached"
+    out = sn.minimize(_PoseProblem(data, tol, ws), R, tol=tol, max_iter=max_iter)
+    return out.x, out.terms, out.iterations, out.converged, out.info if out.converged else out.reason
 
 
 def centre_pose_data(data: PairData) -> tuple[PairData, np.ndarray, np.ndarray]:

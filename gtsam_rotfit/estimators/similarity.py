@@ -15,8 +15,8 @@ are O(1) whatever the user's origin and units: Earth-centred coordinates
 
 For given (R, s) the translation is eliminated in closed form and the
 reduced J(R, sigma = log s_n) is minimized by a safeguarded Newton iteration
-in the left increment R -> Exp(w) R, sigma -> sigma + d (as
-:mod:`gtsam_rotfit.estimators.newton` does for a rotation): the exact gradient, the
+in the left increment R -> Exp(w) R, sigma -> sigma + d (the loop of
+:mod:`gtsam_rotfit.estimators.safeguarded_newton`, as for a rotation): the exact gradient, the
 Hessian by forward differences of it (Fisher information where that is not
 positive definite), a backtracking line search. Each step is taken about the
 current rotation (the anchor), so no angle, 180 degrees included, is
@@ -43,6 +43,7 @@ from ..core import linalg as la
 from ..core.alignment import umeyama_alignment
 from .cost import SingularCovarianceError
 from .iteration import check_params
+from . import safeguarded_newton as sn
 from ..core.rotation import expmap
 from .similarity_cost import (
     Normalized,
@@ -61,12 +62,10 @@ from ..core.results import SimilarityBound, SimilarityEstimate
 
 __all__ = ["umeyama_similarity", "similarity_ml", "similarity_ml_from_data", "similarity_kcr_bound"]
 
-# Newton settings (as in _newton, which they mirror for the 4 parameters
-# (w, sigma)): difference step and trust region as fractions of each
-# parameter's standard deviation, largest rotation and log-scale per step.
+# Newton settings for the 4 parameters (w, sigma): the difference step as a
+# fraction of each parameter's standard deviation, the largest log-scale per
+# step (the rotation's: safeguarded_newton.QUARTER_TURN).
 _FD_STEP = 1e-4
-_TRUST_FRACTION = 1e-3
-_MAX_ROTATION = np.pi / 4
 _MAX_LOG_SCALE = 1.0
 
 
@@ -104,33 +103,40 @@ def _newton_step(P, R, sigma, T):
     return step, F4
 
 
-def _newton(P, R, sigma, tol, max_iter):
-    """Returns (R, sigma, terms, iterations, converged). Convergence: the
-    full Newton step below ``tol`` (rad and log-scale)."""
-    T = terms(P, R, sigma)
-    for it in range(1, max_iter + 1):
-        try:
-            step, F4 = _newton_step(P, R, sigma, T)
-        except np.linalg.LinAlgError:
-            return R, sigma, T, it, False
+class _SimilarityProblem:
+    """J(R, sigma) with t eliminated as a
+    :class:`.safeguarded_newton.NewtonProblem`: state (R, sigma), terms
+    :func:`.similarity_cost.terms`; trusted below TRUST_FRACTION standard
+    deviations (sqrt(step^T F4 step)); converged after a step whose largest
+    component (rad and log-scale) is below ``tol``."""
+
+    def __init__(self, P, tol: float):
+        self.P, self.tol = P, tol
+
+    def evaluate(self, x):
+        return terms(self.P, *x)
+
+    def retract(self, x, v):
+        return _move(x[0], x[1], v)
+
+    def step(self, x, T) -> sn.Step:
+        step, F4 = _newton_step(self.P, x[0], x[1], T)
         size = float(np.abs(step).max())
-        # within a small fraction of the standard deviation J cannot resolve
-        # the decrease in floating point: take the step (as _newton)
-        trusted = float(np.sqrt(max(step @ F4 @ step, 0.0))) < _TRUST_FRACTION
+        trusted = float(np.sqrt(max(step @ F4 @ step, 0.0))) < sn.TRUST_FRACTION
         nw, ns = float(np.linalg.norm(step[:3])), abs(float(step[3]))
-        alpha = min(1.0, _MAX_ROTATION / nw if nw > 0 else 1.0, _MAX_LOG_SCALE / ns if ns > 0 else 1.0)
-        while True:
-            R_new, sigma_new = _move(R, sigma, alpha * step)
-            T_new = terms(P, R_new, sigma_new)
-            if trusted or T_new.J <= T.J + 1e-13 * abs(T.J):
-                break
-            alpha *= 0.5
-            if alpha * size < 1e-3 * tol:
-                return R, sigma, T, it, False
-        R, sigma, T = R_new, sigma_new, T_new
-        if size < tol:
-            return R, sigma, T, it, True
-    return R, sigma, T, max_iter, False
+        alpha = min(sn.step_cap(nw), sn.step_cap(ns, _MAX_LOG_SCALE))
+        return sn.Step(step, size, trusted, alpha, final=size < self.tol)
+
+    def accepted(self, step, alpha) -> None:
+        pass
+
+
+def _newton(P, R, sigma, tol, max_iter):
+    """Returns (R, sigma, terms, iterations, converged) of the safeguarded
+    Newton (:func:`.safeguarded_newton.minimize`) from (R, sigma).
+    Convergence: the full Newton step below ``tol`` (rad and log-scale)."""
+    out = sn.minimize(_SimilarityProblem(P, tol), (R, sigma), tol=tol, max_iter=max_iter)
+    return out.x[0], out.x[1], out.terms, out.iterations, out.converged
 
 
 # --------------------------------------------------------------- Umeyama
