@@ -34,7 +34,7 @@ from .cost import (
     information_left,
 )
 from .roundoff import FLOOR_FACTOR, step_floor
-from . import safeguarded_newton as sn
+from . import safeguarded_newton as newton_loop
 
 # Difference step, as a fraction of the rotation's standard deviation
 # sqrt(tr F^-1): truncation error ~(h/sd)^2, round-off ~eps / (h/sd), both
@@ -146,7 +146,7 @@ class NewtonResult:
                 if self.floor > 0 else "")
 
 
-class _RotationProblem:
+class _RotationNewton:
     """J(R) as a :class:`.safeguarded_newton.NewtonProblem`: state R, terms
     :class:`.cost.CostTerms`, left increments R -> Exp(w) R."""
 
@@ -159,7 +159,7 @@ class _RotationProblem:
     def retract(self, R, w):
         return expmap(w) @ R
 
-    def step(self, R, t) -> sn.Step:
+    def step(self, R, t) -> newton_loop.Step:
         w, sd, step_sd = newton_step(self.data, R, t)
         step = float(np.linalg.norm(w))
         floor, J_slack = step_floor(self.data, R) if step >= self.tol and step_sd < _FLOOR_CHECK else (0.0, 0.0)
@@ -168,11 +168,12 @@ class _RotationProblem:
         # trusted one: J cannot judge it, and a line search on it would halve
         # the step at random (far from the origin: steps of 1e-3 sd that
         # never shrank, J's round-off 2e-3 against a decrease of 5e-7).
-        trusted = (step < sn.TRUST_FRACTION * sd or step_sd <= floor
+        trusted = (step < newton_loop.TRUST_FRACTION * sd or step_sd <= floor
                    or 0.5 * step_sd**2 <= FLOOR_FACTOR * J_slack)
         # converged after this step: below tol, or at the round-off floor
         # (then reported: floor > 0)
-        return sn.Step(w, step, trusted, sn.step_cap(step), final=step < self.tol or step_sd <= floor, info=floor)
+        return newton_loop.Step(w, step, trusted, newton_loop.step_cap(step), final=step < self.tol or step_sd <= floor,
+                                info=floor)
 
     def accepted(self, step, alpha) -> None:
         pass
@@ -181,5 +182,5 @@ class _RotationProblem:
 def minimize(data: PairData, R: np.ndarray, *, tol: float = 1e-12, max_iter: int = 100) -> NewtonResult:
     """Safeguarded Newton (:func:`.safeguarded_newton.minimize`) from ``R``;
     see the module docstring."""
-    out = sn.minimize(_RotationProblem(data, tol), R, tol=tol, max_iter=max_iter)
+    out = newton_loop.minimize(_RotationNewton(data, tol), R, tol=tol, max_iter=max_iter)
     return NewtonResult(out.x, out.terms, out.iterations, out.converged, out.info if out.converged else 0.0)

@@ -75,7 +75,7 @@ from ..core.validation import SINGULAR_RTOL, PairData, as_rotation_matrix, check
 from .cost import INFO_RTOL
 from .iteration import check_params
 from .roundoff import STATIONARITY_TOL
-from . import safeguarded_newton as sn
+from . import safeguarded_newton as newton_loop
 from .svd import svd_rotation_matrix
 
 __all__ = ["pose_ml"]
@@ -232,7 +232,7 @@ def _reduced(F: np.ndarray) -> np.ndarray:
     return 0.5 * (S + S.T)
 
 
-class _PoseProblem:
+class _PoseNewton:
     """J_red(R) as a :class:`.safeguarded_newton.NewtonProblem`: state R, the
     terms in the workspace ``ws``, left increments R -> Exp(w) R.
 
@@ -255,7 +255,7 @@ class _PoseProblem:
     def retract(self, R, w):
         return expmap(w) @ R
 
-    def step(self, R, terms) -> sn.Step:
+    def step(self, R, terms) -> newton_loop.Step:
         ws = self.ws
         g, G = gradient(ws)
         self.fresh = fresh = not self.reuse
@@ -278,16 +278,16 @@ class _PoseProblem:
             raise np.linalg.LinAlgError("the Hessian is numerically singular")
         step = float(np.linalg.norm(w))
         if step < self.tol:
-            return sn.Step(w, step, True, 1.0, stop=True, info="")
-        trusted = step < sn.TRUST_FRACTION * sd
+            return newton_loop.Step(w, step, True, 1.0, stop=True, info="")
+        trusted = step < newton_loop.TRUST_FRACTION * sd
         # An exact Newton step from this very iterate that no longer shrinks
         # (quadratic convergence would at least halve it) is round-off.
         if fresh and self.exact and trusted and step > 0.5 * self.prev and step < STATIONARITY_TOL * sd:
-            return sn.Step(w, step, True, 1.0, stop=True,
+            return newton_loop.Step(w, step, True, 1.0, stop=True,
                            info=f"at the round-off floor (remaining step {step:.2g} rad, {step / sd:.2g} sd)")
-        return sn.Step(w, step, trusted, sn.step_cap(step))
+        return newton_loop.Step(w, step, trusted, newton_loop.step_cap(step))
 
-    def accepted(self, st: sn.Step, alpha: float) -> None:
+    def accepted(self, st: newton_loop.Step, alpha: float) -> None:
         # the next iterate reuses H only after a small full step that
         # contracted well (the chord iteration then keeps Newton's pace)
         step = st.size
@@ -304,7 +304,7 @@ def _newton(data: PairData, R: np.ndarray, tol: float, max_iter: int, ws: _Works
     the stationary point predicted from the exact gradient, is below
     ``tol``: R is returned without that last step (it changes nothing
     measurable), which saves one evaluation."""
-    out = sn.minimize(_PoseProblem(data, tol, ws), R, tol=tol, max_iter=max_iter)
+    out = newton_loop.minimize(_PoseNewton(data, tol, ws), R, tol=tol, max_iter=max_iter)
     return out.x, out.terms, out.iterations, out.converged, out.info if out.converged else out.reason
 
 

@@ -28,7 +28,8 @@ from ..core import linalg as la
 from ..core.validation import PairData
 from .cost import DENSE_INFO_RTOL, FACTOR_INFO_RTOL, far_from_origin
 
-__all__ = ["FLOOR_FACTOR", "STATIONARITY_TOL", "roundoff_floor", "residual_roundoff_bound", "step_floor", "step_floor_from"]
+__all__ = ["FLOOR_FACTOR", "STATIONARITY_TOL", "roundoff_floor",
+           "residual_roundoff_bound", "step_floor", "step_floor_from"]
 
 # The floor is an RMS value; the step's round-off is a sum of many terms, so
 # nearly Gaussian: 10 RMS is never exceeded in practice (and covers the unit

@@ -43,7 +43,7 @@ from ..core import linalg as la
 from ..core.alignment import umeyama_alignment
 from .cost import SingularCovarianceError
 from .iteration import check_params
-from . import safeguarded_newton as sn
+from . import safeguarded_newton as newton_loop
 from ..core.rotation import expmap
 from .similarity_cost import (
     Normalized,
@@ -103,7 +103,7 @@ def _newton_step(P, R, sigma, T):
     return step, F4
 
 
-class _SimilarityProblem:
+class _SimilarityNewton:
     """J(R, sigma) with t eliminated as a
     :class:`.safeguarded_newton.NewtonProblem`: state (R, sigma), terms
     :func:`.similarity_cost.terms`; trusted below TRUST_FRACTION standard
@@ -119,13 +119,13 @@ class _SimilarityProblem:
     def retract(self, x, v):
         return _move(x[0], x[1], v)
 
-    def step(self, x, T) -> sn.Step:
+    def step(self, x, T) -> newton_loop.Step:
         step, F4 = _newton_step(self.P, x[0], x[1], T)
         size = float(np.abs(step).max())
-        trusted = float(np.sqrt(max(step @ F4 @ step, 0.0))) < sn.TRUST_FRACTION
+        trusted = float(np.sqrt(max(step @ F4 @ step, 0.0))) < newton_loop.TRUST_FRACTION
         nw, ns = float(np.linalg.norm(step[:3])), abs(float(step[3]))
-        alpha = min(sn.step_cap(nw), sn.step_cap(ns, _MAX_LOG_SCALE))
-        return sn.Step(step, size, trusted, alpha, final=size < self.tol)
+        alpha = min(newton_loop.step_cap(nw), newton_loop.step_cap(ns, _MAX_LOG_SCALE))
+        return newton_loop.Step(step, size, trusted, alpha, final=size < self.tol)
 
     def accepted(self, step, alpha) -> None:
         pass
@@ -135,7 +135,7 @@ def _newton(P, R, sigma, tol, max_iter):
     """Returns (R, sigma, terms, iterations, converged) of the safeguarded
     Newton (:func:`.safeguarded_newton.minimize`) from (R, sigma).
     Convergence: the full Newton step below ``tol`` (rad and log-scale)."""
-    out = sn.minimize(_SimilarityProblem(P, tol), (R, sigma), tol=tol, max_iter=max_iter)
+    out = newton_loop.minimize(_SimilarityNewton(P, tol), (R, sigma), tol=tol, max_iter=max_iter)
     return out.x[0], out.x[1], out.terms, out.iterations, out.converged
 
 
