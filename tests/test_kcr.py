@@ -17,7 +17,7 @@ from gtsam_rotfit.estimators.quaternion_form import anchor, moment, weights
 from gtsam_rotfit.core.rotation import matrix_to_quat
 from gtsam_rotfit.core.validation import validate_pairs
 
-from helpers import make_problem, random_rotation, rotation_about, sample
+from helpers import make_problem, rotation_about, sample
 
 
 def _dq(q_true, R_hat):

@@ -19,7 +19,7 @@ from gtsam_rotfit.odometry.metrics import (
     rotation_angle_deg,
     umeyama_alignment,
 )
-from gtsam_rotfit.odometry.sequence import SequenceError, StereoSequence, open_sequence
+from gtsam_rotfit.odometry.sequence import SequenceError, open_sequence
 from gtsam_rotfit.odometry.trajectory import (
     TrajectoryError,
     check_length,

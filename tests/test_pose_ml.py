@@ -18,7 +18,6 @@ Tolerances:
 
 from __future__ import annotations
 
-import warnings
 
 import gtsam
 import numpy as np

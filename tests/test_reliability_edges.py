@@ -14,7 +14,6 @@ import warnings
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 import gtsam_rotfit as gr
 

@@ -9,7 +9,6 @@ converted to float64 beforehand.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import subprocess
 import sys
@@ -21,7 +20,7 @@ import pytest
 
 import gtsam_rotfit as gr
 
-from reliability_helpers import make_hard_problem, random_spd
+from reliability_helpers import make_hard_problem
 
 
 def _estimators():

@@ -11,7 +11,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import gtsam_rotfit as gr
 from gtsam_rotfit.core import linalg as la
 from gtsam_rotfit.core import covariance_checks as cc
 from gtsam_rotfit.core import validation as v

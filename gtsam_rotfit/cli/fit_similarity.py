@@ -43,7 +43,7 @@ def _estimate(method: str, data, args):
     if method == "umeyama":
         return umeyama_similarity(*data)
     if method == "gtsam-lm":
-        from ..factors.similarity import fit_similarity
+        from ..factors.fit_similarity import fit_similarity
 
         return fit_similarity(*data)
     from .fit_parser import DEFAULT_MAX_ITER, DEFAULT_TOL

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
+from ..core.rotation import invert_rigid
 from ..stereo import StereoRig
 from ..stereo.noise_level import estimate_noise_level
 from . import frontend as fe
@@ -142,13 +143,6 @@ class _Ref:
     points: np.ndarray   # (M, 3)
     cov: np.ndarray      # (M, 3, 3)
     sigma: float = float("nan")
-
-
-def _invert(T):
-    Ti = np.eye(4)
-    Ti[:3, :3] = T[:3, :3].T
-    Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return Ti
 
 
 class _Engine:
@@ -444,7 +438,7 @@ def _smoothed_poses(f2f, window, carried):
             prev, vel = carried[k]
             poses[k] = poses[prev] @ vel
     # re-anchor at the first frame (the back-end holds its first pose)
-    return np.einsum("ij,fjk->fik", _invert(poses[0]), poses)
+    return np.einsum("ij,fjk->fik", invert_rigid(poses[0]), poses)
 
 
 def _run_sigma(cfg, residuals) -> float:
