@@ -2,7 +2,7 @@
 
 Every test runs twice: with validate_pairs' numpy tests, and with its
 compiled pass (core/_fastcheck.c; skipped where it is not installed);
-tests/test_validation_fused.py compares the two."""
+tests/core/test_validation_compiled.py compares the two."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Numerical hygiene (issue 6): float32 and integer inputs are accepted and
+"""Numerical hygiene: float32 and integer inputs are accepted and
 computed in float64; input arrays are never modified (also read-only,
 non-contiguous and broadcast ones); results are deterministic for a seed.
 
@@ -9,7 +9,6 @@ converted to float64 beforehand.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import subprocess
 import sys
@@ -21,7 +20,7 @@ import pytest
 
 import gtsam_rotfit as gr
 
-from helpers import make_hard_problem, random_spd
+from helpers import make_hard_problem
 
 
 def _estimators():

@@ -1,4 +1,4 @@
-"""The numpy exact-ML pose estimator (issue 12) against independent solves.
+"""The numpy exact-ML pose estimator against independent solves.
 
 Tolerances:
 - vs the independent ML solve (scipy least squares over the pose and all N
@@ -18,7 +18,6 @@ Tolerances:
 
 from __future__ import annotations
 
-import warnings
 
 import gtsam
 import numpy as np

@@ -15,7 +15,8 @@ not a tautology.
   (``ml_points``, ``ml_points_pose``, ``ml_eliminated``), round-off floors;
 - :mod:`.similarity`: similarity data (``make_similarity``, a geodetic
   network) and the similarity ML reference;
-- :mod:`.scene`: the factor tests' stereo-like ``Scene`` and outliers.
+- :mod:`.scene`: the factor tests' stereo-like ``Scene`` and outliers;
+- :mod:`.kitti`: the optional real KITTI snippets (``kitti_sequence``).
 """
 
 from .hard_problems import (
@@ -37,6 +38,7 @@ from .hard_problems import (
     stationarity_floor,
     summed_covariance,
 )
+from .kitti import KITTI_DIR_VARIABLE, KITTI_HOWTO, kitti_sequence
 from .problems import angle_between, make_problem, ml_reference, random_rotation, ray_covariances, rotation_about, sample
 from .scene import DEPTH_RATIO, Scene, stereo_covariances, with_outliers
 from .similarity import geodetic_network, make_similarity, random_covariances, similarity_reference
@@ -44,6 +46,8 @@ from .similarity import geodetic_network, make_similarity, random_covariances, s
 __all__ = [
     "DEPTH_RATIO",
     "EPS",
+    "KITTI_DIR_VARIABLE",
+    "KITTI_HOWTO",
     "Scene",
     "angle_between",
     "cost_independent",
@@ -52,6 +56,7 @@ __all__ = [
     "fisher_independent",
     "full_covs",
     "geodetic_network",
+    "kitti_sequence",
     "make_hard_problem",
     "make_problem",
     "make_similarity",
