@@ -6,7 +6,7 @@ Reproduce (from the repository root, package importable):
     python benchmarks/bench_batch.py --batches 100 1000 --sizes 10 --loop 300
 
 For each (B, N) and estimator (fns, renormalization, svd_rotation,
-kcr_bound) it times one batched call on B problems (validation, start,
+kcr_bound, pose_ml) it times one batched call on B problems (validation, start,
 iteration, checks and covariance included, as a user calls it) and a
 Python loop of single calls. The loop's cost per problem does not depend on
 B, so it is timed on the first min(B, --loop) problems and scaled to B
@@ -61,7 +61,7 @@ def main(argv=None):
     warnings.simplefilter("ignore", gr.ConvergenceWarning)
     rng = np.random.default_rng(args.seed)
     methods = [("fns", gr.fns), ("renormalization", gr.renormalization), ("svd_rotation", gr.svd_rotation),
-               ("kcr_bound", gr.kcr_bound)]
+               ("kcr_bound", gr.kcr_bound), ("pose_ml", gr.pose_ml)]
     print(f"{'B':>6} {'N':>4} {'method':>16} {'batched ms':>11} {'us/problem':>11} {'loop us/problem':>16} "
           f"{'looped on':>9} {'ratio':>7}")
     verdicts = []

@@ -1,6 +1,7 @@
-"""The result of a batched rotation estimator: :class:`RotationBatch`, B
-problems' estimates in stacked fields, whose row b is the
-:class:`~.results.RotationEstimate` of problem b."""
+"""The results of the batched estimators: :class:`RotationBatch` and
+:class:`PoseBatch`, B problems' estimates in stacked fields, whose row b is
+the :class:`~.results.RotationEstimate` (:class:`~.results.PoseEstimate`)
+of problem b."""
 
 from __future__ import annotations
 
@@ -8,9 +9,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .results import RotationEstimate, frozen_array
+from .results import PoseEstimate, RotationEstimate, frozen_array
 
-__all__ = ["RotationBatch", "matrices_to_quats"]
+__all__ = ["RotationBatch", "PoseBatch", "matrices_to_quats"]
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,72 @@ class RotationBatch:
         return RotationEstimate(R=self.R[b], q=self.q[b], cost=self.cost[b], iterations=self.iterations[b],
                                 converged=self.converged[b], method=self.method, covariance=C,
                                 message=self.message[b])
+
+    def __iter__(self):
+        return (self[b] for b in range(len(self)))
+
+
+@dataclass(frozen=True)
+class PoseBatch:
+    """Estimated rigid motions of B independent problems, r'_b = R_b r_b + t_b.
+
+    Attributes
+    ----------
+    R : ndarray, shape (B, 3, 3)
+        Rotation matrices (NaN for a failed problem).
+    t : ndarray, shape (B, 3)
+        Translations, in the units of the points (NaN for a failed problem).
+    cost : ndarray, shape (B,)
+        The minimized cost J of each problem (as :class:`PoseEstimate`).
+    iterations : ndarray of int, shape (B,)
+    converged : ndarray of bool, shape (B,)
+        False for a problem that did not converge and for a failed one.
+    method : str
+    covariance : ndarray, shape (B, 6, 6)
+        Per problem the covariance in GTSAM's Pose3 tangent (omega, v), NaN
+        where the single-problem estimator gives none.
+    message : tuple of str, length B
+    failed : ndarray of bool, shape (B,)
+        Problems that could not be solved (all points of one side on one
+        line, a pair whose summed covariance is singular at the estimate);
+        their message says why.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    cost: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    method: str
+    covariance: np.ndarray
+    message: tuple
+    failed: np.ndarray
+
+    def __post_init__(self):
+        for name in ("R", "t", "cost", "covariance"):
+            object.__setattr__(self, name, frozen_array(getattr(self, name)))
+        object.__setattr__(self, "iterations", frozen_array(self.iterations, dtype=int))
+        object.__setattr__(self, "converged", frozen_array(self.converged, dtype=bool))
+        object.__setattr__(self, "failed", frozen_array(self.failed, dtype=bool))
+        object.__setattr__(self, "message", tuple(str(m) for m in self.message))
+
+    def __len__(self) -> int:
+        return self.R.shape[0]
+
+    @property
+    def q(self) -> np.ndarray:
+        """Unit quaternions (B, 4) of R, scalar first, q0 >= 0."""
+        return matrices_to_quats(self.R)
+
+    def __getitem__(self, b) -> PoseEstimate:
+        """Problem b's estimate as a :class:`PoseEstimate` (its covariance
+        None where NaN here); raises ValueError for a failed problem."""
+        b = range(len(self))[b]
+        if self.failed[b]:
+            raise ValueError(f"Expected a solved problem, got problem {b}, which failed: {self.message[b]}")
+        C = None if np.isnan(self.covariance[b]).any() else self.covariance[b]
+        return PoseEstimate(R=self.R[b], t=self.t[b], cost=self.cost[b], iterations=self.iterations[b],
+                            converged=self.converged[b], method=self.method, covariance=C, message=self.message[b])
 
     def __iter__(self):
         return (self[b] for b in range(len(self)))

@@ -27,7 +27,7 @@ try:  # the optional compiled pass (as .validation)
 except ImportError:  # pragma: no cover - depends on the install
     _fastcheck = None
 
-__all__ = ["BatchData", "validate_batch", "batch_points", "group_by_size", "problem_error"]
+__all__ = ["BatchData", "validate_batch", "batch_points", "group_by_size", "problem_error", "collinearity_screen"]
 
 
 @dataclass(frozen=True)
@@ -109,8 +109,9 @@ def _one(a: np.ndarray, b: int) -> np.ndarray:
 _SCREEN = 3e-10
 
 
-def _screen_ok(G: np.ndarray) -> np.ndarray:
-    """(B,) whether each (3, 3) scatter passes check_not_collinear's screen."""
+def collinearity_screen(G: np.ndarray) -> np.ndarray:
+    """(B,) whether each (3, 3) scatter passes check_not_collinear's screen
+    (the others need the exact test)."""
     tr = G[:, 0, 0] + G[:, 1, 1] + G[:, 2, 2]
     ok = (tr > 1e-200) & (tr < 1e200)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -128,7 +129,7 @@ def check_batch_geometry(r: np.ndarray, rp: np.ndarray) -> dict:
     def scatter(x):
         return np.matmul(x.transpose(1, 0, 2), x.transpose(1, 2, 0))
 
-    ok = _screen_ok(scatter(r)) & _screen_ok(scatter(rp))
+    ok = collinearity_screen(scatter(r)) & collinearity_screen(scatter(rp))
     for b in np.flatnonzero(~ok):
         try:
             check_sides_not_collinear(np.ascontiguousarray(r[:, b]), np.ascontiguousarray(rp[:, b]))

@@ -25,6 +25,7 @@
 :mod:`.batch`               many problems at once: the estimators above on
                             stacks (B, N, 3), one RotationBatch
 :mod:`.batch_kernels`       their batched plain iterations and final checks
+:mod:`.pose_batch`          :func:`pose_ml` on stacks, one PoseBatch
 ==========================  ==================================================
 
 The modules are imported by name (``from gtsam_rotfit.estimators import fns``

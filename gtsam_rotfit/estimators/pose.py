@@ -83,13 +83,7 @@ __all__ = ["pose_ml"]
 # At the round-off floor the Newton step stops shrinking before reaching
 # ``tol``; it then counts as converged when it is below STATIONARITY_TOL
 # standard deviations of the estimate (the criterion of the GTSAM fits).
-# Full-Newton phase: the exact Hessian is recomputed while the last step
-# exceeded this (rad). Below it the Hessian of the previous iterate is reused
-# (a chord step): H changes by O(|w|) relative per step of w (the geometry
-# varies on the scale of a radian), so the chord iteration contracts by
-# ~|w| < 1e-3 per step -- as fast as Newton's quadratic rate there, at half
-# the cost of an iteration.
-_REUSE_STEP = 1e-3
+_REUSE_STEP = newton_loop.CHORD_STEP  # full Newton steps while the last one exceeded it, then chord steps
 
 _FULL = la.FULL_INDEX
 
@@ -401,9 +395,9 @@ def pose_ml(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-10, max
 
     Parameters
     ----------
-    r, r_prime : array-like, shape (N, 3)
+    r, r_prime : array-like, shape (N, 3), or (B, N, 3) for B problems at once (a PoseBatch)
         Points before and after the motion, N >= 3, not all on one line.
-    cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
+    cov, cov_prime : array-like, shape (N, 3, 3), (B, N, 3, 3) or (3, 3)
         Covariances of r and r' (absolute units; one side may be zero).
     initial : None, 'svd', 'fns', rotation or pose, optional
         Start of the rotation. Default (None, 'svd'): the SVD estimate on the
@@ -439,10 +433,20 @@ def pose_ml(r, r_prime, cov, cov_prime, *, initial=None, tol: float = 1e-10, max
     ConvergenceWarning
         If the iteration did not reach a stationary point.
     """
-    data = validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False)
     check_params(tol, max_iter)
+    if np.ndim(r) == 3:  # B problems at once: a PoseBatch (estimators.pose_batch)
+        from .pose_batch import pose_ml_batch
+        return pose_ml_batch(r, r_prime, cov, cov_prime, initial=initial, tol=tol, max_iter=max_iter,
+                             single=pose_ml_from_data)
+    return pose_ml_from_data(validate_pairs(r, r_prime, cov, cov_prime, check_geometry=False), initial, tol, max_iter,
+                             check_geometry=True)
+
+
+def pose_ml_from_data(data: PairData, initial, tol: float, max_iter: int, check_geometry: bool = False):
+    """:func:`pose_ml` on validated pairs (its collinearity test with ``check_geometry``)."""
     centred, c, cp = centre_pose_data(data)
-    check_sides_not_collinear(centred.r, centred.rp, centred=True)
+    if check_geometry:
+        check_sides_not_collinear(centred.r, centred.rp, centred=True)
     R0, how = _initial_rotation(centred, initial)
     try:
         return _solve(centred, c, cp, R0, how, tol, max_iter)

@@ -37,10 +37,17 @@ from typing import Any, Protocol
 
 import numpy as np
 
-__all__ = ["QUARTER_TURN", "TRUST_FRACTION", "step_cap", "Step", "NewtonProblem", "Outcome", "minimize"]
+__all__ = ["QUARTER_TURN", "TRUST_FRACTION", "CHORD_STEP", "step_cap", "Step", "NewtonProblem", "Outcome", "minimize"]
 
 QUARTER_TURN = np.pi / 4
 TRUST_FRACTION = 1e-3
+#: A problem may reuse the previous iterate's Hessian (a chord step) once
+#: the last full step was below this (rad): H changes by O(|w|) relative per
+#: step of w (the geometry varies on the scale of a radian), so the chord
+#: iteration contracts by ~|w| < 1e-3 per step -- as fast as Newton's
+#: quadratic rate there, at half the cost of an iteration (the pose problem's
+#: choice, :mod:`.pose` and its batched twin).
+CHORD_STEP = 1e-3
 
 
 def step_cap(size: float, limit: float = QUARTER_TURN) -> float:
