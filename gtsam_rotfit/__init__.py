@@ -72,7 +72,8 @@ from importlib import metadata as _metadata
 from . import _moved  # the old module paths (gtsam_rotfit.fit, ...) as deprecated aliases
 from . import stereo
 from .core.exceptions import ConvergenceWarning, DegenerateGeometryError, RotfitError
-from .core.results import KCRBound, PoseEstimate, RotationEstimate
+from .core.results import KCRBound, PoseEstimate, RobustDiagnostics, RotationEstimate
+from .estimators.consensus import RansacParams
 from .estimators.fns import fns
 from .estimators.kcr import kcr_bound
 from .estimators.pose import pose_ml
@@ -149,6 +150,8 @@ __all__ = [
     "fit_pose",
     "PoseEstimate",
     "GncTlsParams",
+    "RansacParams",
+    "RobustDiagnostics",
     # --- similarity (issue 13) ---
     "umeyama_similarity",
     "similarity_ml",

@@ -203,7 +203,7 @@ def test_fit_similarity_robust_kernel():
 def test_fit_similarity_bad_input():
     d = make_similarity(np.random.default_rng(44), n=6)
     with pytest.raises(ValueError, match="Expected `robust`"):
-        gr.fit_similarity(d["r"], d["rp"], d["V"], d["Vp"], robust="ransac")
+        gr.fit_similarity(d["r"], d["rp"], d["V"], d["Vp"], robust="lmeds")
     with pytest.raises(ValueError, match="Expected a gtsam.Similarity3 or a 4x4"):
         gr.fit_similarity(d["r"], d["rp"], d["V"], d["Vp"], initial=np.eye(3))
     with pytest.raises(gr.DegenerateGeometryError, match="coincide"):

@@ -10,7 +10,7 @@ import numpy as np
 
 from .rotation import logmap, matrix_to_quat
 
-__all__ = ["RotationEstimate", "PoseEstimate", "KCRBound", "SimilarityEstimate", "SimilarityBound"]
+__all__ = ["RotationEstimate", "PoseEstimate", "KCRBound", "SimilarityEstimate", "SimilarityBound", "RobustDiagnostics"]
 
 
 def frozen_array(a, dtype=float):
@@ -64,6 +64,9 @@ class RotationEstimate:
         Human-readable detail (e.g. which safeguard was used, why it stopped).
     inliers : ndarray of bool, shape (N,), or None
         For robust estimators: which pairs were judged inliers.
+    diagnostics : RobustDiagnostics or None
+        For the consensus options (``robust="ransac"``, ``"gnc-tls"``): the
+        support, the second consensus and the tests behind ``converged``.
     """
 
     R: np.ndarray
@@ -75,6 +78,7 @@ class RotationEstimate:
     covariance: np.ndarray | None = None
     message: str = ""
     inliers: np.ndarray | None = field(default=None)
+    diagnostics: "RobustDiagnostics | None" = None
 
     def __post_init__(self):
         freeze_estimate(self, R=self.R, q=self.q)
@@ -130,6 +134,9 @@ class PoseEstimate:
         Human-readable detail.
     inliers : ndarray of bool, shape (N,), or None
         For robust estimation: which pairs were judged inliers.
+    diagnostics : RobustDiagnostics or None
+        For the consensus options (``robust="ransac"``, ``"gnc-tls"``): the
+        support, the second consensus and the tests behind ``converged``.
     """
 
     R: np.ndarray
@@ -141,6 +148,7 @@ class PoseEstimate:
     covariance: np.ndarray | None = None
     message: str = ""
     inliers: np.ndarray | None = field(default=None)
+    diagnostics: "RobustDiagnostics | None" = None
 
     def __post_init__(self):
         freeze_estimate(self, R=self.R, t=np.reshape(self.t, 3))
@@ -238,6 +246,9 @@ class SimilarityEstimate:
         Human-readable detail.
     inliers : ndarray of bool, shape (N,), or None
         For robust estimation: which pairs were judged inliers.
+    diagnostics : RobustDiagnostics or None
+        For the consensus options (``robust="ransac"``, ``"gnc-tls"``): the
+        support, the second consensus and the tests behind ``converged``.
     """
 
     R: np.ndarray
@@ -250,6 +261,7 @@ class SimilarityEstimate:
     covariance: np.ndarray | None = None
     message: str = ""
     inliers: np.ndarray | None = field(default=None)
+    diagnostics: "RobustDiagnostics | None" = None
 
     def __post_init__(self):
         freeze_estimate(self, R=self.R, t=np.reshape(self.t, 3))
@@ -316,3 +328,75 @@ class SimilarityBound:
     rms_angle: float
     rms_log_scale: float
     translation_covariance: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class RobustDiagnostics:
+    """Why a consensus fit is (or is not) trusted.
+
+    Attributes
+    ----------
+    option : str
+        ``"ransac"`` or ``"gnc-tls"``.
+    pairs : int
+        N, the pairs given.
+    support : int
+        The inliers of the result.
+    min_support : int
+        The least support whose chi-square test can reject a chance
+        consensus (fewer: ``converged=False``).
+    threshold : float
+        c^2, the inlier bound on the squared Mahalanobis distance.
+    hypotheses : int
+        Minimal-sample hypotheses drawn (both searches).
+    rounds : int
+        ML fits on the consensus before its inlier set was stable.
+    stable : bool
+        The final ML fit classifies exactly the pairs it was fitted on.
+    kept_chi2 : float
+        2J over the inliers at the result.
+    kept_range : (float, float)
+        Its range under the model (nan, nan when there are too few dof).
+    second_support : int
+        Support of the best consensus disjoint from the result's inliers
+        (0 when none was found).
+    second_inliers : ndarray of bool, shape (N,), or None
+    second_angle : float
+        Rotation angle between the second consensus' model and the result (deg).
+    start : str
+        Where the reported fit came from (e.g. ``"consensus"``, ``"gnc-tls
+        from the consensus"``).
+    reasons : tuple of str
+        The failed tests; empty when the result is trusted.
+    failed : tuple of str
+        Their keys, one per reason: ``"support"``, ``"second"`` (a second
+        consensus), ``"chi2"`` (the kept pairs' chi-square), ``"unstable"``,
+        ``"gnc"`` (GNC did not settle), ``"stationary"`` (the final LM).
+    """
+
+    option: str
+    pairs: int
+    support: int
+    min_support: int
+    threshold: float
+    hypotheses: int
+    rounds: int
+    stable: bool
+    kept_chi2: float
+    kept_range: tuple
+    second_support: int = 0
+    second_inliers: np.ndarray | None = None
+    second_angle: float = float("nan")
+    start: str = "consensus"
+    reasons: tuple = ()
+    failed: tuple = ()
+
+    @property
+    def share(self) -> float:
+        """support / pairs."""
+        return self.support / self.pairs if self.pairs else float("nan")
+
+    @property
+    def second_share(self) -> float:
+        """second_support / pairs."""
+        return self.second_support / self.pairs if self.pairs else float("nan")

@@ -11,6 +11,10 @@
 :mod:`.fit`                 :func:`fit_rotation`, :func:`fit_pose`: LM with
                             Marginals covariances
 :mod:`.robust`              GNC-TLS (:class:`GncTlsParams`)
+:mod:`.robust_fit`          the consensus options (``robust="ransac"``,
+                            :class:`RansacParams`; GNC-TLS from the
+                            consensus) and the tests behind their
+                            ``converged``
 :mod:`.similarity`          :class:`SimilarityPointSetFactor`,
                             :class:`SimilarityPointSetBetweenFactor` (and
                             one-pair versions) on Similarity3 keys,
@@ -23,6 +27,7 @@
 from .fit import fit_pose, fit_rotation
 from .pose import PointPairBetweenFactor, PointSetBetweenFactor, PosePointPairFactor, PosePointSetFactor
 from .robust import GncTlsParams
+from .robust_fit import RansacParams
 from .rotation import PointPairFactor, PointSetFactor
 from .similarity import (
     SimilarityPointPairBetweenFactor,
@@ -42,6 +47,7 @@ __all__ = [
     "fit_rotation",
     "fit_pose",
     "GncTlsParams",
+    "RansacParams",
     "SimilarityPointSetFactor",
     "SimilarityPointPairFactor",
     "SimilarityPointSetBetweenFactor",

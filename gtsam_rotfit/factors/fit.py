@@ -62,7 +62,8 @@ from .lm import (
     _graph, _lm_params, _marginal, _optimize, default_lm_params, linear_error, roundoff_floor, stationarity,
 )
 from .pose import PosePointPairFactor, PosePointSetFactor
-from .robust import _KEPT_CHI2_ALPHA, GncTlsParams, gnc_tls, kept_chi_square_range
+from .robust import _KEPT_CHI2_ALPHA, GncTlsParams, kept_chi_square_range
+from .robust_fit import RansacParams, fit_consensus
 from .rotation import PointPairFactor, PointSetFactor
 from . import whitening
 
@@ -82,15 +83,17 @@ def _robust_mode(robust):
     if isinstance(robust, str):
         if robust.lower() in ("gnc-tls", "gnc", "tls"):
             return GncTlsParams()
-        raise ValueError(f"Expected `robust` to be None, 'gnc-tls', a GncTlsParams or a gtsam mEstimator, got {robust!r}")
-    if isinstance(robust, GncTlsParams):
+        if robust.lower() == "ransac":
+            return RansacParams()
+        raise ValueError(f"Expected `robust` to be {_ROBUST_KINDS}, got {robust!r}")
+    if isinstance(robust, (GncTlsParams, RansacParams)):
         return robust
     if isinstance(robust, (gtsam.noiseModel.mEstimator.Base, gtsam.noiseModel.Robust)):
         return robust
-    raise TypeError(
-        "Expected `robust` to be None, 'gnc-tls', a GncTlsParams or a gtsam.noiseModel.mEstimator kernel, "
-        f"got {type(robust).__name__}"
-    )
+    raise TypeError(f"Expected `robust` to be {_ROBUST_KINDS}, got {type(robust).__name__}")
+
+
+_ROBUST_KINDS = "None, 'ransac', 'gnc-tls', a RansacParams, a GncTlsParams or a gtsam.noiseModel.mEstimator kernel"
 
 
 # Pairs from which fit_rotation / fit_pose use the compressed set factor
@@ -126,6 +129,10 @@ class _Problem:
 
     def get(self, values):
         return values.atPose3(_KEY) if self.pose else values.atRot3(_KEY)
+
+    def subset(self, mask) -> "_Problem":
+        d = self.data  # the pairs ``mask``, same frame
+        return _Problem(PairData(d.r[:, mask], d.rp[:, mask], d.V[:, mask], d.Vp[:, mask]), self.pose)
 
     def distances(self, x) -> np.ndarray:
         return 2.0 * self.base.pair_errors(x)
@@ -175,14 +182,30 @@ class _Solution:
     message: str
     inliers: np.ndarray | None
     method: str
+    diagnostics: object = None
 
 
-def _solve(problem: _Problem, x0, robust, lm, min_pairs: int, at_optimum: bool = False) -> _Solution:
+def _solve(problem: _Problem, x0, robust, lm, min_pairs: int, at_optimum: bool = False, rng=None,
+           extra: bool = False) -> _Solution:
     """Build the graph for ``robust``, run LM (and GNC), check stationarity and
     compute the marginal covariance. ``at_optimum``: x0 is the numpy ML
     estimate (fns, pose_ml), which LM then only verifies unless a robust
-    option is on (:func:`.lm._optimize`)."""
+    option is on (:func:`.lm._optimize`). Consensus options: ``rng``; x0 one more hypothesis if ``extra``."""
+    mode = _robust_mode(robust)
+    if isinstance(mode, (RansacParams, GncTlsParams)):
+        return _solve_consensus(problem, x0 if extra else None, mode, lm, min_pairs, rng)
     return _solve_with(problem, x0, robust, LM(lm, _graph([problem.base]), x0), min_pairs, at_optimum)
+
+
+def _consensus_mode(robust) -> bool:  # (they need no all-pairs start)
+    return isinstance(_robust_mode(robust), (RansacParams, GncTlsParams))
+
+
+def _solve_consensus(problem, x_extra, mode, lm, min_pairs: int, rng) -> _Solution:
+    """The consensus options (:func:`.robust_fit.fit_consensus`), the plain
+    fit on the inliers."""
+    sol, converged, message, mask, method, diag = fit_consensus(problem, mode, lm, min_pairs, rng, x_extra, _solve)
+    return _Solution(sol.state, sol.cost, sol.iterations, converged, sol.covariance, message, mask, method, diag)
 
 
 def _solve_with(problem: _Problem, x0, robust, lm: LM, min_pairs: int, at_optimum: bool):
@@ -198,28 +221,6 @@ def _solve_with(problem: _Problem, x0, robust, lm: LM, min_pairs: int, at_optimu
         values, iters, s, steps, floor, gfg = _optimize(graph, x0, lm, problem.floor_of(), trust, at_optimum)
         converged = True
         method = "gtsam-lm"
-    elif isinstance(mode, GncTlsParams):
-        total = [0]
-
-        def solve(w, x, at_opt=False):
-            g = _graph([problem.base.with_weights(w)])
-            vals, it, _, _, _, _ = _optimize(g, x, lm, problem.floor_of(w), trust, at_opt)
-            total[0] += it
-            return problem.get(vals)
-
-        x_ls = solve(np.ones(problem.data.n), x0, at_optimum)
-        res = gnc_tls(solve, problem.distances, x_ls, problem.data.n, mode, min_pairs)
-        w_in = res.inliers.astype(float)
-        graph = _graph([problem.base.with_weights(w_in)])
-        # res.state already solves these weights (gnc_tls's last solve, unless
-        # it had too few pairs): LM only verifies it then
-        values, iters, s, steps, floor, gfg = _optimize(graph, res.state, lm, problem.floor_of(w_in), trust,
-                                                        res.final_solved)
-        iters += total[0]
-        converged = res.converged
-        inliers = res.inliers
-        notes.append(res.message)
-        method = "gtsam-lm+gnc-tls"
     else:
         graph = _graph(problem.pair_factors(mode))
         values, iters, s, steps, floor, gfg = _optimize(graph, x0, lm, problem.floor_of(_kernel_weights(mode, problem)),
@@ -284,7 +285,7 @@ def _solve_with(problem: _Problem, x0, robust, lm: LM, min_pairs: int, at_optimu
     return _Solution(problem.get(values), J, iters, converged, cov, message, inliers, method)
 
 
-def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None) -> RotationEstimate:
+def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None, rng=None) -> RotationEstimate:
     r"""Maximum-likelihood rotation by GTSAM Levenberg-Marquardt, with its
     marginal covariance.
 
@@ -301,10 +302,16 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         Points before and after the rotation, r' = R r, N >= 3.
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
         Absolute covariances of r and r'.
-    robust : None, 'gnc-tls', GncTlsParams or gtsam.noiseModel.mEstimator.Base
-        None: plain ML. ``'gnc-tls'`` or a :class:`~gtsam_rotfit.GncTlsParams`:
-        graduated non-convexity with a truncated least-squares loss on the
-        set factor; the result is the ML estimate from the pairs it keeps.
+    robust : None, 'ransac', 'gnc-tls', RansacParams, GncTlsParams or gtsam.noiseModel.mEstimator.Base
+        None: plain ML. ``'ransac'`` or a :class:`~gtsam_rotfit.RansacParams`:
+        consensus of minimal samples (2 pairs; 3 for a pose or similarity)
+        scored by Mahalanobis distance, the exact ML on it, re-classified
+        until stable. ``'gnc-tls'`` or a :class:`~gtsam_rotfit.GncTlsParams`:
+        graduated non-convexity (truncated least squares) on the set factor
+        from that consensus; the ML from the pairs it keeps. Both are
+        ``converged=False`` when the support is too small to test the model,
+        a second disjoint consensus of comparable size exists, or the kept
+        pairs' chi-square is inconsistent (:mod:`.robust_fit`).
         A gtsam mEstimator kernel (e.g. ``mEstimator.Cauchy.Create(3.0)``,
         acting on the Mahalanobis distance): N per-pair factors with that
         kernel (about 25x slower; needs a start in the basin, which FNS on
@@ -315,16 +322,21 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
     params : gtsam.LevenbergMarquardtParams, optional
         Default :func:`default_lm_params`.
     initial : (3, 3) array, gtsam.Rot3 or quaternion (w, x, y, z), optional
-        Start; default the FNS estimate.
+        Start; default the FNS estimate. For the consensus options: one more
+        hypothesis (e.g. a prediction).
+    rng : numpy.random.Generator, optional
+        The consensus options' samples; default ``np.random.default_rng(0)``
+        (deterministic).
 
     Returns
     -------
     RotationEstimate
         ``method`` is ``"gtsam-lm"`` (``"+gnc-tls"``, ``"+robust"``);
         ``covariance`` the 3x3 ``gtsam.Marginals`` covariance in the Rot3
-        right tangent; ``cost`` the minimized graph error (for GNC: J over the
-        inliers; for a kernel: the robust cost); ``inliers`` for the robust
-        options.
+        right tangent; ``cost`` the minimized graph error (for GNC and RANSAC:
+        J over the inliers; for a kernel: the robust cost); ``inliers`` for
+        the robust options; ``diagnostics`` (:class:`~gtsam_rotfit.RobustDiagnostics`)
+        for the consensus options.
 
     Raises
     ------
@@ -342,7 +354,9 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
     data = validate_pairs(r, r_prime, cov, cov_prime)  # includes the collinearity check
     lm = _lm_params(params)
     _robust_mode(robust)  # fail fast on a bad argument
-    if initial is None:
+    if initial is None and _consensus_mode(robust):
+        R0 = np.eye(3)  # (not used: the consensus finds its own start)
+    elif initial is None:
         from ..estimators.fns import fns_from_data
 
         with warnings.catch_warnings():
@@ -352,7 +366,8 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         R0 = as_rotation_matrix(initial, "initial")
     problem = _Problem(data, pose=False)
     # from the FNS optimum LM only verifies (one linearization) unless a robust option is on
-    sol = _solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3, at_optimum=initial is None)
+    sol = _solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3, at_optimum=initial is None, rng=rng,
+                 extra=initial is not None)
     R, msg = sol.state.matrix(), sol.message
     from ..estimators.iteration import rotation_note
 
@@ -361,7 +376,7 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         msg = f"{msg}; {note}"
     return RotationEstimate(R=R, q=matrix_to_quat(R), cost=sol.cost, iterations=sol.iterations,
                             converged=sol.converged, method=sol.method, covariance=sol.covariance, message=msg,
-                            inliers=sol.inliers)
+                            inliers=sol.inliers, diagnostics=sol.diagnostics)
 
 
 def centroid_pose(r, r_prime, cov, cov_prime):
@@ -414,7 +429,7 @@ def pose_from_centred(R: np.ndarray, t_c: np.ndarray, cov_c, c: np.ndarray, cp: 
     return R, t, 0.5 * (C + C.T)
 
 
-def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None) -> PoseEstimate:
+def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None, rng=None) -> PoseEstimate:
     r"""Maximum-likelihood rigid motion r' = R r + t by GTSAM
     Levenberg-Marquardt, with its 6x6 marginal covariance.
 
@@ -432,9 +447,10 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     r, r_prime : array-like, shape (N, 3)
         N >= 3 pairs, not all on one line.
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
-    robust, params
+    robust, params, rng
         As :func:`fit_rotation`.
     initial : gtsam.Pose3 or 4x4 array, optional
+        Start (for the consensus options: one more hypothesis).
 
     Returns
     -------
@@ -456,7 +472,9 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     check_sides_not_collinear(centred.r, centred.rp, centred=True)
     lm = _lm_params(params)
     _robust_mode(robust)
-    if initial is None:
+    if initial is None and _consensus_mode(robust):
+        R0, t0 = np.eye(3), np.zeros(3)  # (not used: the consensus finds its own start)
+    elif initial is None:
         # the exact ML pose in numpy on the same validated, centred pairs
         from ..estimators.pose import solve_centred
 
@@ -473,8 +491,10 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
         R0 = as_rotation_matrix(a[:3, :3], "initial")
         t0 = pose_to_centred(R0, a[:3, 3], c, cp)
     problem = _Problem(centred, pose=True)
-    sol = _solve(problem, gtsam.Pose3(gtsam.Rot3(R0), t0), robust, lm, min_pairs=3, at_optimum=initial is None)
+    sol = _solve(problem, gtsam.Pose3(gtsam.Rot3(R0), t0), robust, lm, min_pairs=3, at_optimum=initial is None,
+                 rng=rng, extra=initial is not None)
     T = sol.state
     R, t, C = pose_from_centred(T.rotation().matrix(), np.asarray(T.translation()), sol.covariance, c, cp)
     return PoseEstimate(R=R, t=t, cost=sol.cost, iterations=sol.iterations, converged=sol.converged,
-                        method=sol.method, covariance=C, message=sol.message, inliers=sol.inliers)
+                        method=sol.method, covariance=C, message=sol.message, inliers=sol.inliers,
+                        diagnostics=sol.diagnostics)

@@ -109,8 +109,10 @@ class GncResult:
     final_solved: bool = False
 
 
-def gnc_tls(solve: Callable, distances: Callable, state, n: int, params: GncTlsParams, min_inliers: int) -> GncResult:
-    """Run GNC-TLS from a least-squares solution ``state``.
+def gnc_tls(solve: Callable, distances: Callable, state, n: int, params: GncTlsParams, min_inliers: int,
+            mu0: float | None = None) -> GncResult:
+    """Run GNC-TLS from a least-squares solution ``state`` (or, with ``mu0``,
+    from a robust start such as a consensus).
 
     Parameters
     ----------
@@ -125,6 +127,13 @@ def gnc_tls(solve: Callable, distances: Callable, state, n: int, params: GncTlsP
     params : GncTlsParams
     min_inliers : int
         Fewer surviving pairs than this cannot determine the state.
+    mu0 : float, optional
+        The first mu; default Yang et al.'s Remark 5 (the surrogate convex
+        over every residual at ``state``), right for a least-squares start.
+        From a start already in the inliers' basin that mu is ~c^2 / (2
+        max d^2), ~1e-6 with gross outliers, where every weight is below
+        ``weights_tol``: such a start takes mu0 = 1 (weight 1 up to d^2 =
+        c^2 / 2, 0 beyond 2 c^2).
 
     Returns
     -------
@@ -136,11 +145,11 @@ def gnc_tls(solve: Callable, distances: Callable, state, n: int, params: GncTlsP
     c2 = params.c2
     d2 = distances(state)
     d2max = float(d2.max())
-    if 2.0 * d2max <= c2:  # all pairs are inliers at the least-squares solution
+    if 2.0 * d2max <= c2:  # all pairs are inliers at the start
         w = np.ones(n)
         return GncResult(state, w, np.ones(n, bool), 0, True, "gnc-tls: all pairs within the threshold at the start",
                          final_solved=True)
-    mu = c2 / (2.0 * d2max - c2)  # Yang et al., Remark 5
+    mu = c2 / (2.0 * d2max - c2) if mu0 is None else float(mu0)  # Yang et al., Remark 5
     w = np.ones(n)
     prev_cost = float(np.dot(w, d2))
     converged = False

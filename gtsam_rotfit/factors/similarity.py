@@ -56,7 +56,7 @@ from ..estimators.similarity_cost import validate_similarity_pairs
 from ..core.validation import PairData, as_rotation_matrix
 from .whitening import commutator_right, whiten
 from ..core.exceptions import ConvergenceWarning
-from .fit import _robust_mode, _solve
+from .fit import _consensus_mode, _robust_mode, _solve
 from .lm import _KEY, _lm_params, roundoff_floor
 from .pose import _between_inputs
 from ..core.results import SimilarityEstimate
@@ -398,6 +398,10 @@ class _SimilarityProblem:
     def get(self, values):
         return values.atSimilarity3(_KEY)
 
+    def subset(self, mask) -> "_SimilarityProblem":
+        d = self.data  # the pairs ``mask``, same frame
+        return _SimilarityProblem(PairData(d.r[:, mask], d.rp[:, mask], d.V[:, mask], d.Vp[:, mask]))
+
     def floor_of(self, weights=None):
         """values -> lm.roundoff_floor at that estimate: the similarity's
         residual r' - s R r - t is the pose residual of the points s r (with
@@ -427,7 +431,8 @@ class _SimilarityProblem:
         ]
 
 
-def fit_similarity(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None) -> SimilarityEstimate:
+def fit_similarity(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None,
+                   rng=None) -> SimilarityEstimate:
     r"""Maximum-likelihood similarity r' = s R r + t by GTSAM
     Levenberg-Marquardt on :class:`SimilarityPointSetFactor`, with its 7x7
     marginal covariance.
@@ -446,13 +451,15 @@ def fit_similarity(r, r_prime, cov, cov_prime, *, robust=None, params=None, init
         N >= 3 pairs; neither side's points all coincident or on one line.
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
         Absolute covariances of r and r'.
-    robust : None, 'gnc-tls', GncTlsParams or gtsam.noiseModel.mEstimator.Base
-        As :func:`~gtsam_rotfit.fit_pose`: GNC-TLS on the set factor, or N
-        per-pair factors with an M-estimator kernel.
+    robust : None, 'ransac', 'gnc-tls', RansacParams, GncTlsParams or gtsam.noiseModel.mEstimator.Base
+        As :func:`~gtsam_rotfit.fit_pose` (consensus of 3-pair samples, GNC-TLS
+        from it, or N per-pair factors with an M-estimator kernel).
     params : gtsam.LevenbergMarquardtParams, optional
         Default :func:`gtsam_rotfit.factors.fit.default_lm_params`.
     initial : gtsam.Similarity3, SimilarityEstimate or 4x4 [[s R, t], [0, 1]], optional
-        Start; default the ``similarity_ml`` estimate.
+        Start; default ``similarity_ml`` (consensus options: one more hypothesis).
+    rng : numpy.random.Generator, optional
+        As :func:`~gtsam_rotfit.fit_pose`.
 
     Returns
     -------
@@ -476,15 +483,18 @@ def fit_similarity(r, r_prime, cov, cov_prime, *, robust=None, params=None, init
     lm = _lm_params(params)
     _robust_mode(robust)  # fail fast on a bad argument
     frame = _Centred(data)
-    if initial is None:
+    R0, tg0, s0 = np.eye(3), np.zeros(3), 1.0  # (unused by the consensus options: they find their start)
+    if initial is None and not _consensus_mode(robust):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)  # a start only; LM decides
             est = similarity_ml_from_data(data)
         R0, tg0, s0 = np.array(est.R), np.array(est.t) / est.s, est.s
-    else:
+    elif initial is not None:
         R0, tg0, s0 = _as_similarity(initial)
     problem = _SimilarityProblem(frame.data)
-    sol = _solve(problem, frame.to_normalized(R0, tg0, s0), robust, lm, min_pairs=3)
+    sol = _solve(problem, frame.to_normalized(R0, tg0, s0), robust, lm, min_pairs=3, rng=rng,
+                 extra=initial is not None)
     R, s, t, C = frame.from_normalized(sol.state, sol.covariance)
     return SimilarityEstimate(R=R, s=s, t=t, cost=sol.cost, iterations=sol.iterations, converged=sol.converged,
-                              method=sol.method, covariance=C, message=sol.message, inliers=sol.inliers)
+                              method=sol.method, covariance=C, message=sol.message, inliers=sol.inliers,
+                              diagnostics=sol.diagnostics)

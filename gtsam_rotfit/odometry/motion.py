@@ -21,6 +21,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
+from ..estimators.consensus import RansacParams, kabsch, mahalanobis2, refine_batch, search
 
 __all__ = ["MotionEstimate", "kabsch", "ransac_motion", "estimate_motion", "mahalanobis2"]
 
@@ -42,8 +43,10 @@ class MotionEstimate:
     covariance : ndarray (6, 6) or None
         GTSAM Pose3 tangent (omega, v) covariance of T.
     ransac_inliers : int
-        Inliers of the best RANSAC hypothesis.
+        Inliers of the consensus.
     message : str
+    diagnostics : RobustDiagnostics or None
+        The consensus' support, second consensus and tests.
     """
 
     T: np.ndarray
@@ -53,6 +56,7 @@ class MotionEstimate:
     covariance: np.ndarray | None
     ransac_inliers: int
     message: str
+    diagnostics: object = None
 
     @property
     def n_inliers(self) -> int:
@@ -65,98 +69,15 @@ class MotionEstimate:
         return float(2.0 * self.cost / (3 * n - 6)) if n > 2 else float("nan")
 
 
-def kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None):
-    """Batched least-squares rigid motion B ~ R A + t (Kabsch/Umeyama without scale).
-
-    Parameters
-    ----------
-    A, B : ndarray (..., m, 3)
-    w : ndarray (..., m) or None
-        Non-negative weights.
-
-    Returns
-    -------
-    R : ndarray (..., 3, 3)
-    t : ndarray (..., 3)
-    """
-    if w is None:
-        w = np.ones(A.shape[:-1])
-    ws = w.sum(axis=-1, keepdims=True)
-    ca = (w[..., None] * A).sum(axis=-2) / ws
-    cb = (w[..., None] * B).sum(axis=-2) / ws
-    Ac, Bc = A - ca[..., None, :], B - cb[..., None, :]
-    H = np.einsum("...m,...mi,...mj->...ij", w, Ac, Bc)  # sum w a b^T
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
-    D = np.zeros(H.shape)
-    D[..., 0, 0] = 1.0
-    D[..., 1, 1] = 1.0
-    D[..., 2, 2] = d
-    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
-    t = cb - np.einsum("...ij,...j->...i", R, ca)
-    return R, t
-
-
-def mahalanobis2(R, t, r, rp, cov, covp) -> np.ndarray:
-    """d_a^2 at the motion (R, t) for all pairs, shape (N,) (exact: the covariance
-    V'_a + R V_a R^T)."""
-    e = rp - r @ R.T - t
-    S = covp + np.einsum("ij,ajk,lk->ail", R, cov, R)
-    return np.einsum("ai,ai->a", e, np.linalg.solve(S, e[..., None])[..., 0])
-
-
-def _skew_batch(s):
-    z = np.zeros(s.shape[:-1])
-    return np.stack([np.stack([z, -s[..., 2], s[..., 1]], -1),
-                     np.stack([s[..., 2], z, -s[..., 0]], -1),
-                     np.stack([-s[..., 1], s[..., 0], z], -1)], -2)
-
-
-def _so3_exp(w):
-    """Batched Rodrigues, w (..., 3) -> (..., 3, 3)."""
-    th = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = _skew_batch(w)
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0, np.sin(ths) / ths)
-    b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
 def gauss_newton_motion(R, t, r, rp, cov, covp, iterations: int = 3):
-    """Batched Gauss-Newton steps on the anisotropic cost for many motions at once.
+    """Batched Gauss-Newton steps on the anisotropic cost for many motions at
+    once, each on its own m pairs (the weights frozen at each step's R):
+    :func:`gtsam_rotfit.estimators.consensus.refine_batch` for the pose.
 
-    Minimizes sum_a e_a^T (V'_a + R V_a R^T)^-1 e_a, e_a = r'_a - R r_a - t,
-    for each of H motions on its own m pairs; the weights are frozen at each
-    step's R (their derivative is dropped: the steps are for hypotheses, the
-    exact ML fit comes after). Perturbation R <- Exp(w) R, t <- t + dt, so
-    de/dw = [R r]x, de/dt = -I.
-
-    Parameters
-    ----------
-    R, t : ndarray (H, 3, 3), (H, 3)
-    r, rp : ndarray (H, m, 3)
-    cov, covp : ndarray (H, m, 3, 3)
-
-    Returns
-    -------
-    R, t : refined, same shapes.
+    R, t : ndarray (H, 3, 3), (H, 3); r, rp : (H, m, 3); cov, covp : (H, m, 3, 3).
+    Returns the refined R, t.
     """
-    for _ in range(int(iterations)):
-        s = np.einsum("hij,haj->hai", R, r)
-        e = rp - s - t[:, None]
-        W = np.linalg.inv(covp + np.einsum("hij,hajk,hlk->hail", R, cov, R))
-        J = np.concatenate([_skew_batch(s), np.broadcast_to(-np.eye(3), s.shape + (3,))], axis=-1)  # (H,m,3,6)
-        JW = np.einsum("haki,hakl->hail", J, W)                       # J^T W, (H, m, 6, 3)
-        A = np.einsum("haik,hakj->hij", JW, J)
-        g = np.einsum("haik,hak->hi", JW, e)
-        A += 1e-12 * np.trace(A, axis1=1, axis2=2)[:, None, None] * np.eye(6)
-        try:
-            d = -np.linalg.solve(A, g[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            break
-        R = _so3_exp(d[:, :3]) @ R
-        t = t + d[:, 3:]
+    R, t, _ = refine_batch(R, t, np.ones(len(R)), r, rp, cov, covp, "pose", iterations)
     return R, t
 
 
@@ -164,12 +85,13 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
                   isotropic: float | None = None, sample_size: int = 3, refine: int = 2):
     """RANSAC over minimal-sample hypotheses, scored on all pairs at once.
 
-    Hypotheses: Kabsch on ``sample_size`` random pairs, then (anisotropic
-    scoring) ``refine`` batched Gauss-Newton steps on the same pairs with their
-    full covariances (:func:`gauss_newton_motion`): isotropic Kabsch on stereo
-    points is biased by the depth errors (a 0.4 degree rotation error on KITTI
-    samples, which moves a 50 m point by 0.35 m laterally, many lateral
-    standard deviations). The prediction (R0, t0), if given, is one more
+    Anisotropic (default): the consensus search of the fits
+    (:func:`gtsam_rotfit.estimators.consensus.search`: 3-pair Kabsch
+    hypotheses, ``refine`` batched Gauss-Newton steps on their sample with the
+    covariances -- isotropic Kabsch on stereo points is biased by the depth
+    errors, a 0.4 degree rotation error on KITTI samples --, MSAC scoring with
+    each hypothesis' exact covariance, an adaptive count), then Gauss-Newton on
+    the inliers, re-scored. The prediction (R0, t0), if given, is one more
     hypothesis.
 
     Parameters
@@ -177,18 +99,17 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
     r, rp : ndarray (N, 3)
     cov, covp : ndarray (N, 3, 3)
     threshold : float
-        Inlier bound on d_a^2, Mahalanobis with V'_a + R0 V_a R0^T (the
-        predicted rotation ``R0`` replaces each hypothesis' R in the
-        covariance, so the inverses are computed once; the frame rotation of
-        VO is a few degrees).
+        Inlier bound on d_a^2 (with V'_a + R V_a R^T of each hypothesis).
     iterations : int
-        Hypotheses.
+        Hypotheses: the upper bound of the adaptive count (confidence 0.999);
+        for the isotropic baseline, all of them.
     rng : numpy.random.Generator or None
     R0, t0 : predicted motion or None
     isotropic : float or None
         If given, plain Kabsch hypotheses scored by the Euclidean distance
         |e_a| <= ``isotropic`` (the isotropic 3-D to 3-D baseline).
     sample_size : int, default 3
+        Of the isotropic baseline.
     refine : int, default 2
 
     Returns
@@ -201,46 +122,40 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
     n = len(r)
     if n < 3:
         raise DegenerateGeometryError(f"Expected at least 3 pairs for RANSAC, got {n}")
+    if isotropic is None:
+        # the consensus search of the fits (estimators.consensus), adaptive up to `iterations`
+        params = RansacParams(threshold=threshold, max_hypotheses=int(iterations), refine=int(refine))
+        extra = [(np.asarray(R0, float), np.asarray(t0, float), 1.0)] if R0 is not None and t0 is not None else ()
+        (R, t, _), d2, _ = search(r, rp, cov, covp, "pose", params, rng, extra=extra)
+        mask = d2 <= threshold
+        for _ in range(4):  # local optimization: refit on the inliers, re-score
+            if mask.sum() < 3:
+                break
+            R, t = gauss_newton_motion(R[None], t[None], r[mask][None], rp[mask][None], cov[mask][None],
+                                       covp[mask][None], 2)
+            R, t = R[0], t[0]
+            new = mahalanobis2(R, t, r, rp, cov, covp) <= threshold
+            if np.array_equal(new, mask):
+                break
+            mask = new
+        return R, t, mask
+    # the isotropic baseline: plain Kabsch hypotheses, Euclidean scoring
     m = int(min(sample_size, n))
-    # m distinct indices per hypothesis: the m smallest of n uniform keys
     idx = np.argpartition(rng.random((iterations, n)), m - 1, axis=1)[:, :m]
     Rh, th = kabsch(r[idx], rp[idx])                                  # (H, 3, 3), (H, 3)
-    if isotropic is None:
-        if refine:
-            Rh, th = gauss_newton_motion(Rh, th, r[idx], rp[idx], cov[idx], covp[idx], refine)
-        if R0 is not None and t0 is not None:
-            Rh = np.concatenate([Rh, np.asarray(R0, float)[None]])
-            th = np.concatenate([th, np.asarray(t0, float)[None]])
-        R0 = np.eye(3) if R0 is None else np.asarray(R0, float)
-        W = np.linalg.inv(covp + np.einsum("ij,ajk,lk->ail", R0, cov, R0))
-
-        def score(e_):
-            return np.einsum("...ai,aij,...aj->...a", e_, W, e_)
-
-        thr = threshold
-    else:
-        def score(e_):
-            return np.einsum("...ai,...ai->...a", e_, e_)
-
-        thr = isotropic**2
+    thr = isotropic**2
     e = rp[None] - np.einsum("hij,aj->hai", Rh, r) - th[:, None]      # (H, N, 3)
-    d2 = score(e)
+    d2 = np.einsum("...ai,...ai->...a", e, e)
     inl = d2 <= thr
     cnt = inl.sum(axis=1)
-    # ties: the smaller truncated cost
-    cost = np.where(inl, d2, thr).sum(axis=1)
+    cost = np.where(inl, d2, thr).sum(axis=1)  # ties: the smaller truncated cost
     best = int(np.lexsort((cost, -cnt))[0])
     R, t, mask = Rh[best], th[best], inl[best]
-    for _ in range(4):  # local optimization: refit on the inliers, re-score
+    for _ in range(4):
         if mask.sum() < 3:
             break
-        if isotropic is None:
-            Rb, tb = gauss_newton_motion(R[None], t[None], r[mask][None], rp[mask][None], cov[mask][None],
-                                         covp[mask][None], 2)
-            R, t = Rb[0], tb[0]
-        else:
-            R, t = kabsch(r[mask], rp[mask])
-        new = score(rp - r @ R.T - t) <= thr
+        R, t = kabsch(r[mask], rp[mask])
+        new = np.einsum("ai,ai->a", rp - r @ R.T - t, rp - r @ R.T - t) <= thr
         if np.array_equal(new, mask):
             break
         mask = new
@@ -276,21 +191,25 @@ def _stationary(R, t, r, rp, cov, covp) -> float:
     return stationarity(g, v)[0]
 
 
-def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransac_iterations: int = 200,
+def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransac_iterations: int = 2000,
                     rng=None, R0=None, t0=None, min_inliers: int = 10, robust: str = "ransac",
-                    max_rounds: int = 4) -> MotionEstimate:
-    """Robust ML motion r' = R r + t from stereo points with covariances.
+                    max_rounds: int = 10) -> MotionEstimate:
+    """Robust ML motion r' = R r + t from stereo points with covariances:
+    :func:`gtsam_rotfit.fit_pose` with ``robust="ransac"`` (default) or
+    ``"gnc-tls"`` (GNC-TLS from the consensus), the prediction (R0, t0) as one
+    more hypothesis.
 
-    1. :func:`ransac_motion` (3-point hypotheses refined on their sample with
-       the covariances, Mahalanobis scoring, the prediction (R0, t0) as one
-       more hypothesis) gives a start and an inlier set.
-    2. ``robust="ransac"`` (default): :func:`gtsam_rotfit.fit_pose` (exact ML)
-       on the inliers, the inliers re-classified at the ML motion (d_a^2 <=
-       the ``inlier_probability`` quantile of chi-square(3)), refitted until
-       the set is stable (at most ``max_rounds`` fits).
-       ``robust="gnc-tls"``: ``fit_pose(..., robust="gnc-tls")`` on all pairs
-       from the RANSAC motion (its inliers are GNC's; about 10x slower, the
-       same motions on KITTI).
+    The consensus (:mod:`gtsam_rotfit.factors.robust_fit`): 3-point
+    hypotheses refined on their sample with the covariances, Mahalanobis
+    scoring, an adaptive count up to ``ransac_iterations`` hypotheses, then
+    the exact ML on the inliers (d_a^2 <= the ``inlier_probability`` quantile
+    of chi-square(3)), re-classified until stable (at most ``max_rounds``
+    fits). ``converged`` is the fit's, except for its kept-pairs chi-square
+    test, which is left to :attr:`MotionEstimate.consistency` (the engine's
+    pixel sigma is estimated from the stereo matches of one frame, the
+    temporal errors are not in it); a support too small to test the motion
+    or a second disjoint consensus (another moving object) does make it
+    False, with the reason in the message.
 
     Raises
     ------
@@ -306,40 +225,38 @@ def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransa
     n = len(r)
     if n < max(min_inliers, 3):
         raise DegenerateGeometryError(f"Expected at least {max(min_inliers, 3)} tracked stereo points, got {n}")
-    c2 = float(chi2.ppf(inlier_probability, 3))
-    R, t, mask = ransac_motion(r, rp, cov, covp, threshold=c2, iterations=ransac_iterations, rng=rng, R0=R0, t0=t0)
-    n_ransac = int(mask.sum())
-    if n_ransac < min_inliers:
-        raise DegenerateGeometryError(f"Expected at least {min_inliers} RANSAC inliers, got {n_ransac} of {n}")
-    notes = [f"RANSAC: {n_ransac} of {n} inliers"]
+    params = RansacParams(inlier_probability=inlier_probability, max_hypotheses=int(ransac_iterations),
+                          max_rounds=int(max_rounds))
+    mode = params
+    if robust == "gnc-tls":
+        from ..factors.robust import GncTlsParams
+
+        mode = GncTlsParams(inlier_probability=inlier_probability)
+    initial = _pose(R0, t0) if R0 is not None and t0 is not None else None
+    rng = np.random.default_rng(0) if rng is None else rng
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)  # reported through `converged`
-        if robust == "gnc-tls":
-            est = fit_pose(r, rp, cov, covp, robust="gnc-tls", initial=_pose(R, t))
-            R, t, mask = np.array(est.R), np.array(est.t), np.asarray(est.inliers, bool).copy()
-            notes.append(est.message.split("; ")[-1] if est.message else "gnc-tls")
-        else:
-            for k in range(int(max_rounds)):
-                est = fit_pose(r[mask], rp[mask], cov[mask], covp[mask], initial=_pose(R, t))
-                R, t = np.array(est.R), np.array(est.t)
-                new = mahalanobis2(R, t, r, rp, cov, covp) <= c2
-                if np.array_equal(new, mask) or new.sum() < min_inliers:
-                    break
-                mask = new
-            notes.append(f"ML fit: {k + 1} rounds, {int(mask.sum())} inliers within chi2_3 {inlier_probability:g}")
-        converged = est.converged
-        d2 = mahalanobis2(R, t, r, rp, cov, covp)
+        try:
+            est = fit_pose(r, rp, cov, covp, robust=mode, initial=initial, rng=rng)
+        except DegenerateGeometryError as exc:
+            raise DegenerateGeometryError(f"Expected a motion from {n} stereo points, got: {exc}") from exc
+    R, t, mask = np.array(est.R), np.array(est.t), np.asarray(est.inliers, bool).copy()
+    diag = est.diagnostics
     if mask.sum() < min_inliers:
         raise DegenerateGeometryError(f"Expected at least {min_inliers} inliers of the ML fit, got {int(mask.sum())}")
-    if not converged:
+    others = [k for k in diag.failed if k != "chi2"]
+    notes = [f"{robust}: {diag.support} of {n} inliers ({diag.hypotheses} hypotheses, {diag.rounds} ML fits)"]
+    if others == ["stationary"]:
         step = _stationary(R, t, r[mask], rp[mask], cov[mask], covp[mask])
         if step <= STATIONARITY_TOL:
-            converged = True
+            others = []
             notes.append(f"ML fit stationary to {step:.2g} standard deviations")
-        else:
-            notes.append("ML fit not converged: " + est.message)
+    notes.extend(why for k, why in zip(diag.failed, diag.reasons) if k in others)
+    converged = not others
+    d2 = mahalanobis2(R, t, r, rp, cov, covp)
     cost = 0.5 * float(d2[mask].sum())
-    return MotionEstimate(_pose(R, t), mask, bool(converged), cost, est.covariance, n_ransac, "; ".join(notes))
+    return MotionEstimate(_pose(R, t), mask, bool(converged), cost, est.covariance, diag.support,
+                          "; ".join(notes), diag)
 
 
 def _expand(mask, sub):

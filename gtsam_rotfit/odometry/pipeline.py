@@ -68,7 +68,7 @@ class OdometryConfig:
         :func:`~gtsam_rotfit.stereo.estimate_noise_level_rectified`.
     Motion
         ``inlier_probability`` (0.99) chi-square(3) inlier quantile;
-        ``ransac_iterations`` (200); ``min_inliers`` (12); ``seed`` (0) of
+        ``ransac_iterations`` (2000, the cap of the adaptive count); ``min_inliers`` (12); ``seed`` (0) of
         the RANSAC generator; ``robust`` ("ransac": RANSAC inliers then
         ML refits until the inlier set is stable; "gnc-tls": ``fit_pose(...,
         robust="gnc-tls")`` from the RANSAC motion), see
@@ -99,7 +99,7 @@ class OdometryConfig:
     flag_probability: float = 0.999
     trend_degree: int = 2
     inlier_probability: float = 0.99
-    ransac_iterations: int = 200
+    ransac_iterations: int = 2000
     min_inliers: int = 12
     robust: str = "ransac"
     seed: int = 0

@@ -1,0 +1,453 @@
+r"""Consensus (RANSAC) for point pairs with covariances: minimal-sample
+hypotheses refined with the covariances, Mahalanobis scoring, then the exact
+ML fit on the consensus, re-classified until the set is stable.
+
+The models share one residual, e_a = r'_a - s R r_a - t:
+
+==============  =====  ========  =============================================
+model           dim    sample    hypotheses
+==============  =====  ========  =============================================
+``rotation``    3      2 pairs   Kabsch without centring (t = 0, s = 1)
+``pose``        6      3 pairs   Kabsch / Umeyama without scale (s = 1)
+``similarity``  7      3 pairs   Umeyama with scale
+==============  =====  ========  =============================================
+
+The sample is the smallest that fixes the model: two non-parallel vectors fix
+a rotation (each pair gives 2 constraints on it); three non-collinear points
+fix a rigid motion or a similarity (two points leave the rotation about their
+line free). A smaller sample needs fewer hypotheses at a given inlier ratio w,
+k = log(1 - p) / log(1 - w^m) for confidence p.
+
+Symbols
+-------
+d_a^2       e_a^T (V0[r'_a] + s^2 R V0[r_a] R^T)^-1 e_a, the squared
+            Mahalanobis distance: chi-square(3) for an inlier at the true
+            model (the residual of one pair has 3 components, whatever the
+            model)
+c^2         the inlier threshold on d_a^2, the ``inlier_probability`` quantile
+            of chi-square(3)
+score       MSAC's truncated cost sum_a min(d_a^2, c^2) (Torr and Zisserman
+            2000), smaller is better
+
+References
+----------
+M. A. Fischler, R. C. Bolles, "Random sample consensus", Comm. ACM 24(6),
+1981. P. H. S. Torr, A. Zisserman, "MLESAC: a new robust estimator with
+application to estimating image geometry", CVIU 78(1), 2000. K. S. Arun, T. S.
+Huang, S. D. Blostein, 1987, and S. Umeyama, IEEE TPAMI 13(4), 1991 (the
+closed forms).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+__all__ = ["RansacParams", "Consensus", "MODELS", "kabsch", "align_batch", "refine_batch", "mahalanobis2",
+           "mahalanobis2_batch", "required_hypotheses", "consensus", "search"]
+
+# model -> (parameters, minimal sample)
+MODELS = {"rotation": (3, 2), "pose": (6, 3), "similarity": (7, 3)}
+
+
+@dataclass(frozen=True)
+class RansacParams:
+    """Settings of the consensus option ``robust="ransac"``.
+
+    Attributes
+    ----------
+    inlier_probability : float
+        The threshold c^2 on d_a^2 is this quantile of chi-square(3); default
+        0.99 (as :class:`~gtsam_rotfit.GncTlsParams`).
+    threshold : float or None
+        c^2 itself; overrides ``inlier_probability`` when given.
+    confidence : float
+        Probability that at least one all-inlier sample is drawn; the number of
+        hypotheses is k = log(1 - confidence) / log(1 - w^m) at the inlier
+        ratio w of the best hypothesis so far (an underestimate of the true
+        ratio, so k errs high); default 0.999.
+    max_hypotheses : int
+        Upper bound on k; default 2000 (w^3 = 3.4e-3 at confidence 0.999:
+        w = 0.15 for the pose).
+    batch : int
+        Hypotheses solved and scored at once; default 128.
+    refine : int
+        Gauss-Newton steps of each hypothesis on its own sample with the
+        covariances; default 2 (isotropic Kabsch on stereo points is biased
+        by the depth errors).
+    max_rounds : int
+        ML fits on the consensus, each followed by a re-classification of all
+        pairs, until the set is stable; default 10.
+    second_ratio : float
+        A disjoint second consensus with at least this fraction of the
+        first's support (and at least the minimum support) is reported as a
+        second motion; default 0.5.
+    """
+
+    inlier_probability: float = 0.99
+    threshold: float | None = None
+    confidence: float = 0.999
+    max_hypotheses: int = 2000
+    batch: int = 128
+    refine: int = 2
+    max_rounds: int = 10
+    second_ratio: float = 0.5
+
+    def __post_init__(self):
+        for name in ("inlier_probability", "confidence"):
+            v = getattr(self, name)
+            if not 0.0 < v < 1.0:
+                raise ValueError(f"Expected `{name}` in (0, 1), got {v!r}")
+        for name in ("max_hypotheses", "batch", "max_rounds"):
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                raise ValueError(f"Expected `{name}` to be a positive integer, got {v!r}")
+        if int(self.refine) != self.refine or self.refine < 0:
+            raise ValueError(f"Expected `refine` to be a non-negative integer, got {self.refine!r}")
+        if self.threshold is not None and not (np.isfinite(self.threshold) and self.threshold > 0):
+            raise ValueError(f"Expected `threshold` > 0, got {self.threshold!r}")
+        if not 0.0 < self.second_ratio <= 1.0:
+            raise ValueError(f"Expected `second_ratio` in (0, 1], got {self.second_ratio!r}")
+
+    @property
+    def c2(self) -> float:
+        """The threshold c^2 on the squared Mahalanobis distance."""
+        if self.threshold is not None:
+            return float(self.threshold)
+        from scipy.stats import chi2
+
+        return float(chi2.ppf(self.inlier_probability, 3))
+
+
+@dataclass(frozen=True, eq=False)
+class Consensus:
+    """What :func:`consensus` found (in the frame of its input).
+
+    Attributes
+    ----------
+    R, t, s : ndarray (3, 3), ndarray (3,), float
+        The model, r' = s R r + t, ML on ``inliers`` when ``rounds`` > 0.
+    inliers : ndarray (N,) bool
+        Pairs with d_a^2 <= c^2 at (R, t, s).
+    d2 : ndarray (N,)
+        d_a^2 at (R, t, s) (inf outside the pool searched).
+    hypotheses : int
+        Hypotheses drawn.
+    rounds : int
+        ML fits on the consensus.
+    stable : bool
+        The last ML fit classified exactly the pairs it was fitted on.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    s: float
+    inliers: np.ndarray
+    d2: np.ndarray
+    hypotheses: int
+    rounds: int
+    stable: bool
+
+    @property
+    def support(self) -> int:
+        return int(np.count_nonzero(self.inliers))
+
+
+def _skew_batch(v):
+    z = np.zeros(v.shape[:-1])
+    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
+                     np.stack([v[..., 2], z, -v[..., 0]], -1),
+                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def _so3_exp(w):
+    """Batched Rodrigues, w (..., 3) -> (..., 3, 3)."""
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = _skew_batch(w)
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def align_batch(A, B, model: str = "pose", w=None):
+    """Batched least-squares closed forms B ~ s R A + t (Arun, Umeyama).
+
+    Parameters
+    ----------
+    A, B : ndarray, shape (..., m, 3)
+    model : 'rotation', 'pose' or 'similarity'
+        t = 0, s = 1 (no centring); s = 1; or all of (R, t, s).
+    w : ndarray, shape (..., m), optional
+        Non-negative weights.
+
+    Returns
+    -------
+    R : ndarray (..., 3, 3)
+    t : ndarray (..., 3)
+    s : ndarray (...)
+    """
+    if w is None:
+        w = np.ones(A.shape[:-1])
+    if model == "rotation":
+        ca = cb = np.zeros(A.shape[:-2] + (3,))
+    else:
+        ws = w.sum(axis=-1, keepdims=True)
+        ca = (w[..., None] * A).sum(axis=-2) / ws
+        cb = (w[..., None] * B).sum(axis=-2) / ws
+    Ac, Bc = A - ca[..., None, :], B - cb[..., None, :]
+    M = np.einsum("...m,...mi,...mj->...ij", w, Bc, Ac)  # Umeyama's Sigma_xy (times sum w), eq. (38)
+    U, S, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
+    d = np.where(d == 0, 1.0, d)
+    D = np.ones(M.shape[:-1])
+    D[..., 2] = d
+    R = (U * D[..., None, :]) @ Vt  # eq. (40)
+    if model == "similarity":
+        var = np.einsum("...m,...mi,...mi->...", w, Ac, Ac)
+        s = (S * D).sum(axis=-1) / np.where(var > 0, var, 1.0)  # eq. (42)
+    else:
+        s = np.ones(M.shape[:-2])
+    t = cb - s[..., None] * np.einsum("...ij,...j->...i", R, ca)  # eq. (41)
+    return R, t, s
+
+
+def kabsch(A, B, w=None):
+    """Batched least-squares rigid motion B ~ R A + t (Kabsch without scale).
+
+    A, B : ndarray (..., m, 3); w : ndarray (..., m) or None. Returns R (..., 3, 3), t (..., 3).
+    """
+    R, t, _ = align_batch(A, B, "pose", w)
+    return R, t
+
+
+# sym6 layout (xx, yy, zz, xy, xz, yz) of a symmetric 3x3 matrix
+_I = np.array([0, 1, 2, 0, 0, 1])
+_J = np.array([0, 1, 2, 1, 2, 2])
+_OFF = (_I != _J).astype(float)
+
+
+def _sym6(V) -> np.ndarray:
+    """(N, 3, 3) -> (6, N)."""
+    V = np.asarray(V, float)
+    return np.ascontiguousarray(0.5 * (V[:, _I, _J] + V[:, _J, _I]).T)
+
+
+def _congruence6(R) -> np.ndarray:
+    """(H, 6, 6) maps of V -> R V R^T in sym6: (R V R^T)_ij = sum_kl R_ik R_jl V_kl."""
+    i, j = _I[:, None], _J[:, None]
+    k, l = _I[None, :], _J[None, :]
+    return R[:, i, k] * R[:, j, l] + _OFF * (R[:, i, l] * R[:, j, k])
+
+
+def _quad_inv6(S, e):
+    """e^T S^-1 e for symmetric S in sym6 (..., 6, N) and e (..., 3, N), by
+    the adjugate (inf where S is not positive definite)."""
+    a, b, c, d, f, g = (S[..., k, :] for k in range(6))
+    A00, A11, A22 = b * c - g * g, a * c - f * f, a * b - d * d
+    A01, A02, A12 = f * g - d * c, d * g - b * f, d * f - a * g
+    det = a * A00 + d * A01 + f * A02
+    x, y, z = e[..., 0, :], e[..., 1, :], e[..., 2, :]
+    q = A00 * x * x + A11 * y * y + A22 * z * z + 2.0 * (A01 * x * y + A02 * x * z + A12 * y * z)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = q / det
+    return np.where(np.isfinite(out) & (det > 0) & (a > 0), out, np.inf)
+
+
+def _d2(R, t, s, r3, rp3, V6, Vp6):
+    """(H, N) d_a^2 of H models, pairs in the (3, N) / (6, N) layout."""
+    e = rp3[None] - s[:, None, None] * np.matmul(R, r3) - t[:, :, None]
+    S = Vp6[None] + (s * s)[:, None, None] * np.matmul(_congruence6(R), V6)
+    return _quad_inv6(S, e)
+
+
+def mahalanobis2_batch(R, t, s, r, rp, V, Vp) -> np.ndarray:
+    """d_a^2 of H models at once on N pairs, shape (H, N), with the exact
+    covariance V0[r'_a] + s^2 R V0[r_a] R^T of each model (inf where it is
+    singular).
+
+    R (H, 3, 3), t (H, 3), s (H,); r, rp (N, 3); V, Vp (N, 3, 3).
+    """
+    return _d2(np.asarray(R, float), np.asarray(t, float), np.asarray(s, float), np.asarray(r, float).T,
+               np.asarray(rp, float).T, _sym6(V), _sym6(Vp))
+
+
+def mahalanobis2(R, t, r, rp, cov, covp, s: float = 1.0) -> np.ndarray:
+    """d_a^2 at one model (R, t, s) for all pairs, shape (N,)."""
+    return mahalanobis2_batch(np.asarray(R, float)[None], np.asarray(t, float)[None], np.array([float(s)]),
+                              r, rp, cov, covp)[0]
+
+
+def refine_batch(R, t, s, r, rp, V, Vp, model: str = "pose", iterations: int = 2):
+    """Batched Gauss-Newton steps of H models, each on its own m pairs.
+
+    Minimizes sum_a e_a^T W_a e_a, W_a = (V0[r'_a] + s^2 R V0[r_a] R^T)^-1,
+    with the weights frozen at each step's (R, s) (their derivative is
+    dropped: the steps are for hypotheses; the exact ML fit comes after).
+    Perturbation R <- Exp(omega) R, t <- t + dt, s <- s exp(lambda), so with
+    y = s R r: de/domega = [y]x, de/dt = -I, de/dlambda = -y; the model's
+    columns only (rotation: omega; pose: omega, t; similarity: all).
+
+    Parameters
+    ----------
+    R, t, s : ndarray (H, 3, 3), (H, 3), (H,)
+    r, rp : ndarray (H, m, 3)
+    V, Vp : ndarray (H, m, 3, 3)
+
+    Returns
+    -------
+    R, t, s : refined, same shapes.
+    """
+    dim = MODELS[model][0]
+    for _ in range(int(iterations)):
+        y = s[:, None, None] * np.einsum("hij,haj->hai", R, r)
+        e = rp - y - t[:, None]
+        W = np.linalg.inv(Vp + (s * s)[:, None, None, None] * np.matmul(np.matmul(R[:, None], V),
+                                                                          np.swapaxes(R, -1, -2)[:, None]))
+        cols = [_skew_batch(y)]
+        if dim >= 6:
+            cols.append(np.broadcast_to(-np.eye(3), y.shape + (3,)))
+        if dim == 7:
+            cols.append(-y[..., None])
+        J = np.concatenate(cols, axis=-1)  # (H, m, 3, dim)
+        JW = np.einsum("haki,hakl->hail", J, W)  # J^T W, (H, m, dim, 3)
+        A = np.einsum("haik,hakj->hij", JW, J)
+        g = np.einsum("haik,hak->hi", JW, e)
+        A = A + 1e-12 * np.trace(A, axis1=1, axis2=2)[:, None, None] * np.eye(dim)
+        try:
+            d = -np.linalg.solve(A, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            break
+        d = np.where(np.isfinite(d), d, 0.0)
+        R = _so3_exp(d[:, :3]) @ R
+        if dim >= 6:
+            t = t + d[:, 3:6]
+        if dim == 7:
+            s = s * np.exp(d[:, 6])
+    return R, t, s
+
+
+def required_hypotheses(w: float, m: int, confidence: float, cap: int) -> int:
+    """k = log(1 - confidence) / log(1 - w^m), in [1, cap]."""
+    p = float(w) ** int(m)
+    if p >= 1.0:
+        return 1
+    if p <= 0.0:
+        return int(cap)
+    k = np.log1p(-confidence) / np.log1p(-p)
+    return int(min(cap, max(1, np.ceil(k))))
+
+
+def search(r, rp, V, Vp, model: str, params: RansacParams, rng: np.random.Generator, *, pool=None,
+           extra=(), min_ratio: float | None = None):
+    """The best hypothesis (smallest MSAC score) over minimal samples.
+
+    Parameters
+    ----------
+    r, rp : ndarray (N, 3)
+    V, Vp : ndarray (N, 3, 3)
+    model : 'rotation', 'pose' or 'similarity'
+    params : RansacParams
+    rng : numpy.random.Generator
+    pool : ndarray (N,) bool, optional
+        Sample and score only these pairs.
+    extra : sequence of (R, t, s)
+        More hypotheses (e.g. a predicted motion), scored with the first batch.
+    min_ratio : float, optional
+        Stop once a consensus of this inlier ratio (of the pool) would have
+        been found with ``confidence`` (for a search of a consensus of known
+        least size); the default uses the best ratio found so far.
+
+    Returns
+    -------
+    (R, t, s), d2 (N,) of it (inf outside the pool), hypotheses drawn
+    """
+    dim, m = MODELS[model]
+    c2 = params.c2
+    idx = np.flatnonzero(pool) if pool is not None else np.arange(len(r))
+    n = len(idx)
+    full_d2 = np.full(len(r), np.inf)
+    if n < m:
+        return None, full_d2, 0
+    rs, rps, Vs, Vps = r[idx], rp[idx], V[idx], Vp[idx]
+    r3, rp3, V6, Vp6 = np.ascontiguousarray(rs.T), np.ascontiguousarray(rps.T), _sym6(Vs), _sym6(Vps)
+    cap = int(params.max_hypotheses)
+    budget = cap if min_ratio is None else required_hypotheses(min_ratio, m, params.confidence, cap)
+    best, best_score, best_d2, total = None, np.inf, None, 0
+    while total < budget:
+        h = int(min(params.batch, budget - total))
+        # m distinct pairs per hypothesis: the m smallest of n uniform keys
+        sample = np.argpartition(rng.random((h, n)), m - 1, axis=1)[:, :m]
+        R, t, s = align_batch(rs[sample], rps[sample], model)
+        if params.refine:
+            R, t, s = refine_batch(R, t, s, rs[sample], rps[sample], Vs[sample], Vps[sample], model, params.refine)
+        if total == 0 and len(extra):
+            R = np.concatenate([R, np.array([x[0] for x in extra], float)])
+            t = np.concatenate([t, np.array([x[1] for x in extra], float)])
+            s = np.concatenate([s, np.array([x[2] for x in extra], float)])
+        d2 = _d2(R, t, s, r3, rp3, V6, Vp6)
+        score = np.minimum(d2, c2).sum(axis=1)
+        k = int(np.argmin(score))
+        if score[k] < best_score:
+            best_score, best, best_d2 = float(score[k]), (R[k], t[k], float(s[k])), d2[k]
+        total += h
+        if min_ratio is None:
+            w = np.count_nonzero(best_d2 <= c2) / n
+            budget = required_hypotheses(w, m, params.confidence, cap)
+    full_d2[idx] = best_d2
+    return best, full_d2, total
+
+
+def consensus(r, rp, V, Vp, model: str, refit: Callable, params: RansacParams | None = None,
+              rng: np.random.Generator | None = None, *, pool=None, extra=(),
+              min_ratio: float | None = None) -> Consensus | None:
+    """RANSAC, then the exact ML fit on the consensus, re-classified until stable.
+
+    Parameters
+    ----------
+    r, rp : ndarray (N, 3)
+        Points before and after, r' = s R r + t.
+    V, Vp : ndarray (N, 3, 3)
+        Their covariances.
+    model : 'rotation', 'pose' or 'similarity'
+    refit : callable (mask (N,) bool, (R, t, s)) -> (R, t, s) or None
+        The exact ML model from the pairs ``mask`` (started at the given
+        model); None when those pairs cannot determine it (degenerate).
+    params : RansacParams, optional
+    rng : numpy.random.Generator, optional
+        Default ``np.random.default_rng(0)`` (deterministic).
+    pool, extra, min_ratio
+        As :func:`search`; with ``pool`` the re-classification stays inside it.
+
+    Returns
+    -------
+    Consensus or None
+        None when the pool has fewer pairs than a minimal sample.
+    """
+    params = RansacParams() if params is None else params
+    rng = np.random.default_rng(0) if rng is None else rng
+    _, m = MODELS[model]
+    c2 = params.c2
+    best, d2, hyps = search(r, rp, V, Vp, model, params, rng, pool=pool, extra=extra, min_ratio=min_ratio)
+    if best is None:
+        return None
+    R, t, s = best
+    inside = np.ones(len(r), bool) if pool is None else np.asarray(pool, bool)
+    mask = (d2 <= c2) & inside
+    rounds, stable = 0, False
+    while rounds < int(params.max_rounds) and np.count_nonzero(mask) >= m:
+        sol = refit(mask, (R, t, s))
+        if sol is None:
+            break
+        rounds += 1
+        R, t, s = np.asarray(sol[0], float), np.asarray(sol[1], float), float(sol[2])
+        d2 = np.where(inside, mahalanobis2(R, t, r, rp, V, Vp, s), np.inf)
+        new = d2 <= c2
+        if np.array_equal(new, mask):
+            stable = True
+            break
+        mask = new
+    return Consensus(R, t, s, mask, d2, hyps, rounds, stable)

@@ -1,0 +1,228 @@
+"""The consensus machinery (estimators/consensus.py) and the fits' consensus
+options (robust="ransac", "gnc-tls" from the consensus): batched closed forms
+and distances against independent per-hypothesis solves, the adaptive count,
+determinism, agreement with the plain ML on clean data, and the flags."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import gtsam_rotfit as gr
+from gtsam_rotfit.estimators.consensus import (
+    MODELS, RansacParams, align_batch, mahalanobis2_batch, refine_batch, required_hypotheses,
+)
+from gtsam_rotfit.factors.robust_fit import min_support
+from robust_campaign import frame_pair, pose_distance2
+
+EPS = np.finfo(float).eps
+
+
+def _spd(rng, n, scale=1.0):
+    A = rng.standard_normal((n, 3, 3))
+    return scale * (A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(3))
+
+
+def _angle(Ra, Rb):
+    return np.linalg.norm(Rotation.from_matrix(Ra @ Rb.T).as_rotvec())
+
+
+@pytest.mark.parametrize("model", sorted(MODELS))
+def test_align_batch_recovers_noise_free_models(model):
+    """Umeyama/Kabsch closed forms, batched: exact on noise-free samples (to
+    ~eps times the condition of the sample)."""
+    rng = np.random.default_rng(1)
+    H, m = 50, MODELS[model][1] + 2
+    R = Rotation.random(H, random_state=2).as_matrix()
+    t = np.zeros((H, 3)) if model == "rotation" else rng.normal(size=(H, 3))
+    s = rng.uniform(0.5, 2.0, H) if model == "similarity" else np.ones(H)
+    A = rng.normal(size=(H, m, 3))
+    B = s[:, None, None] * np.einsum("hij,hmj->hmi", R, A) + t[:, None]
+    Re, te, se = align_batch(A, B, model)
+    assert max(_angle(Re[h], R[h]) for h in range(H)) < 1e3 * EPS
+    np.testing.assert_allclose(te, t, atol=1e3 * EPS)
+    np.testing.assert_allclose(se, s, rtol=1e3 * EPS)
+
+
+def test_mahalanobis2_batch_matches_a_solve_per_pair():
+    rng = np.random.default_rng(3)
+    H, n = 5, 9
+    R = Rotation.random(H, random_state=4).as_matrix()
+    t, s = rng.normal(size=(H, 3)), rng.uniform(0.5, 2.0, H)
+    r, rp = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    V, Vp = _spd(rng, n), _spd(rng, n)
+    d2 = mahalanobis2_batch(R, t, s, r, rp, V, Vp)
+    for h in range(H):
+        for a in range(n):
+            e = rp[a] - s[h] * R[h] @ r[a] - t[h]
+            ref = e @ np.linalg.solve(Vp[a] + s[h] ** 2 * R[h] @ V[a] @ R[h].T, e)
+            assert d2[h, a] == pytest.approx(ref, rel=1e4 * EPS)
+
+
+@pytest.mark.parametrize("model", sorted(MODELS))
+def test_refine_batch_reaches_the_weighted_least_squares_minimum(model):
+    """With V0[r] = 0 the weights do not depend on the model, so Gauss-Newton
+    converges to the minimum of the weighted cost: no step of 1e-6 in any
+    parameter direction lowers it (independent check by perturbation)."""
+    rng = np.random.default_rng(5)
+    H, m = 4, 6
+    R = Rotation.random(H, random_state=6).as_matrix()
+    t = np.zeros((H, 3)) if model == "rotation" else rng.normal(size=(H, 3))
+    s = rng.uniform(0.5, 2.0, H) if model == "similarity" else np.ones(H)
+    A = rng.normal(size=(H, m, 3))
+    Vp = _spd(rng, H * m, 0.01).reshape(H, m, 3, 3)
+    B = s[:, None, None] * np.einsum("hij,hmj->hmi", R, A) + t[:, None] + 0.05 * rng.normal(size=(H, m, 3))
+    R0, t0, s0 = align_batch(A, B, model)
+    R1, t1, s1 = refine_batch(R0, t0, s0, A, B, 0 * Vp, Vp, model, 10)
+    dim = MODELS[model][0]
+    for h in range(H):
+        def cost(Rh, th, sh):
+            e = B[h] - sh * A[h] @ Rh.T - th
+            return np.einsum("ai,aij,aj->", e, np.linalg.inv(Vp[h]), e)
+
+        f0 = cost(R1[h], t1[h], s1[h])
+        for k in range(dim):
+            for sign in (-1.0, 1.0):
+                d = np.zeros(7)
+                d[k] = sign * 1e-6
+                Rp = Rotation.from_rotvec(d[:3]).as_matrix() @ R1[h]
+                assert cost(Rp, t1[h] + d[3:6], s1[h] * np.exp(d[6])) > f0 - 1e-9 * max(f0, 1.0)
+
+
+def test_required_hypotheses_formula_and_edges():
+    # k = log(1 - p) / log(1 - w^m): w = 0.5, m = 3, p = 0.999 -> 51.7 -> 52
+    assert required_hypotheses(0.5, 3, 0.999, 10_000) == 52
+    assert required_hypotheses(1.0, 3, 0.999, 100) == 1
+    assert required_hypotheses(0.0, 3, 0.999, 100) == 100
+    assert required_hypotheses(0.01, 3, 0.999, 2000) == 2000
+
+
+def test_ransac_params_reject_bad_values():
+    with pytest.raises(ValueError, match="Expected `confidence` in"):
+        RansacParams(confidence=1.0)
+    with pytest.raises(ValueError, match="Expected `max_hypotheses`"):
+        RansacParams(max_hypotheses=0)
+    with pytest.raises(ValueError, match="Expected `threshold` > 0"):
+        RansacParams(threshold=-1.0)
+    assert RansacParams(threshold=4.0).c2 == 4.0
+
+
+def test_min_support_rule():
+    """The smallest m at which the kept-pairs test rejects a chance consensus
+    (module docstring of factors/robust_fit.py): 12 / 13 / 13 at c^2 =
+    chi-square(3) 0.99; and it grows with the parameters."""
+    c2 = RansacParams().c2
+    assert (min_support(3, c2), min_support(6, c2), min_support(7, c2)) == (12, 13, 13)
+
+
+def _clean(rng, n):
+    d = frame_pair(rng, n, "box", 0.0)
+    return d["r"], d["rp"], d["V"], d["Vp"], d
+
+
+def test_ransac_on_clean_data_is_the_plain_ml():
+    """Every pair an inlier at chi-square 0.99 is the usual case for 60 clean
+    pairs; then the consensus ML is the plain ML to LM's stationarity."""
+    rng = np.random.default_rng(7)
+    r, rp, V, Vp, _ = _clean(rng, 60)
+    ref = gr.fit_pose(r, rp, V, Vp)
+    est = gr.fit_pose(r, rp, V, Vp, robust="ransac")
+    assert est.converged and est.method == "gtsam-lm+ransac"
+    assert est.diagnostics.failed == () and est.diagnostics.second_support < 13
+    if est.inliers.all():
+        assert pose_distance2(est.R, est.t, ref) < 1e-12
+    else:
+        assert est.inliers.mean() > 0.95
+
+
+def test_ransac_is_deterministic_and_seeded():
+    rng = np.random.default_rng(8)
+    d = frame_pair(rng, 120, "temporal", 0.5)
+    args = d["r"], d["rp"], d["V"], d["Vp"]
+    a = gr.fit_pose(*args, robust="ransac")
+    b = gr.fit_pose(*args, robust="ransac")
+    c = gr.fit_pose(*args, robust="ransac", rng=np.random.default_rng(0))
+    assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) and np.array_equal(a.R, c.R)
+    with pytest.raises(TypeError, match="Expected `rng` to be a numpy.random.Generator"):
+        gr.fit_pose(*args, robust="ransac", rng=3)
+
+
+@pytest.mark.parametrize("fit", ["rotation", "similarity"])
+def test_rotation_and_similarity_ransac(fit):
+    """The other two models on contaminated data: the consensus ML is within
+    the chi-square(dim) 0.999 region of the ML on the true inliers."""
+    from scipy.stats import chi2
+
+    rng = np.random.default_rng(9)
+    n, f = 80, 0.4
+    R = Rotation.random(random_state=10).as_matrix()
+    s = 1.7 if fit == "similarity" else 1.0
+    t = np.array([0.3, -0.2, 0.5]) if fit == "similarity" else np.zeros(3)
+    r = rng.uniform(-1, 1, (n, 3))
+    V = _spd(rng, n, 1e-5)
+    Vp = _spd(rng, n, 1e-5)
+    rp = s * r @ R.T + t
+    rp = rp + np.einsum("aij,aj->ai", np.linalg.cholesky(Vp + s * s * R @ V @ R.T), rng.standard_normal((n, 3)))
+    bad = rng.random(n) < f
+    rp[bad] = rng.uniform(-2, 2, (bad.sum(), 3))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", gr.ConvergenceWarning)
+        if fit == "rotation":
+            ref = gr.fit_rotation(r[~bad], rp[~bad], V[~bad], Vp[~bad])
+            est = gr.fit_rotation(r, rp, V, Vp, robust="ransac")
+            xi = Rotation.from_matrix(ref.R.T @ est.R).as_rotvec()
+            q, dim = xi @ np.linalg.solve(ref.covariance, xi), 3
+        else:
+            ref = gr.fit_similarity(r[~bad], rp[~bad], V[~bad], Vp[~bad])
+            est = gr.fit_similarity(r, rp, V, Vp, robust="ransac")
+            import gtsam
+
+            xi = np.asarray(gtsam.Similarity3.Logmap(ref.similarity3.inverse().compose(est.similarity3)))
+            q, dim = xi @ np.linalg.solve(ref.covariance, xi), 7
+    assert est.converged, est.message
+    assert q <= chi2.ppf(0.999, dim)
+
+
+def test_too_small_a_support_is_flagged():
+    """8 clean pairs fit a pose perfectly well but cannot test it."""
+    rng = np.random.default_rng(11)
+    r, rp, V, Vp, _ = _clean(rng, 8)
+    with pytest.warns(gr.ConvergenceWarning, match="support too small to test the model: 8 of 8 pairs"):
+        est = gr.fit_pose(r, rp, V, Vp, robust="ransac")
+    assert not est.converged and est.diagnostics.failed == ("support",)
+    assert est.diagnostics.min_support == 13
+
+
+@pytest.mark.parametrize("robust", ["ransac", "gnc-tls"])
+def test_two_motions_are_flagged_with_their_shares(robust):
+    """A 40% cluster on a second rigid motion beside the 60% majority: the
+    majority is returned, flagged, both shares in the diagnostics."""
+    rng = np.random.default_rng(12)
+    d = frame_pair(rng, 150, "cluster", 0.4)
+    inl = d["inliers"]
+    with pytest.warns(gr.ConvergenceWarning, match="a second, disjoint consensus"):
+        est = gr.fit_pose(d["r"], d["rp"], d["V"], d["Vp"], robust=robust)
+    ref = gr.fit_pose(d["r"][inl], d["rp"][inl], d["V"][inl], d["Vp"][inl])
+    dg = est.diagnostics
+    assert not est.converged and "second" in dg.failed
+    assert dg.share == pytest.approx(inl.mean(), abs=0.05)
+    assert dg.second_share == pytest.approx(1 - inl.mean(), abs=0.05)
+    assert not np.any(dg.second_inliers & est.inliers)
+    assert pose_distance2(est.R, est.t, ref) < 22.5  # chi-square(6) 0.999
+
+
+def test_initial_is_one_more_hypothesis():
+    """A given start is scored with the first batch: with one hypothesis in
+    all, the prediction is the consensus when it is right."""
+    rng = np.random.default_rng(13)
+    d = frame_pair(rng, 100, "box", 0.9)  # 10 inliers: random 3-samples hit them rarely
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = d["R"], d["t"]
+    params = RansacParams(max_hypotheses=1, batch=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", gr.ConvergenceWarning)
+        est = gr.fit_pose(d["r"], d["rp"], d["V"], d["Vp"], robust=params, initial=T)
+    assert np.count_nonzero(est.inliers & d["inliers"]) >= 0.9 * d["inliers"].sum()
