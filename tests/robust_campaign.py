@@ -78,15 +78,19 @@ def _visible(uv, disp):
             & (disp > 1.0) & (disp < 150.0) & (uv[:, 0] - disp > 5))
 
 
-def _triangulate(uv, disp, rng):
-    xl = uv + SIGMA * rng.standard_normal(uv.shape)
-    xr = np.stack([uv[:, 0] - disp, uv[:, 1]], 1) + SIGMA * rng.standard_normal(uv.shape)
+def _triangulate(uv, disp, rng, noise=1.0):
+    xl = uv + noise * SIGMA * rng.standard_normal(uv.shape)
+    xr = np.stack([uv[:, 0] - disp, uv[:, 1]], 1) + noise * SIGMA * rng.standard_normal(uv.shape)
     sp = gr.stereo.triangulate(_rig(), xl, xr, SIGMA)
     return np.asarray(sp.points), np.asarray(sp.covariances)
 
 
-def frame_pair(rng, n: int, kind: str, f: float):
+def frame_pair(rng, n: int, kind: str, f: float, *, noise: float = 1.0, offsets=(5.0, 50.0)):
     """One KITTI-like frame pair with a fraction f of outliers of ``kind``.
+
+    ``noise``: the true pixel noise in units of the SIGMA the covariances are
+    computed with (1: right covariances); ``offsets``: the image distance
+    range of a temporal mismatch (px).
 
     Returns a dict: r, rp (N, 3), V, Vp (N, 3, 3), inliers (N,) bool, R, t
     (the true motion r' = R r + t)."""
@@ -122,7 +126,7 @@ def frame_pair(rng, n: int, kind: str, f: float):
         d2 = np.where(bad & ~which, np.clip(d2 + off, 2.0, 149.0), d2)
     elif kind == "temporal":
         ang = rng.uniform(0, 2 * np.pi, n)
-        rad = rng.uniform(5.0, 50.0, n)
+        rad = rng.uniform(offsets[0], offsets[1], n)
         uvb = uv2 + np.stack([rad * np.cos(ang), rad * np.sin(ang)], 1)
         uvb = np.clip(uvb, 8, [WIDTH - 8, HEIGHT - 8])
         zb = np.clip(Xp[:, 2] * np.exp(rng.normal(0, 0.3, n)), 2.0, 70.0)
@@ -141,8 +145,8 @@ def frame_pair(rng, n: int, kind: str, f: float):
         bad = keep  # (cluster landmarks that leave the image are dropped as outliers)
         uv2 = np.where(keep[:, None], uvq, uv2)
         d2 = np.where(keep, dq, d2)
-    r, V = _triangulate(uv1, d1, rng)
-    rp, Vp = _triangulate(uv2, d2, rng)
+    r, V = _triangulate(uv1, d1, rng, noise)
+    rp, Vp = _triangulate(uv2, d2, rng, noise)
     if kind == "box" and k:
         lo, hi = rp.min(0), rp.max(0)
         rp = np.where(bad[:, None], rng.uniform(lo, hi, (n, 3)), rp)

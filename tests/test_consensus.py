@@ -226,3 +226,58 @@ def test_initial_is_one_more_hypothesis():
         warnings.simplefilter("ignore", gr.ConvergenceWarning)
         est = gr.fit_pose(d["r"], d["rp"], d["V"], d["Vp"], robust=params, initial=T)
     assert np.count_nonzero(est.inliers & d["inliers"]) >= 0.9 * d["inliers"].sum()
+
+
+def _gnc_from_all_pairs_ml(r, rp, V, Vp):
+    """GNC-TLS started from the ML over all pairs, outliers included (the
+    start fit_pose used before the consensus): (R, t, GncResult)."""
+    import gtsam
+
+    from gtsam_rotfit.core.validation import validate_pairs
+    from gtsam_rotfit.estimators.pose import centre_pose_data, solve_centred
+    from gtsam_rotfit.factors.fit import _Problem, pose_from_centred
+    from gtsam_rotfit.factors.lm import _FAR_POLISH_TRUST, LM, _graph, _optimize, default_lm_params
+    from gtsam_rotfit.factors.robust import GncTlsParams, gnc_tls
+
+    data = validate_pairs(r, rp, V, Vp, check_geometry=False)
+    centred, c, cp = centre_pose_data(data)
+    R0, t0, _ = solve_centred(centred)
+    problem = _Problem(centred, pose=True)
+    x0 = gtsam.Pose3(gtsam.Rot3(R0), t0)
+    lm = LM(default_lm_params(), _graph([problem.base]), x0)
+
+    def solve(w, x, at_opt=False):
+        g = _graph([problem.base.with_weights(w)])
+        return problem.get(_optimize(g, x, lm, problem.floor_of(w), _FAR_POLISH_TRUST, at_opt)[0])
+
+    res = gnc_tls(solve, problem.distances, solve(np.ones(data.n), x0, True), data.n, GncTlsParams(), 3)
+    R, t, _ = pose_from_centred(res.state.rotation().matrix(), np.asarray(res.state.translation()), None, c, cp)
+    return R, t, res
+
+
+@pytest.mark.parametrize("f, seed", [(0.3, 0), (0.4, 13)])
+def test_gnc_from_the_all_pairs_ml_graduates_into_a_wrong_basin_but_not_from_the_consensus(f, seed):
+    """The failure pattern of the real KITTI frame pairs, rebuilt: from the ML
+    over all pairs GNC-TLS settles on a small self-consistent wrong set (here
+    9 pairs at 2.1 degrees and 1 m, and 61 pairs at 1.1 degrees, both with
+    converged=True; on the real 13 -> 14 pair: 25 pairs at 2.3 degrees and 0.9
+    m). From the consensus, GNC and RANSAC return the majority's motion, and
+    GNC's truncated cost is never above the consensus'."""
+    d = frame_pair(np.random.default_rng(seed), 150, "cluster", f)
+    args = d["r"], d["rp"], d["V"], d["Vp"]
+    inl = d["inliers"]
+    ref = gr.fit_pose(*(a[inl] for a in args))
+    R_old, t_old, res = _gnc_from_all_pairs_ml(*args)
+    assert res.converged and pose_distance2(R_old, t_old, ref) > 100 * 22.46  # the old start: silently wrong
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", gr.ConvergenceWarning)
+        est = {k: gr.fit_pose(*args, robust=k) for k in ("ransac", "gnc-tls")}
+    for k, e in est.items():
+        q = pose_distance2(e.R, e.t, ref)
+        assert q <= 22.46, (k, q)  # chi-square(6) 0.999: the ML on the true inliers' region
+        assert e.converged or "second" in e.diagnostics.failed
+    from gtsam_rotfit.estimators.consensus import mahalanobis2
+
+    c2 = RansacParams().c2
+    tls = {k: np.minimum(mahalanobis2(e.R, e.t, *args), c2).sum() for k, e in est.items()}
+    assert tls["gnc-tls"] <= tls["ransac"] * (1 + 1e-9)
