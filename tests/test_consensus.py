@@ -281,3 +281,17 @@ def test_gnc_from_the_all_pairs_ml_graduates_into_a_wrong_basin_but_not_from_the
     c2 = RansacParams().c2
     tls = {k: np.minimum(mahalanobis2(e.R, e.t, *args), c2).sum() for k, e in est.items()}
     assert tls["gnc-tls"] <= tls["ransac"] * (1 + 1e-9)
+
+
+def test_kept_chi2_test_flags_understated_covariances_unless_switched_off():
+    """Clean pairs whose pixel noise is 1.5x the covariances' (2J / dof ~ 2.2):
+    the kept pairs' chi-square flags it; with kept_chi2_alpha=None it is only
+    reported."""
+    d = frame_pair(np.random.default_rng(14), 120, "temporal", 0.3, noise=1.5)
+    args = d["r"], d["rp"], d["V"], d["Vp"]
+    with pytest.warns(gr.ConvergenceWarning, match="the kept pairs do not fit as their covariances say"):
+        est = gr.fit_pose(*args, robust="ransac")
+    assert not est.converged and est.diagnostics.failed == ("chi2",)
+    off = gr.fit_pose(*args, robust=RansacParams(kept_chi2_alpha=None))
+    assert off.converged and "not tested: kept_chi2_alpha=None" in off.message
+    assert np.array_equal(off.R, est.R)

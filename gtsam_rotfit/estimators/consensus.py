@@ -84,6 +84,13 @@ class RansacParams:
         A disjoint second consensus with at least this fraction of the
         first's support (and at least the minimum support) is reported as a
         second motion; default 0.5.
+    kept_chi2_alpha : float or None
+        Two-sided probability of the kept pairs' chi-square test
+        (:func:`gtsam_rotfit.factors.robust.kept_chi_square_range`); default
+        1e-3. None: the test is still evaluated and reported in the
+        diagnostics but does not set ``converged=False`` (for data whose
+        covariances are known to be only roughly right: on real stereo
+        matches 2J / (3n - 6) is often 1.4-1.6).
     """
 
     inlier_probability: float = 0.99
@@ -94,6 +101,7 @@ class RansacParams:
     refine: int = 2
     max_rounds: int = 10
     second_ratio: float = 0.5
+    kept_chi2_alpha: float | None = 1e-3
 
     def __post_init__(self):
         for name in ("inlier_probability", "confidence"):
@@ -108,6 +116,8 @@ class RansacParams:
             raise ValueError(f"Expected `refine` to be a non-negative integer, got {self.refine!r}")
         if self.threshold is not None and not (np.isfinite(self.threshold) and self.threshold > 0):
             raise ValueError(f"Expected `threshold` > 0, got {self.threshold!r}")
+        if self.kept_chi2_alpha is not None and not 0.0 < self.kept_chi2_alpha < 1.0:
+            raise ValueError(f"Expected `kept_chi2_alpha` in (0, 1) or None, got {self.kept_chi2_alpha!r}")
         if not 0.0 < self.second_ratio <= 1.0:
             raise ValueError(f"Expected `second_ratio` in (0, 1], got {self.second_ratio!r}")
 

@@ -224,11 +224,16 @@ def solve_consensus(problem, mode, lm_params, min_pairs: int, rng, extra_state=N
         failed.append("unstable")
     d2 = problem.distances(state)
     chi = float(np.sum(d2[mask]))
-    lo, hi, dof = kept_chi_square_range(support, dim, c2_out)
+    alpha = rp_.kept_chi2_alpha
+    lo, hi, dof = kept_chi_square_range(support, dim, c2_out, 1e-3 if alpha is None else alpha)
     if dof > 0 and not lo <= chi <= hi:
-        reasons.append(f"the kept pairs do not fit as their covariances say: 2J over the {support} inliers is "
-                       f"{chi:.4g}, outside [{lo:.4g}, {hi:.4g}]")
-        failed.append("chi2")
+        why = (f"the kept pairs do not fit as their covariances say: 2J over the {support} inliers is {chi:.4g} "
+               f"(2J / dof = {chi / dof:.3g}), outside [{lo:.4g}, {hi:.4g}]")
+        if alpha is None:
+            notes.append(why + " (not tested: kept_chi2_alpha=None)")
+        else:
+            reasons.append(why)
+            failed.append("chi2")
     diag = RobustDiagnostics(option=option, pairs=n, support=support, min_support=m_min, threshold=c2_out,
                              hypotheses=hyps, rounds=cons.rounds, stable=cons.stable, kept_chi2=chi,
                              kept_range=(lo, hi), second_support=second_support, second_inliers=second_mask,
