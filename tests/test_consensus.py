@@ -295,3 +295,22 @@ def test_kept_chi2_test_flags_understated_covariances_unless_switched_off():
     off = gr.fit_pose(*args, robust=RansacParams(kept_chi2_alpha=None))
     assert off.converged and "not tested: kept_chi2_alpha=None" in off.message
     assert np.array_equal(off.R, est.R)
+
+
+def test_a_larger_consensus_outside_the_first_replaces_it():
+    """Started (one hypothesis in all) on the motion of a 30% cluster, the
+    first consensus is the cluster's; the search outside it finds the
+    majority's, whose consensus over all pairs is the larger: it is reported."""
+    d = frame_pair(np.random.default_rng(15), 120, "cluster", 0.3)
+    args = d["r"], d["rp"], d["V"], d["Vp"]
+    inl = d["inliers"]
+    car = gr.fit_pose(*(a[~inl] for a in args))
+    T_car = np.eye(4)
+    T_car[:3, :3], T_car[:3, 3] = car.R, car.t
+    ref = gr.fit_pose(*(a[inl] for a in args))
+    params = RansacParams(max_hypotheses=1, batch=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", gr.ConvergenceWarning)
+        est = gr.fit_pose(*args, robust=params, initial=T_car, rng=np.random.default_rng(3))
+    assert "which it outnumbers: 1x" in est.message
+    assert pose_distance2(est.R, est.t, ref) <= 22.46

@@ -46,7 +46,7 @@ from typing import Callable
 import numpy as np
 
 __all__ = ["RansacParams", "Consensus", "MODELS", "kabsch", "align_batch", "refine_batch", "mahalanobis2",
-           "mahalanobis2_batch", "required_hypotheses", "consensus", "search"]
+           "mahalanobis2_batch", "required_hypotheses", "consensus", "consensus_pair", "reclassify", "search"]
 
 # model -> (parameters, minimal sample)
 MODELS = {"rotation": (3, 2), "pose": (6, 3), "similarity": (7, 3)}
@@ -444,8 +444,22 @@ def consensus(r, rp, V, Vp, model: str, refit: Callable, params: RansacParams | 
     best, d2, hyps = search(r, rp, V, Vp, model, params, rng, pool=pool, extra=extra, min_ratio=min_ratio)
     if best is None:
         return None
-    R, t, s = best
+    out = reclassify(r, rp, V, Vp, model, refit, best, params, pool=pool, d2=d2)
+    return Consensus(out.R, out.t, out.s, out.inliers, out.d2, hyps, out.rounds, out.stable)
+
+
+def reclassify(r, rp, V, Vp, model: str, refit: Callable, start, params: RansacParams, *, pool=None,
+               d2=None) -> Consensus:
+    """From the model ``start`` = (R, t, s): the inliers (d_a^2 <= c^2), the
+    exact ML on them (``refit``), re-classified until the set is stable (at
+    most ``max_rounds`` fits); within ``pool`` if given. ``hypotheses`` of
+    the result is 0."""
+    _, m = MODELS[model]
+    c2 = params.c2
+    R, t, s = np.asarray(start[0], float), np.asarray(start[1], float), float(start[2])
     inside = np.ones(len(r), bool) if pool is None else np.asarray(pool, bool)
+    if d2 is None:
+        d2 = np.where(inside, mahalanobis2(R, t, r, rp, V, Vp, s), np.inf)
     mask = (d2 <= c2) & inside
     rounds, stable = 0, False
     while rounds < int(params.max_rounds) and np.count_nonzero(mask) >= m:
@@ -460,4 +474,52 @@ def consensus(r, rp, V, Vp, model: str, refit: Callable, params: RansacParams | 
             stable = True
             break
         mask = new
-    return Consensus(R, t, s, mask, d2, hyps, rounds, stable)
+    return Consensus(R, t, s, mask, d2, 0, rounds, stable)
+
+
+def consensus_pair(r, rp, V, Vp, model: str, refit: Callable, params: RansacParams, rng: np.random.Generator,
+                   least_second: Callable, *, extra=(), max_swaps: int = 2):
+    """The consensus and the best consensus disjoint from it.
+
+    The second search runs on the pairs outside the first consensus, with
+    hypotheses enough to find one of ``least_second(support)`` pairs at
+    ``confidence``. Its model, re-classified over all pairs, replaces the
+    first when its consensus is the larger (MSAC's truncated cost ranks the
+    hypotheses, but between two stable consensus sets the support decides:
+    the truncated cost prefers a set of poorly determined pairs -- distant
+    stereo points, with large depth covariances, fit many motions -- when
+    the covariances are understated); then the second search is repeated
+    (at most ``max_swaps`` times).
+
+    Returns
+    -------
+    first : Consensus or None
+        None when there are fewer pairs than a minimal sample.
+    second : Consensus or None
+        Inside the pairs outside ``first`` (None when they are too few).
+    hypotheses : int
+        Drawn in all the searches.
+    swaps : int
+        How often the second search's model replaced the first.
+    """
+    first = consensus(r, rp, V, Vp, model, refit, params, rng, extra=extra)
+    if first is None:
+        return None, None, 0, 0
+    hyps, swaps = first.hypotheses, 0
+    while True:
+        rest = ~first.inliers
+        n_rest = int(np.count_nonzero(rest))
+        need = int(least_second(first.support))
+        if n_rest < max(need, MODELS[model][1]) or first.support == 0:
+            return first, None, hyps, swaps
+        second = consensus(r, rp, V, Vp, model, refit, params, rng, pool=rest, min_ratio=min(1.0, need / n_rest))
+        if second is None:
+            return first, None, hyps, swaps
+        hyps += second.hypotheses
+        if swaps >= max_swaps:
+            return first, second, hyps, swaps
+        alt = reclassify(r, rp, V, Vp, model, refit, (second.R, second.t, second.s), params)
+        if alt.support <= first.support:
+            return first, second, hyps, swaps
+        first = Consensus(alt.R, alt.t, alt.s, alt.inliers, alt.d2, first.hypotheses, alt.rounds, alt.stable)
+        swaps += 1

@@ -51,7 +51,7 @@ from ..core.exceptions import ConvergenceWarning, RotfitError
 from ..core.results import RobustDiagnostics
 from ..core.rotation import logmap
 from ..core.validation import PairData, check_sides_not_collinear
-from ..estimators.consensus import MODELS, RansacParams, consensus
+from ..estimators.consensus import MODELS, RansacParams, consensus_pair
 from ..estimators.cost import far_from_origin
 from .lm import _FAR_POLISH_TRUST, LM, _graph, _optimize
 from .robust import GncTlsParams, gnc_tls, kept_chi_square_range
@@ -162,18 +162,22 @@ def solve_consensus(problem, mode, lm_params, min_pairs: int, rng, extra_state=N
     refit = numpy_refit(model, data)
     extra = [params_of(model, extra_state)] if extra_state is not None else []
     c2 = rp_.c2
-    cons = consensus(r, rp, V, Vp, model, refit, rp_, rng, extra=extra)
+    c2_out = mode.c2 if isinstance(mode, GncTlsParams) else c2
+    m_min = min_support(dim, c2_out)
+
+    def least_second(support):  # the smallest second consensus that is reported
+        return max(m_min, int(np.ceil(rp_.second_ratio * support)))
+
+    cons, sec, hyps, swaps = consensus_pair(r, rp, V, Vp, model, refit, rp_, rng, least_second, extra=extra)
     if cons is None:
         raise ValueError(f"Expected at least {m_sample} pairs for the consensus, got {n}")
-    notes = [f"ransac: {cons.hypotheses} hypotheses, {cons.support} of {n} pairs in the consensus after "
-             f"{cons.rounds} ML fits" + ("" if cons.stable else " (not stable)")]
+    notes = [f"ransac: {hyps} hypotheses, {cons.support} of {n} pairs in the consensus after "
+             f"{cons.rounds} ML fits" + ("" if cons.stable else " (not stable)")
+             + (f" (from the search outside the first consensus, which it outnumbers: {swaps}x)" if swaps else "")]
     mask, (R, t, s) = cons.inliers, (cons.R, cons.t, cons.s)
     state, at_opt, option, start = state_of(model, R, t, s), cons.rounds > 0 and cons.stable, "ransac", "consensus"
-    hyps = cons.hypotheses
-    c2_out = c2
     if isinstance(mode, GncTlsParams):
         option = "gnc-tls"
-        c2_out = mode.c2
         trust = _FAR_POLISH_TRUST if problem.pose or far_from_origin(data) else 0.0
         lm = LM(lm_params, _graph([problem.base]), state)
 
@@ -197,28 +201,22 @@ def solve_consensus(problem, mode, lm_params, min_pairs: int, rng, extra_state=N
     if isinstance(mode, GncTlsParams) and not res.converged:
         reasons.append(f"{res.message} (the consensus is returned)")
         failed.append("gnc")
-    m_min = min_support(dim, c2_out)
     if support < m_min:
         reasons.append(f"support too small to test the model: {support} of {n} pairs, fewer than {m_min} (the least "
                        f"support whose chi-square can reject a chance consensus for {dim} parameters)")
         failed.append("support")
-    # a second consensus disjoint from the inliers
-    rest = ~mask
-    n_rest = int(np.count_nonzero(rest))
-    need = max(m_min, int(np.ceil(rp_.second_ratio * support)))
+    # the second consensus, disjoint from the consensus' inliers
+    need = least_second(cons.support)
     second_support, second_mask, second_angle = 0, None, float("nan")
-    if n_rest >= need and support > 0:
-        sec = consensus(r, rp, V, Vp, model, refit, rp_, rng, pool=rest, min_ratio=need / n_rest)
-        if sec is not None:
-            hyps += sec.hypotheses
-            second_support, second_mask = sec.support, sec.inliers
-            R_now = params_of(model, state)[0]
-            second_angle = _angle_deg(sec.R, R_now)
-            if second_support >= need:
-                reasons.append(f"a second, disjoint consensus of {second_support} pairs ({second_support / n:.0%} of "
-                               f"{n}) fits another model ({second_angle:.3g} deg apart) beside the {support} "
-                               f"({support / n:.0%}) reported: two motions in the data?")
-                failed.append("second")
+    if sec is not None:
+        second_mask = sec.inliers & ~mask
+        second_support = int(np.count_nonzero(second_mask))
+        second_angle = _angle_deg(sec.R, params_of(model, state)[0])
+        if second_support >= need:
+            reasons.append(f"a second, disjoint consensus of {second_support} pairs ({second_support / n:.0%} of "
+                           f"{n}) fits another model ({second_angle:.3g} deg apart) beside the {support} "
+                           f"({support / n:.0%}) reported: two motions in the data?")
+            failed.append("second")
     if not cons.stable and start == "consensus":
         reasons.append(f"the consensus did not settle in {rp_.max_rounds} ML fits")
         failed.append("unstable")
