@@ -12,9 +12,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import gtsam_rotfit as gr
-from gtsam_rotfit.estimators.consensus import (
-    MODELS, RansacParams, align_batch, mahalanobis2_batch, refine_batch, required_hypotheses,
-)
+from gtsam_rotfit.estimators.consensus import RansacParams, required_hypotheses
+from gtsam_rotfit.estimators.hypotheses import MODELS, align_batch, mahalanobis2_batch, refine_batch
 from gtsam_rotfit.factors.robust_fit import min_support
 from robust_campaign import frame_pair, pose_distance2
 
@@ -276,7 +275,7 @@ def test_gnc_from_the_all_pairs_ml_graduates_into_a_wrong_basin_but_not_from_the
         q = pose_distance2(e.R, e.t, ref)
         assert q <= 22.46, (k, q)  # chi-square(6) 0.999: the ML on the true inliers' region
         assert e.converged or "second" in e.diagnostics.failed
-    from gtsam_rotfit.estimators.consensus import mahalanobis2
+    from gtsam_rotfit.estimators.hypotheses import mahalanobis2
 
     c2 = RansacParams().c2
     tls = {k: np.minimum(mahalanobis2(e.R, e.t, *args), c2).sum() for k, e in est.items()}

@@ -13,9 +13,11 @@
                             :func:`similarity_kcr_bound`
 :mod:`.similarity_cost`     its cost in a centred, scaled frame, gradient,
                             information, observability checks
-:mod:`.consensus`           RANSAC for point pairs with covariances: batched
+:mod:`.consensus`           RANSAC for point pairs with covariances:
                             minimal-sample hypotheses, Mahalanobis scoring,
                             the ML on the consensus (:class:`RansacParams`)
+:mod:`.hypotheses`          their batched closed forms, refinement and
+                            Mahalanobis distances (many models at once)
 :mod:`.iteration`           the guards, anchors and second start shared by FNS
                             and renormalization
 :mod:`.newton`              the safeguarded Newton iteration on SO(3)

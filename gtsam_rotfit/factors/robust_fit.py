@@ -51,7 +51,8 @@ from ..core.exceptions import ConvergenceWarning, RotfitError
 from ..core.results import RobustDiagnostics
 from ..core.rotation import logmap
 from ..core.validation import PairData, check_sides_not_collinear
-from ..estimators.consensus import MODELS, RansacParams, consensus_pair
+from ..estimators.consensus import RansacParams, consensus_pair
+from ..estimators.hypotheses import MODELS
 from ..estimators.cost import far_from_origin
 from .lm import _FAR_POLISH_TRUST, LM, _graph, _optimize
 from .robust import GncTlsParams, gnc_tls, kept_chi_square_range

@@ -21,7 +21,8 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
-from ..estimators.consensus import RansacParams, kabsch, mahalanobis2, refine_batch, search
+from ..estimators.consensus import RansacParams, search
+from ..estimators.hypotheses import kabsch, mahalanobis2, refine_batch
 
 __all__ = ["MotionEstimate", "kabsch", "ransac_motion", "estimate_motion", "mahalanobis2"]
 
