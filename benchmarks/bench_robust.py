@@ -1,9 +1,9 @@
 """The consensus options on real and on synthetic frame pairs: accuracy, flags
 and speed.
 
-Real data (``--snippets DIR [DIR ...]`` or the environment variable
-``GTSAM_ROTFIT_KITTI_SNIPPETS``, a ``os.pathsep``-separated list): stereo
-sequences with ``image_l/ image_r/ calib.txt poses.txt`` (e.g. the two
+Real data (``--snippets DIR [DIR ...]``, or the environment variable
+``GTSAM_ROTFIT_KITTI_DIR`` naming a folder that holds ``KITTI_sequence_1/``
+and ``KITTI_sequence_2/``, as for the tests): stereo sequences with ``image_l/ image_r/ calib.txt poses.txt`` (e.g. the two
 51-frame KITTI snippets of the public repository niconielsen32/VisualSLAM,
 ``KITTI_sequence_1`` and ``KITTI_sequence_2``; KITTI data, CC BY-NC-SA 3.0,
 not part of this project). Every consecutive frame pair is matched by
@@ -27,7 +27,7 @@ show) and the flags counted again.
 Speed (``--speed``): ``fit_pose(robust="ransac")`` against
 ``odometry.motion.estimate_motion`` as it was at a base commit (``--base``,
 read from git in this run), both on the same KITTI-like frame pairs of 300
-points (tests/robust_campaign.py, 40% temporal or stereo mismatches), best of
+points (tests/helpers/robust_campaign.py, 40% temporal or stereo mismatches), best of
 ``--repeat``. The ratio is the measurement; the absolute times depend on the
 machine and its load.
 
@@ -122,7 +122,8 @@ def _base_motion(base):
     path = os.path.join(tempfile.mkdtemp(), "motion_base.py")
     with open(path, "w") as fh:
         fh.write(src)
-    spec = importlib.util.spec_from_file_location("gtsam_rotfit.odometry._motion_base", path)
+    # a module of the package made in this run (its relative imports resolve there)
+    spec = importlib.util.spec_from_file_location(f"{gr.odometry.__name__}.motion_at_base", path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod
     spec.loader.exec_module(mod)
@@ -130,7 +131,7 @@ def _base_motion(base):
 
 
 def speed(base, repeat, n=300):
-    from robust_campaign import frame_pair
+    from helpers import frame_pair
 
     old = _base_motion(base)
     cases = [frame_pair(np.random.default_rng(s), n, kind, 0.4) for s, kind in
@@ -162,21 +163,23 @@ def speed(base, repeat, n=300):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--snippets", nargs="*", help="stereo sequence folders (default: $GTSAM_ROTFIT_KITTI_SNIPPETS)")
+    ap.add_argument("--snippets", nargs="*",
+                    help="stereo sequence folders (default: KITTI_sequence_1 and _2 in $GTSAM_ROTFIT_KITTI_DIR)")
     ap.add_argument("--calibrated", action="store_true")
     ap.add_argument("--speed", action="store_true")
     ap.add_argument("--base", default="203eff4", help="the commit whose estimate_motion is timed")
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args(argv)
     snippets = args.snippets
-    if not snippets and os.environ.get("GTSAM_ROTFIT_KITTI_SNIPPETS"):
-        snippets = os.environ["GTSAM_ROTFIT_KITTI_SNIPPETS"].split(os.pathsep)
+    if not snippets and os.environ.get("GTSAM_ROTFIT_KITTI_DIR"):
+        root = os.environ["GTSAM_ROTFIT_KITTI_DIR"]
+        snippets = [os.path.join(root, f"KITTI_sequence_{k}") for k in (1, 2)]
     if snippets:
         real(snippets, args.calibrated)
     if args.speed:
         speed(args.base, args.repeat)
     if not snippets and not args.speed:
-        ap.error("nothing to do: give --snippets (or GTSAM_ROTFIT_KITTI_SNIPPETS) and/or --speed")
+        ap.error("nothing to do: give --snippets (or GTSAM_ROTFIT_KITTI_DIR) and/or --speed")
 
 
 if __name__ == "__main__":

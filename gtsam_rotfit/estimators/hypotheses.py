@@ -19,33 +19,22 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["MODELS", "kabsch", "align_batch", "refine_batch", "mahalanobis2", "mahalanobis2_batch", "mahalanobis2_stacked",
+from ..core.alignment import rotation_from_cross_covariance, umeyama_alignment
+from ..core.rotation import expmap, skew
+
+__all__ = ["MODELS", "align_batch", "refine_batch", "mahalanobis2", "mahalanobis2_batch", "mahalanobis2_stacked",
            "sym6_stack"]
 
 # model -> (parameters, minimal sample)
 MODELS = {"rotation": (3, 2), "pose": (6, 3), "similarity": (7, 3)}
 
 
-def _skew_batch(v):
-    z = np.zeros(v.shape[:-1])
-    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
-                     np.stack([v[..., 2], z, -v[..., 0]], -1),
-                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
-
-
-def _so3_exp(w):
-    """Batched Rodrigues, w (..., 3) -> (..., 3, 3)."""
-    th = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = _skew_batch(w)
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0, np.sin(ths) / ths)
-    b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
 def align_batch(A, B, model: str = "pose", w=None):
-    """Batched least-squares closed forms B ~ s R A + t (Arun, Umeyama).
+    """Batched least-squares closed forms B ~ s R A + t (Arun, Umeyama), by
+    :func:`gtsam_rotfit.core.alignment.umeyama_alignment` (and its rotation
+    step alone for the rotation about the origin), without the rank check: a
+    collinear sample gives the SVD's choice, a hypothesis scored like any
+    other.
 
     Parameters
     ----------
@@ -61,38 +50,30 @@ def align_batch(A, B, model: str = "pose", w=None):
     t : ndarray (..., 3)
     s : ndarray (...)
     """
-    if w is None:
-        w = np.ones(A.shape[:-1])
+    A, B = np.asarray(A, float), np.asarray(B, float)
     if model == "rotation":
-        ca = cb = np.zeros(A.shape[:-2] + (3,))
-    else:
-        ws = w.sum(axis=-1, keepdims=True)
-        ca = (w[..., None] * A).sum(axis=-2) / ws
-        cb = (w[..., None] * B).sum(axis=-2) / ws
-    Ac, Bc = A - ca[..., None, :], B - cb[..., None, :]
-    M = np.einsum("...m,...mi,...mj->...ij", w, Bc, Ac)  # Umeyama's Sigma_xy (times sum w), eq. (38)
-    U, S, Vt = np.linalg.svd(M)
-    d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
-    d = np.where(d == 0, 1.0, d)
-    D = np.ones(M.shape[:-1])
-    D[..., 2] = d
-    R = (U * D[..., None, :]) @ Vt  # eq. (40)
-    if model == "similarity":
-        var = np.einsum("...m,...mi,...mi->...", w, Ac, Ac)
-        s = (S * D).sum(axis=-1) / np.where(var > 0, var, 1.0)  # eq. (42)
-    else:
-        s = np.ones(M.shape[:-2])
-    t = cb - s[..., None] * np.einsum("...ij,...j->...i", R, ca)  # eq. (41)
+        ww = np.ones(A.shape[:-1]) if w is None else np.asarray(w, float)
+        M = np.einsum("...m,...mi,...mj->...ij", ww, B, A)  # Umeyama's Sigma_xy about the origin, eq. (38)
+        R = rotation_from_cross_covariance(M, check_rank=False)[0]
+        return R, np.zeros(A.shape[:-2] + (3,)), np.ones(A.shape[:-2])
+    if model == "pose":
+        R, t, _ = umeyama_alignment(A, B, weights=w, check_rank=False)
+        return R, t, np.ones(A.shape[:-2])
+    # similarity: a sample at one place has no scale; it keeps s = 1 (and scores as badly as it fits)
+    if A.ndim == 2:
+        R, t, s = align_batch(A[None], B[None], model, None if w is None else np.asarray(w, float)[None])
+        return R[0], t[0], s[0]
+    ww = np.ones(A.shape[:-1]) if w is None else np.asarray(w, float)
+    c = np.einsum("...m,...mi->...i", ww, A) / ww.sum(axis=-1)[..., None]
+    spread = np.einsum("...m,...mi,...mi->...", ww, A - c[..., None, :], A - c[..., None, :]) > 0
+    R, t, _ = umeyama_alignment(A, B, weights=w, check_rank=False)
+    s = np.ones(A.shape[:-2])
+    if np.any(spread):
+        Rs, ts, ss = umeyama_alignment(A[spread], B[spread], True, weights=None if w is None else ww[spread],
+                                       check_rank=False)
+        R, t, s = R.copy(), t.copy(), s.copy()
+        R[spread], t[spread], s[spread] = Rs, ts, ss
     return R, t, s
-
-
-def kabsch(A, B, w=None):
-    """Batched least-squares rigid motion B ~ R A + t (Kabsch without scale).
-
-    A, B : ndarray (..., m, 3); w : ndarray (..., m) or None. Returns R (..., 3, 3), t (..., 3).
-    """
-    R, t, _ = align_batch(A, B, "pose", w)
-    return R, t
 
 
 # sym6 layout (xx, yy, zz, xy, xz, yz) of a symmetric 3x3 matrix
@@ -178,7 +159,7 @@ def refine_batch(R, t, s, r, rp, V, Vp, model: str = "pose", iterations: int = 2
         e = rp - y - t[:, None]
         W = np.linalg.inv(Vp + (s * s)[:, None, None, None] * np.matmul(np.matmul(R[:, None], V),
                                                                           np.swapaxes(R, -1, -2)[:, None]))
-        cols = [_skew_batch(y)]
+        cols = [skew(y)]
         if dim >= 6:
             cols.append(np.broadcast_to(-np.eye(3), y.shape + (3,)))
         if dim == 7:
@@ -193,7 +174,7 @@ def refine_batch(R, t, s, r, rp, V, Vp, model: str = "pose", iterations: int = 2
         except np.linalg.LinAlgError:
             break
         d = np.where(np.isfinite(d), d, 0.0)
-        R = _so3_exp(d[:, :3]) @ R
+        R = expmap(d[:, :3]) @ R
         if dim >= 6:
             t = t + d[:, 3:6]
         if dim == 7:

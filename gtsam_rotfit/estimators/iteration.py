@@ -197,7 +197,7 @@ def _solve(data: PairData, R0: np.ndarray, tol: float, max_iter: int, it: Iterat
             # from FNS's best point may settle in another basin: a spurious
             # minimum was seen with J = 207 against the optimum's 14.4 (N = 11
             # on a plane, shared covariance of condition 6.5e7, 1% noise;
-            # tests/test_reliability_regressions.py). The second start is
+            # tests/estimators/test_regressions.py). The second start is
             # tried whenever the safeguard ran; the lower J is kept.
             R2, J2, converged2 = _second_start(data, R0, R, J, tol, max_iter, notes, restart, converged)
             if converged2:

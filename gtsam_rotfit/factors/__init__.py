@@ -10,6 +10,10 @@
                             :class:`PointSetBetweenFactor` (two Pose3)
 :mod:`.fit`                 :func:`fit_rotation`, :func:`fit_pose`: LM with
                             Marginals covariances
+:mod:`.fit_similarity`      :func:`fit_similarity`, the same for Similarity3
+:mod:`.problem`             the fits' solver and what it needs from a problem
+                            (:class:`~.problem.FitProblem`)
+:mod:`.lm`                  GTSAM's LM, polish, stationarity and marginals
 :mod:`.robust`              GNC-TLS (:class:`GncTlsParams`)
 :mod:`.robust_fit`          the consensus options (``robust="ransac"``,
                             :class:`RansacParams`; GNC-TLS from the
@@ -17,14 +21,14 @@
                             ``converged``
 :mod:`.similarity`          :class:`SimilarityPointSetFactor`,
                             :class:`SimilarityPointSetBetweenFactor` (and
-                            one-pair versions) on Similarity3 keys,
-                            :func:`fit_similarity`
+                            one-pair versions) on Similarity3 keys
 :mod:`.whitening`           whitened residuals and their exact Jacobians
 ``_guard``                  the guarded bridge to ``gtsam.CustomFactor``
 ==========================  ==================================================
 """
 
 from .fit import fit_pose, fit_rotation
+from .fit_similarity import fit_similarity
 from .pose import PointPairBetweenFactor, PointSetBetweenFactor, PosePointPairFactor, PosePointSetFactor
 from .robust import GncTlsParams
 from .robust_fit import RansacParams
@@ -34,7 +38,6 @@ from .similarity import (
     SimilarityPointPairFactor,
     SimilarityPointSetBetweenFactor,
     SimilarityPointSetFactor,
-    fit_similarity,
 )
 
 __all__ = [

@@ -54,7 +54,7 @@ from ..core.validation import PairData, check_sides_not_collinear
 from ..estimators.consensus import RansacParams, consensus_pair
 from ..estimators.hypotheses import MODELS
 from ..estimators.cost import far_from_origin
-from .lm import _FAR_POLISH_TRUST, LM, _graph, _optimize
+from .lm import FAR_POLISH_TRUST, LM, graph_of, optimize
 from .robust import GncTlsParams, gnc_tls, kept_chi_square_range
 
 # The first GNC control parameter from the consensus (gnc_tls's mu0): weight 1
@@ -141,8 +141,8 @@ def _angle_deg(Ra, Rb) -> float:
 
 
 def solve_consensus(problem, mode, lm_params, min_pairs: int, rng, extra_state=None):
-    """The consensus options for one of the fits' problems (``fit._Problem``
-    or the similarity's); returns (inlier problem, start state, at_optimum,
+    """The consensus options for one of the fits' problems (a
+    :class:`.problem.FitProblem`); returns (inlier problem, start state, at_optimum,
     inliers, diagnostics without the final LM, notes).
 
     ``mode``: a RansacParams or a GncTlsParams. ``extra_state``: one more
@@ -179,12 +179,12 @@ def solve_consensus(problem, mode, lm_params, min_pairs: int, rng, extra_state=N
     state, at_opt, option, start = state_of(model, R, t, s), cons.rounds > 0 and cons.stable, "ransac", "consensus"
     if isinstance(mode, GncTlsParams):
         option = "gnc-tls"
-        trust = _FAR_POLISH_TRUST if problem.pose or far_from_origin(data) else 0.0
-        lm = LM(lm_params, _graph([problem.base]), state)
+        trust = FAR_POLISH_TRUST if problem.translation or far_from_origin(data) else 0.0
+        lm = LM(lm_params, graph_of([problem.base]), state)
 
         def solve(w, x, at_optimum=False):
-            g = _graph([problem.base.with_weights(w)])
-            vals = _optimize(g, x, lm, problem.floor_of(w), trust, at_optimum)[0]
+            g = graph_of([problem.base.with_weights(w)])
+            vals = optimize(g, x, lm, problem.floor_of(w), trust, at_optimum)[0]
             return problem.get(vals)
 
         res = gnc_tls(solve, problem.distances, state, n, mode, min_pairs, mu0=GNC_MU0)

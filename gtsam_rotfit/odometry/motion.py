@@ -18,13 +18,13 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
 
+from ..core.alignment import umeyama_alignment
 from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
 from ..estimators.consensus import RansacParams, search
-from ..estimators.hypotheses import kabsch, mahalanobis2, refine_batch
+from ..estimators.hypotheses import mahalanobis2, refine_batch
 
-__all__ = ["MotionEstimate", "kabsch", "ransac_motion", "estimate_motion", "mahalanobis2"]
+__all__ = ["MotionEstimate", "ransac_motion", "estimate_motion", "mahalanobis2"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,6 +70,15 @@ class MotionEstimate:
         return float(2.0 * self.cost / (3 * n - 6)) if n > 2 else float("nan")
 
 
+def _rigid_alignment(A: np.ndarray, B: np.ndarray):
+    """Batched least-squares rigid motions B ~ R A + t of (..., m, 3) samples
+    (:func:`gtsam_rotfit.core.alignment.umeyama_alignment` without scale and
+    without the rank check: a collinear sample gives the SVD's choice, a
+    hypothesis scored like any other)."""
+    R, t, _ = umeyama_alignment(A, B, check_rank=False)
+    return R, t
+
+
 def gauss_newton_motion(R, t, r, rp, cov, covp, iterations: int = 3):
     """Batched Gauss-Newton steps on the anisotropic cost for many motions at
     once, each on its own m pairs (the weights frozen at each step's R):
@@ -87,9 +96,9 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
     """RANSAC over minimal-sample hypotheses, scored on all pairs at once.
 
     Anisotropic (default): the consensus search of the fits
-    (:func:`gtsam_rotfit.estimators.consensus.search`: 3-pair Kabsch
+    (:func:`gtsam_rotfit.estimators.consensus.search`: 3-pair rigid-alignment
     hypotheses, ``refine`` batched Gauss-Newton steps on their sample with the
-    covariances -- isotropic Kabsch on stereo points is biased by the depth
+    covariances -- the isotropic alignment of stereo points is biased by the depth
     errors, a 0.4 degree rotation error on KITTI samples --, MSAC scoring with
     each hypothesis' exact covariance, an adaptive count), then Gauss-Newton on
     the inliers, re-scored. The prediction (R0, t0), if given, is one more
@@ -107,7 +116,7 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
     rng : numpy.random.Generator or None
     R0, t0 : predicted motion or None
     isotropic : float or None
-        If given, plain Kabsch hypotheses scored by the Euclidean distance
+        If given, plain rigid-alignment hypotheses scored by the Euclidean distance
         |e_a| <= ``isotropic`` (the isotropic 3-D to 3-D baseline).
     sample_size : int, default 3
         Of the isotropic baseline.
@@ -117,7 +126,7 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
     -------
     R, t, inliers
         The best hypothesis refined on its inliers (Gauss-Newton with the
-        covariances, or Kabsch when isotropic) and re-scored.
+        covariances, or the rigid alignment when isotropic) and re-scored.
     """
     rng = np.random.default_rng(0) if rng is None else rng
     n = len(r)
@@ -143,7 +152,7 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
     # the isotropic baseline: plain Kabsch hypotheses, Euclidean scoring
     m = int(min(sample_size, n))
     idx = np.argpartition(rng.random((iterations, n)), m - 1, axis=1)[:, :m]
-    Rh, th = kabsch(r[idx], rp[idx])                                  # (H, 3, 3), (H, 3)
+    Rh, th = _rigid_alignment(r[idx], rp[idx])                                  # (H, 3, 3), (H, 3)
     thr = isotropic**2
     e = rp[None] - np.einsum("hij,aj->hai", Rh, r) - th[:, None]      # (H, N, 3)
     d2 = np.einsum("...ai,...ai->...a", e, e)
@@ -155,7 +164,7 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
     for _ in range(4):
         if mask.sum() < 3:
             break
-        R, t = kabsch(r[mask], rp[mask])
+        R, t = _rigid_alignment(r[mask], rp[mask])
         new = np.einsum("ai,ai->a", rp - r @ R.T - t, rp - r @ R.T - t) <= thr
         if np.array_equal(new, mask):
             break
@@ -170,12 +179,13 @@ def _pose(R, t):
     return T
 
 
-# The ML fit counts as converged for odometry when the remaining
-# Gauss-Newton step is below this many standard deviations of the estimate
-# (fit_pose's own 1e-6 is stricter than LM's round-off floor reaches on
-# some frames, ~5e-6; 1e-3 standard deviations is far below any effect on
-# a trajectory).
-STATIONARITY_TOL = 1e-3
+# A frame's ML fit that stopped short of fit_pose's own convergence criterion
+# (the remaining Gauss-Newton step below STATIONARITY_TOL = 1e-6 standard
+# deviations) is still accepted as a motion when that step is below this:
+# the same measure, a looser meaning. LM's round-off floor reaches only
+# ~5e-6 on some frames, and 1e-3 standard deviations is far below any effect
+# on a trajectory.
+MOTION_ACCEPT_TOL = 1e-3
 
 
 def _stationary(R, t, r, rp, cov, covp) -> float:
@@ -249,7 +259,7 @@ def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransa
     notes = [f"{robust}: {diag.support} of {n} inliers ({diag.hypotheses} hypotheses, {diag.rounds} ML fits)"]
     if others == ["stationary"]:
         step = _stationary(R, t, r[mask], rp[mask], cov[mask], covp[mask])
-        if step <= STATIONARITY_TOL:
+        if step <= MOTION_ACCEPT_TOL:
             others = []
             notes.append(f"ML fit stationary to {step:.2g} standard deviations")
     notes.extend(why for k, why in zip(diag.failed, diag.reasons) if k in others)
