@@ -25,7 +25,7 @@ snippet of 2J / (3n - 6) of the reference fits (the noise level the data
 show) and the flags counted again.
 
 Speed (``--speed``): ``fit_pose(robust="ransac")`` against
-``odometry.motion.estimate_motion`` as it was at a base commit (``--base``,
+``odometry.motion.estimate_motion`` as it was at base commits (``--base``,
 read from git in this run), both on the same KITTI-like frame pairs of 300
 points (tests/helpers/robust_campaign.py, 40% temporal or stereo mismatches), best of
 ``--repeat``. The ratio is the measurement; the absolute times depend on the
@@ -34,7 +34,7 @@ machine and its load.
 Reproduce (from the repository root):
 
     python benchmarks/bench_robust.py --snippets PATH/KITTI_sequence_1 PATH/KITTI_sequence_2 --calibrated
-    python benchmarks/bench_robust.py --speed --base 203eff4
+    python benchmarks/bench_robust.py --speed --base 203eff4 main
 """
 
 from __future__ import annotations
@@ -116,49 +116,54 @@ def real(snippets, calibrated):
 
 
 def _base_motion(base):
-    """odometry/motion.py at commit ``base``, loaded as a module of this package."""
+    """odometry/motion.py at commit ``base``, loaded as a module of this package
+    (it calls this tree's fits)."""
     src = subprocess.run(["git", "-C", os.path.join(HERE, ".."), "show", f"{base}:gtsam_rotfit/odometry/motion.py"],
                          capture_output=True, text=True, check=True).stdout
     path = os.path.join(tempfile.mkdtemp(), "motion_base.py")
     with open(path, "w") as fh:
         fh.write(src)
     # a module of the package made in this run (its relative imports resolve there)
-    spec = importlib.util.spec_from_file_location(f"{gr.odometry.__name__}.motion_at_base", path)
+    spec = importlib.util.spec_from_file_location(f"{gr.odometry.__name__}.motion_at_{base}", path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod
     spec.loader.exec_module(mod)
     return mod
 
 
-def speed(base, repeat, n=300):
+def speed(bases, repeat, n=300):
     from helpers import frame_pair
 
-    old = _base_motion(base)
-    cases = [frame_pair(np.random.default_rng(s), n, kind, 0.4) for s, kind in
-             enumerate(("temporal", "stereo", "temporal", "stereo", "box"))]
-    t_new, t_old = [], []
+    olds = {b: _base_motion(b) for b in bases}
+    kinds = ("temporal", "stereo", "temporal", "stereo", "box")
+    cases = [frame_pair(np.random.default_rng(s), n, kind, 0.4) for s, kind in enumerate(kinds)]
+    t_new, t_old = [], {b: [] for b in bases}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", gr.ConvergenceWarning)
         for d in cases:
             args = d["r"], d["rp"], d["V"], d["Vp"]
             gr.fit_pose(*args, robust="ransac")
-            old.estimate_motion(*args)
-            a, b = [], []
-            for _ in range(repeat):  # interleaved, so that load changes hit both
+            for old in olds.values():
+                old.estimate_motion(*args)
+            a, b = [], {k: [] for k in bases}
+            for _ in range(repeat):  # interleaved, so that load changes hit all
                 t0 = time.perf_counter()
                 gr.fit_pose(*args, robust="ransac")
                 a.append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
-                old.estimate_motion(*args)
-                b.append(time.perf_counter() - t0)
+                for k, old in olds.items():
+                    t0 = time.perf_counter()
+                    old.estimate_motion(*args)
+                    b[k].append(time.perf_counter() - t0)
             t_new.append(min(a))
-            t_old.append(min(b))
+            for k in bases:
+                t_old[k].append(min(b[k]))
     cpu = subprocess.run(["sh", "-c", "lscpu | grep 'Model name'"], capture_output=True, text=True).stdout.strip()
     print(f"\nspeed, {n} pairs, 40% outliers, best of {repeat} ({cpu}; shared machine):")
-    for d, a, b in zip(cases, t_new, t_old):
-        print(f"  fit_pose(robust='ransac') {1e3 * a:7.1f} ms, estimate_motion at {base} {1e3 * b:7.1f} ms, "
-              f"ratio {a / b:.2f}")
-    print(f"  total ratio {sum(t_new) / sum(t_old):.2f}")
+    for i, kind in enumerate(kinds):
+        print(f"  {kind:8s} fit_pose(robust='ransac') {1e3 * t_new[i]:7.1f} ms; " + "; ".join(
+            f"estimate_motion at {k} {1e3 * t_old[k][i]:7.1f} ms, ratio {t_new[i] / t_old[k][i]:.2f}" for k in bases))
+    for k in bases:
+        print(f"  total ratio against {k}: {sum(t_new) / sum(t_old[k]):.2f}")
 
 
 def main(argv=None):
@@ -167,7 +172,7 @@ def main(argv=None):
                     help="stereo sequence folders (default: KITTI_sequence_1 and _2 in $GTSAM_ROTFIT_KITTI_DIR)")
     ap.add_argument("--calibrated", action="store_true")
     ap.add_argument("--speed", action="store_true")
-    ap.add_argument("--base", default="203eff4", help="the commit whose estimate_motion is timed")
+    ap.add_argument("--base", nargs="+", default=["203eff4"], help="the commits whose estimate_motion is timed")
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args(argv)
     snippets = args.snippets

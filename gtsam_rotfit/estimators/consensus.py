@@ -124,9 +124,9 @@ class RansacParams:
         """The threshold c^2 on the squared Mahalanobis distance."""
         if self.threshold is not None:
             return float(self.threshold)
-        from scipy.stats import chi2
+        from ..core.quantiles import chi2_quantile  # (scipy on first use: `import gtsam_rotfit` stays light)
 
-        return float(chi2.ppf(self.inlier_probability, 3))
+        return float(chi2_quantile(self.inlier_probability, 3))
 
 
 @dataclass(frozen=True, eq=False)

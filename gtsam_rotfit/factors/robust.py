@@ -33,28 +33,9 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from scipy.special import chdtr, gammaincinv
+from ..core.quantiles import chi2_cdf as _chi2_cdf, chi2_quantile, gamma_quantile as _gamma_quantile
 
 __all__ = ["GncTlsParams", "gnc_tls", "tls_weights", "kept_chi_square_range", "chi2_quantile"]
-
-
-# The chi-square and gamma quantiles and distribution function from
-# scipy.special (scipy.stats' chi2 and gamma compute these same expressions,
-# so the numbers are the same bit for bit; importing scipy.stats costs most
-# of a second).
-def chi2_quantile(q, dof):
-    """The q-quantile of chi-square(dof): scipy.stats.chi2.ppf(q, dof)."""
-    return 2.0 * gammaincinv(0.5 * dof, q)
-
-
-def _chi2_cdf(x, dof):
-    """scipy.stats.chi2.cdf(x, dof)."""
-    return chdtr(dof, x)
-
-
-def _gamma_quantile(q, shape, scale):
-    """scipy.stats.gamma.ppf(q, shape, scale=scale)."""
-    return gammaincinv(shape, q) * scale
 
 
 @dataclass(frozen=True)

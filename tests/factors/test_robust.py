@@ -207,6 +207,7 @@ def test_quantiles_are_scipy_stats_bit_for_bit():
         assert np.array_equal(robust._gamma_quantile(q, shape, scale), gamma.ppf(q, shape, scale=scale))
     for p in (0.9, 0.99, 0.999):
         assert robust.GncTlsParams(inlier_probability=p).c2 == float(chi2.ppf(p, 3))
+        assert gr.RansacParams(inlier_probability=p).c2 == float(chi2.ppf(p, 3))
     for m, dim, c2 in ((10, 3, 11.34), (200, 6, 7.81), (5000, 6, 16.27)):
         F = [chi2.cdf(c2, k) for k in (3, 5, 7)]
         mean1, var1 = 3.0 * F[1] / F[0], 15.0 * F[2] / F[0] - (3.0 * F[1] / F[0]) ** 2
@@ -219,7 +220,10 @@ def test_quantiles_are_scipy_stats_bit_for_bit():
 
 def test_the_fits_do_not_import_scipy_stats():
     """scipy.stats costs most of a second to import: the fits use scipy.special."""
-    code = ("import sys\nimport gtsam_rotfit as gr\ngr.fit_pose, gr.fit_rotation, gr.fit_similarity, gr.GncTlsParams\n"
+    code = ("import sys\nimport numpy as np\nimport gtsam_rotfit as gr\n"
+            "gr.fit_pose, gr.fit_rotation, gr.fit_similarity, gr.GncTlsParams().c2, gr.RansacParams().c2\n"
+            "x = np.random.default_rng(0).normal(size=(20, 3))\n"
+            "gr.fit_pose(x, x + 1.0, 1e-4 * np.eye(3), 1e-4 * np.eye(3), robust='ransac')\n"
             "print('scipy.stats' in sys.modules)")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and res.stdout.strip() == "False", res.stderr + res.stdout

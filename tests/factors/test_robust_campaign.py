@@ -50,10 +50,20 @@ def trial(kind, f, seed, n, options):
     return out
 
 
+def _fractions(kind, fractions):
+    """The contamination levels of ``kind``: a second motion up to 40%, with as
+    many distinct levels as the others (0.2, then 0.25 and 0.35 fill in for
+    the levels above 0.4)."""
+    if kind != "cluster":
+        return tuple(fractions)
+    capped = sorted({min(f, 0.4) for f in fractions})
+    fill = [f for f in (0.2, 0.25, 0.35) if f not in capped][:len(fractions) - len(capped)]
+    return tuple(sorted(capped + fill))
+
+
 def _cases(fractions, seeds):
     for kind in OUTLIER_KINDS:
-        for f in fractions:
-            f = min(f, 0.4) if kind == "cluster" else f  # a second motion up to 40%
+        for f in _fractions(kind, fractions):
             for seed in seeds:
                 yield kind, f, 1000 * seed + int(round(100 * f))
 
@@ -89,7 +99,7 @@ def test_cauchy_kernel_past_breakdown_is_flagged():
 
 @pytest.mark.slow
 def test_campaign_full():
-    """The full campaign: 4 kinds x 4 fractions (10-60%; second motion 10-40%)
+    """The full campaign: 4 kinds x 4 fractions (10-60%; second motion 10, 20, 30, 40%)
     x 5 seeds x 150 points, every robust option (the Cauchy kernel on 2
     seeds, ~1 s a fit)."""
     results = [((kind, f, seed), trial(kind, f, seed, 150, ("ransac", "gnc-tls")))
