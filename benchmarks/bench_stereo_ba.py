@@ -1,0 +1,317 @@
+"""Landmark-free stereo graphs against GTSAM's stereo bundle adjustment.
+
+Reproduce (from the repository root):
+
+    python benchmarks/bench_stereo_ba.py                 # synthetic (2 sigmas x 3 seeds) + KITTI-00, a few minutes
+    python benchmarks/bench_stereo_ba.py --seeds 10      # more seeds
+    python benchmarks/bench_stereo_ba.py --no-kitti --sigmas 0.1 0.25 0.5
+    python benchmarks/bench_stereo_ba.py --perturbed-seeds 3   # BA from a perturbed start on more seeds
+
+Synthetic (``kitti_like_tracks``: KITTI's rig, 30 frames 1 m apart with
+gentle yaw, 3200 landmarks at 4-60 m each seen in 15 consecutive frames,
+~48,000 observations (uL, uR, v) with Gaussian noise sigma on each):
+
+- ``chain``: ``PointSetBetweenFactor(X(k), X(k+1))`` over the landmarks seen
+  in both frames, a prior on X(0), LM;
+- ``graph``: links k -> k+1 and k -> k+2 (weights 1), LM;
+- ``BA``: GTSAM's ``GenericStereoFactor3D`` bundle adjustment (landmarks as
+  variables), started from the corrected graph's solution, and once per
+  sigma from a realistic start: the true poses perturbed by 5 cm / 0.1 deg
+  (per axis, Gaussian) with landmarks triangulated from their first
+  observation (iterations and time are reported).
+
+Each landmark-free method is run in two stereo settings:
+
+- ``first-order``: ``stereo.triangulate(rig, (uL, v), (uR, v), sigma,
+  second_order=False)``, the paper's stereo layer as it was (the row counted
+  twice: its vertical variance half the truth);
+- ``rectified-1st``: ``triangulate_rectified(..., second_order=False)``: the
+  exact rectified model (one row), covariances at the noisy points;
+- ``debias``: rectified, points de-biased (second order), covariances at the
+  noisy points;
+- ``fused-cov``: rectified, covariances re-evaluated at the fused points
+  (``stereo_between_factor(..., debias=False)``), points not de-biased;
+- ``default``: the package default (``stereo_between_factor``: both).
+
+Reported per method: mean step-length error per frame (mm; over all frames
+and seeds) with its standard error (sd / sqrt(#steps)) and t = mean / SE;
+translation RPE per frame (RMS, mm), rotation RPE (deg), ATE after SE(3)
+alignment (cm), and the solve time.
+
+KITTI-00 (``read_gtsam_vo``: the gtsam wheel's 135 poses, 88,781
+observations): BA converged from GTSAM's VO poses (the files' initial
+estimate, as ``StereoVOExample_large``), its pixel sigma estimated from its
+residuals, ``gtsam.Marginals`` of its poses; then the distance of each
+landmark-free trajectory (links k -> k+1 and k -> k+2, observations with
+disparity >= ``--min-disparity`` px) from the BA, per pose as the 6-dof
+Mahalanobis distance in the BA's marginal covariance (reported as its RMS per
+degree of freedom, "sd units") and in metres / degrees.
+
+The machine may be shared: times are wall-clock in one run; the load is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+import warnings
+
+import gtsam
+import numpy as np
+
+import gtsam_rotfit as gr
+from gtsam_rotfit import stereo
+from gtsam_rotfit.odometry import kitti_like_tracks, read_gtsam_vo, stereo_ba_graph
+from gtsam_rotfit.odometry.metrics import absolute_trajectory_error, relative_pose_error
+
+X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L
+HAS_SECOND_ORDER = hasattr(stereo, "triangulate_rectified")
+
+
+# ------------------------------------------------------------ the stereo frames
+def frame_points(tracks, sigma, setting):
+    """Per frame: (landmark ids sorted, StereoPoints) in the given stereo setting."""
+    rig = tracks.rig()
+    out = []
+    for k in range(tracks.n_frames):
+        idx = tracks.in_frame(k)
+        px = tracks.pixels[idx]
+        if setting == "first-order":
+            kw = {"second_order": False} if HAS_SECOND_ORDER else {}
+            sp = stereo.triangulate(rig, px[:, [0, 2]], px[:, [1, 2]], sigma, **kw)
+        else:
+            sp = stereo.triangulate_rectified(rig, px, sigma, second_order=(setting in ("debias", "default")))
+        out.append((tracks.landmark[idx], sp))
+    return out
+
+
+def _inv(T):
+    Ti = np.eye(4)
+    Ti[:3, :3] = T[:3, :3].T
+    Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return Ti
+
+
+def link_factor(frames, k, l, setting):
+    """The factor between frames k and l over their common landmarks (None if < 3)."""
+    ids_k, a = frames[k]
+    ids_l, b = frames[l]
+    _, ia, ib = np.intersect1d(ids_k, ids_l, assume_unique=True, return_indices=True)
+    if ia.size < 3:
+        return None
+    if setting in ("fused-cov", "default"):
+        return gr.stereo_between_factor(X(k), X(l), a[ia], b[ib], debias=(setting == "default"))
+    return gr.PointSetBetweenFactor(X(k), X(l), a.points[ia], b.points[ib], a.covariances[ia], b.covariances[ib])
+
+
+def chain_start(frames, T0):
+    """Dead reckoning of the per-link exact ML (pose_ml) from T0."""
+    T = [np.asarray(T0, dtype=float)]
+    for k in range(len(frames) - 1):
+        ids_k, a = frames[k]
+        ids_l, b = frames[k + 1]
+        _, ia, ib = np.intersect1d(ids_k, ids_l, assume_unique=True, return_indices=True)
+        est = gr.pose_ml(a.points[ia], b.points[ib], a.covariances[ia], b.covariances[ib])
+        M = np.eye(4)
+        M[:3, :3], M[:3, 3] = est.R, est.t     # r_{k+1} = R r_k + t = T_{k+1}^-1 T_k r_k
+        T.append(T[-1] @ _inv(M))
+    return np.array(T)
+
+
+def solve_links(frames, T0, setting, hops=(1,)):
+    """LM on the landmark-free graph of links k -> k + h (h in hops); returns (poses, seconds)."""
+    t0 = time.perf_counter()
+    K = len(frames)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T0), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+    for h in hops:
+        for k in range(K - h):
+            f = link_factor(frames, k, k + h, setting)
+            if f is not None:
+                graph.add(f)
+    start = chain_start(frames, T0)
+    values = gtsam.Values()
+    for k in range(K):
+        values.insert(X(k), gtsam.Pose3(start[k]))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(1e-12)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    poses = np.array([result.atPose3(X(k)).matrix() for k in range(K)])
+    return poses, time.perf_counter() - t0
+
+
+def solve_ba(tracks, sigma, initial_poses, initial_landmarks=None, max_iter=100):
+    """GTSAM's stereo BA from the given start; returns (poses, landmarks, iterations, seconds, result, graph)."""
+    t0 = time.perf_counter()
+    graph, values = stereo_ba_graph(tracks, sigma=sigma, initial_poses=initial_poses,
+                                    initial_landmarks=initial_landmarks)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iter)
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(1e-12)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    result = opt.optimize()
+    poses = np.array([result.atPose3(X(k)).matrix() for k in range(tracks.n_frames)])
+    return poses, opt.iterations(), time.perf_counter() - t0, result, graph
+
+
+def fused_landmarks(frames, poses, n_landmarks):
+    """World landmarks: the information-weighted mean of each landmark's points over its frames."""
+    info = np.zeros((n_landmarks, 3, 3))
+    vec = np.zeros((n_landmarks, 3))
+    for k, (ids, sp) in enumerate(frames):
+        R, t = poses[k][:3, :3], poses[k][:3, 3]
+        w = np.linalg.inv(np.einsum("ij,njk,lk->nil", R, sp.covariances, R))
+        info[ids] += w
+        vec[ids] += np.einsum("nij,nj->ni", w, sp.points @ R.T + t)
+    return np.linalg.solve(info, vec[..., None])[..., 0]
+
+
+# ------------------------------------------------------------------ metrics
+def step_errors(poses, truth):
+    est = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    ref = np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1)
+    return est - ref
+
+
+def metrics(poses, truth):
+    rpe = relative_pose_error(poses, truth)
+    ate = absolute_trajectory_error(poses, truth)
+    return step_errors(poses, truth), rpe.translation_rms, rpe.rotation_rms_deg, ate.rms
+
+
+def perturbed(truth, rng, pos=0.05, rot_deg=0.1):
+    out = truth.copy()
+    for k in range(1, truth.shape[0]):
+        d = gtsam.Pose3.Expmap(np.concatenate([np.radians(rot_deg) * rng.standard_normal(3),
+                                               pos * rng.standard_normal(3)]))
+        out[k] = truth[k] @ d.matrix()
+    return out
+
+
+# ------------------------------------------------------------------ synthetic
+def synthetic(args):
+    settings = ["first-order"] + (["rectified-1st", "debias", "fused-cov", "default"] if HAS_SECOND_ORDER else [])
+    methods = [(s, "chain", (1,)) for s in settings] + [(s, "graph", (1, 2)) for s in settings]
+    for sigma in args.sigmas:
+        acc = {m: {"step": [], "rpe_t": [], "rpe_r": [], "ate": [], "time": []} for m in methods + ["BA"]}
+        pert = []
+        for seed in range(args.seeds):
+            tracks = kitti_like_tracks(np.random.default_rng(1000 + seed), sigma=sigma)
+            truth = tracks.true_poses
+            sols = {}
+            for setting in settings:
+                frames = frame_points(tracks, sigma, setting)
+                for name, hops in (("chain", (1,)), ("graph", (1, 2))):
+                    poses, dt = solve_links(frames, truth[0], setting, hops)
+                    sols[(setting, name)] = (poses, frames)
+                    st, rt, rr, ate = metrics(poses, truth)
+                    a = acc[(setting, name, hops)]
+                    a["step"].append(st); a["rpe_t"].append(rt); a["rpe_r"].append(rr)
+                    a["ate"].append(ate); a["time"].append(dt)
+            best = ("default" if HAS_SECOND_ORDER else "first-order", "graph")
+            poses0, frames0 = sols[best]
+            lm0 = fused_landmarks(frames0, poses0, tracks.n_landmarks)
+            poses, its, dt, _, _ = solve_ba(tracks, sigma, poses0, lm0)
+            st, rt, rr, ate = metrics(poses, truth)
+            a = acc["BA"]
+            a["step"].append(st); a["rpe_t"].append(rt); a["rpe_r"].append(rr); a["ate"].append(ate)
+            a["time"].append(dt)
+            a.setdefault("its", []).append(its)
+            if seed < args.perturbed_seeds:
+                p0 = perturbed(truth, np.random.default_rng(2000 + seed))
+                poses, its, dtp, _, _ = solve_ba(tracks, sigma, p0, max_iter=args.ba_max_iter)
+                _, rtp, _, atep = metrics(poses, truth)
+                pert.append((seed, its, dtp, rtp, atep))
+        print(f"\n### synthetic, sigma = {sigma} px, {args.seeds} seeds ({len(tracks)} observations each)\n")
+        print("| method | stereo setting | mean step error (mm) | sd (mm) | SE (mm) | mean/SE | RPE trans (mm) "
+              "| RPE trans / BA | RPE rot (deg) | ATE (cm) | time (s) |")
+        print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        ba_rpe = float(np.sqrt(np.mean(np.square(acc["BA"]["rpe_t"]))))
+        for m in methods + ["BA"]:
+            a = acc[m]
+            s = np.concatenate(a["step"]) * 1e3
+            se = s.std(ddof=1) / np.sqrt(s.size)
+            rpe = float(np.sqrt(np.mean(np.square(a["rpe_t"]))))
+            label = ("GTSAM stereo BA (from the graph)", "-") if m == "BA" else (m[1], m[0])
+            print(f"| {label[0]} | {label[1]} | {s.mean():+.3f} | {s.std(ddof=1):.3f} | {se:.3f} | "
+                  f"{s.mean() / se:+.1f} | {rpe * 1e3:.3f} | {rpe / ba_rpe:.2f} | "
+                  f"{np.sqrt(np.mean(np.square(a['rpe_r']))):.4f} | {np.sqrt(np.mean(np.square(a['ate']))) * 100:.2f} "
+                  f"| {np.median(a['time']):.2f} |")
+        print(f"\nBA from the graph's solution: iterations {acc['BA']['its']}")
+        for seed, its, dtp, rtp, atep in pert:
+            print(f"BA from truth perturbed by 5 cm / 0.1 deg (seed {seed}): {its} iterations, {dtp:.1f} s, "
+                  f"RPE trans {rtp * 1e3:.2f} mm, ATE {atep * 100:.2f} cm")
+
+
+# ------------------------------------------------------------------ KITTI-00
+def pose_distances(poses, ref, covs):
+    """Per pose: 6-dof Mahalanobis d^2 of Local(ref, pose) in the ref's marginal covariance; metres; degrees."""
+    d2, dm, dd = [], [], []
+    for k in range(1, poses.shape[0]):
+        xi = gtsam.Pose3.Logmap(gtsam.Pose3(_inv(ref[k]) @ poses[k]))
+        d2.append(xi @ np.linalg.solve(covs[k], xi))
+        dm.append(np.linalg.norm(poses[k][:3, 3] - ref[k][:3, 3]))
+        dd.append(np.degrees(np.linalg.norm(xi[:3])))
+    return np.array(d2), np.array(dm), np.array(dd)
+
+
+def kitti(args):
+    tracks = read_gtsam_vo()
+    disp = tracks.pixels[:, 0] - tracks.pixels[:, 1]
+    print(f"\n### KITTI-00 (gtsam wheel): {tracks.n_frames} poses, {len(tracks)} observations, "
+          f"{tracks.n_landmarks} landmarks; disparity {disp.min():.2f}..{disp.max():.1f} px")
+    t0 = time.perf_counter()
+    poses_ba, its, dt, result, graph = solve_ba(tracks, 1.0, tracks.poses, max_iter=args.ba_max_iter)
+    err = graph.error(result)
+    dof = 3 * len(tracks) - 6 * (tracks.n_frames - 1) - 3 * tracks.n_landmarks
+    sigma = float(np.sqrt(2 * err / dof))
+    print(f"BA from the files' VO poses (landmarks from first observations): {its} iterations, {dt:.1f} s; "
+          f"residual sigma {sigma:.3f} px (2E / dof, dof = {dof})")
+    t0 = time.perf_counter()
+    marg = gtsam.Marginals(graph, result)
+    covs = np.array([marg.marginalCovariance(X(k)) * sigma**2 for k in range(tracks.n_frames)])
+    print(f"Marginals of the poses (scaled to sigma^2): {time.perf_counter() - t0:.1f} s; median position sd "
+          f"{np.median(np.sqrt(np.trace(covs[1:, 3:, 3:], axis1=1, axis2=2))) * 100:.1f} cm")
+    sel = tracks.select(disp >= args.min_disparity)
+    print(f"landmark-free graphs use disparity >= {args.min_disparity} px (depth <= "
+          f"{tracks.fx * tracks.baseline / args.min_disparity:.0f} m): {len(sel)} observations")
+    settings = ["first-order"] + (["rectified-1st", "debias", "fused-cov", "default"] if HAS_SECOND_ORDER else [])
+    print("\n| graph | stereo setting | RMS Mahalanobis per dof (BA sd units) | median | RMS position (m) | "
+          "RMS rotation (deg) | time (s) |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    for setting in settings:
+        frames = frame_points(sel, sigma, setting)
+        for name, hops in (("chain", (1,)), ("graph", (1, 2))):
+            poses, dtg = solve_links(frames, tracks.poses[0], setting, hops)
+            d2, dm, dd = pose_distances(poses, poses_ba, covs)
+            print(f"| {name} | {setting} | {np.sqrt(np.mean(d2) / 6):.2f} | {np.sqrt(np.median(d2) / 6):.2f} | "
+                  f"{np.sqrt(np.mean(dm**2)):.3f} | {np.sqrt(np.mean(dd**2)):.3f} | {dtg:.2f} |")
+    d2, dm, dd = pose_distances(tracks.poses, poses_ba, covs)
+    print(f"| the files' VO poses (BA's start) | - | {np.sqrt(np.mean(d2) / 6):.2f} | {np.sqrt(np.median(d2) / 6):.2f} "
+          f"| {np.sqrt(np.mean(dm**2)):.3f} | {np.sqrt(np.mean(dd**2)):.3f} | - |")
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sigmas", type=float, nargs="+", default=[0.25, 0.5])
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--perturbed-seeds", type=int, default=1, help="seeds with BA from a perturbed start (per sigma)")
+    p.add_argument("--ba-max-iter", type=int, default=100)
+    p.add_argument("--min-disparity", type=float, default=4.0)
+    p.add_argument("--no-kitti", action="store_true")
+    p.add_argument("--no-synthetic", action="store_true")
+    args = p.parse_args()
+    print(f"load average at start: {os.getloadavg()}")
+    warnings.simplefilter("ignore")
+    if not args.no_synthetic:
+        synthetic(args)
+    if not args.no_kitti:
+        kitti(args)
+    print(f"\nload average at end: {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
