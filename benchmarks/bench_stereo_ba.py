@@ -101,7 +101,7 @@ def link_factor(frames, k, l, setting):
     if ia.size < 3:
         return None
     if setting in ("fused-cov", "default"):
-        return gr.stereo_between_factor(X(k), X(l), a[ia], b[ib], debias=(setting == "default"))
+        return gr.stereo_between_factor(X(k), X(l), a[ia], b[ib], fused_covariances=True)
     return gr.PointSetBetweenFactor(X(k), X(l), a.points[ia], b.points[ib], a.covariances[ia], b.covariances[ib])
 
 

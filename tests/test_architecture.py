@@ -33,7 +33,7 @@ PUBLIC = {
         "svd_rotation", "renormalization", "fns", "pose_ml", "kcr_bound", "KCRBound", "RotationEstimate", "RotfitError",
         "DegenerateGeometryError", "ConvergenceWarning", "stereo", "PointPairFactor", "PointSetFactor",
         "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor",
-        "fit_rotation", "fit_pose", "PoseEstimate", "GncTlsParams",
+        "stereo_between_factor", "fit_rotation", "fit_pose", "PoseEstimate", "GncTlsParams",
         # similarity (issue 13)
         "umeyama_similarity", "similarity_ml", "similarity_kcr_bound", "SimilarityBound", "SimilarityEstimate",
         "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
@@ -42,6 +42,7 @@ PUBLIC = {
     "gtsam_rotfit.stereo": [
         "Camera", "StereoRig", "StereoPoints", "Correction", "TriangulationError", "correct_matches",
         "triangulate", "paper_scene", "PaperScene",
+        "triangulate_rectified", "triangulation_bias", "covariances_at", "link_covariances", "LinkCovariances",
         "CalibrationError", "read_calibration", "read_kitti_calib", "read_opencv_calib",  # issue 11
         "NoiseLevel", "estimate_noise_level", "estimate_noise_level_rectified", "QUANTIZATION_VARIANCE",  # issue 11
     ],
@@ -55,7 +56,7 @@ PUBLIC = {
     "gtsam_rotfit.testing": ["Efficiency", "efficiency", "assert_efficient", "SCENES", "get_scene"],
     "gtsam_rotfit.factors": [
         "PointPairFactor", "PointSetFactor", "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor",
-        "PointSetBetweenFactor", "fit_rotation", "fit_pose", "GncTlsParams",
+        "PointSetBetweenFactor", "stereo_between_factor", "fit_rotation", "fit_pose", "GncTlsParams",
         # similarity (issue 13)
         "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
         "SimilarityPointPairBetweenFactor", "fit_similarity",

@@ -15,7 +15,14 @@ from gtsam_rotfit.odometry import frontend as fe
 from gtsam_rotfit.odometry import synthetic as syn
 from gtsam_rotfit.odometry.motion import estimate_motion, gauss_newton_motion, kabsch, mahalanobis2
 from gtsam_rotfit.odometry.pipeline import OdometryConfig, run_odometry
-from gtsam_rotfit.stereo import StereoRig, triangulate
+from gtsam_rotfit.stereo import StereoRig
+from gtsam_rotfit.stereo import triangulate as _triangulate
+
+
+def triangulate(*args, **kwargs):
+    """The paper's first-order triangulation (the ML point r^): what these tests check."""
+    kwargs.setdefault("second_order", False)
+    return _triangulate(*args, **kwargs)
 
 F, B = 300.0, 0.54
 W, H = 320, 240
@@ -68,7 +75,7 @@ def test_stereo_matches_on_the_epipolar_line_and_depth():
     assert ok.sum() > 150
     dy, dd = xr[ok, 1] - xl[ok, 1], (xl[ok, 0] - xr[ok, 0]) - d0
     assert np.sqrt(np.mean(dy**2)) < SIGMA_LOC and np.sqrt(np.mean(dd**2)) < SIGMA_LOC * np.sqrt(2)
-    m = fe.triangulate_matches(rig(), xl[ok], xr[ok])
+    m = fe.triangulate_matches(rig(), xl[ok], xr[ok], second_order=False)
     assert len(m) > 0.95 * ok.sum()
     Z = m.points[:, 2]
     disp = m.x_left[:, 0] - m.x_right[:, 0]

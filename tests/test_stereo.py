@@ -26,8 +26,14 @@ from gtsam_rotfit.stereo import (
     TriangulationError,
     correct_matches,
     paper_scene,
-    triangulate,
+    triangulate as _triangulate,
 )
+
+
+def triangulate(*args, **kwargs):
+    """The paper's first-order triangulation (the ML point r^): what these tests check."""
+    kwargs.setdefault("second_order", False)
+    return _triangulate(*args, **kwargs)
 
 # cv2.correctMatches agreement required by the issue (pixels)
 CV2_ATOL = 1e-9

@@ -15,8 +15,14 @@ from gtsam_rotfit.stereo import (
     read_calibration,
     read_kitti_calib,
     read_opencv_calib,
-    triangulate,
+    triangulate as _triangulate,
 )
+
+
+def triangulate(*args, **kwargs):
+    """The paper's first-order triangulation (the ML point r^): what these tests check."""
+    kwargs.setdefault("second_order", False)
+    return _triangulate(*args, **kwargs)
 
 # KITTI odometry sequence 00, grey cameras (calib.txt as published)
 K_KITTI = np.array([[718.856, 0.0, 607.1928], [0.0, 718.856, 185.2157], [0.0, 0.0, 1.0]])

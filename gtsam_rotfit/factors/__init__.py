@@ -24,6 +24,7 @@ from .fit import fit_pose, fit_rotation
 from .pose import PointPairBetweenFactor, PointSetBetweenFactor, PosePointPairFactor, PosePointSetFactor
 from .robust import GncTlsParams
 from .rotation import PointPairFactor, PointSetFactor
+from .stereo import stereo_between_factor
 from .similarity import (
     SimilarityPointPairBetweenFactor,
     SimilarityPointPairFactor,
@@ -39,6 +40,7 @@ __all__ = [
     "PosePointSetFactor",
     "PointPairBetweenFactor",
     "PointSetBetweenFactor",
+    "stereo_between_factor",
     "fit_rotation",
     "fit_pose",
     "GncTlsParams",

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..stereo import StereoRig, triangulate
+from ..stereo import StereoRig, triangulate, triangulation_bias
 from ..stereo.noise_level import NoiseLevel, estimate_noise_level_rectified
 
 __all__ = [
@@ -240,7 +240,8 @@ def _empty_matches(sigma):
 
 def triangulate_matches(rig: StereoRig, x_left, x_right, *, sigma: float | None = None, min_for_sigma: int = 30,
                         fallback_sigma: float = 1.0, flag_probability: float = 0.999,
-                        max_depth: float | None = None, trend_degree: int = 2) -> StereoMatches:
+                        max_depth: float | None = None, trend_degree: int = 2,
+                        second_order: bool = True) -> StereoMatches:
     """Triangulate stereo matches with covariances, dropping gross mismatches.
 
     Parameters
@@ -257,6 +258,10 @@ def triangulate_matches(rig: StereoRig, x_left, x_right, *, sigma: float | None 
         quantile are dropped.
     max_depth : float or None
         Drop points farther than this along the optical axis.
+    second_order : bool, default True
+        Subtract each point's second-order bias at the noise level used
+        (:func:`~gtsam_rotfit.stereo.triangulation_bias`); False: the ML
+        points of the paper's first-order model.
 
     Returns
     -------
@@ -272,7 +277,7 @@ def triangulate_matches(rig: StereoRig, x_left, x_right, *, sigma: float | None 
     sp = None
     for _ in range(3):  # drop what triangulate rejects (behind / parallel), at most twice
         try:
-            sp = triangulate(rig, xl[idx], xr[idx], 1.0)
+            sp = triangulate(rig, xl[idx], xr[idx], 1.0, second_order=False)  # sigma is known below
             break
         except TriangulationError as exc:
             idx = np.delete(idx, exc.indices)
@@ -300,7 +305,10 @@ def triangulate_matches(rig: StereoRig, x_left, x_right, *, sigma: float | None 
     ev = np.linalg.eigvalsh(np.asarray(sp.covariances))
     keep &= np.isfinite(ev).all(axis=1) & (ev[:, 0] > 1e-12 * np.maximum(ev[:, 2], 1e-300))
     cov = np.asarray(sp.covariances)[keep] * s**2  # covariances scale with sigma^2 (eq. 47)
-    return StereoMatches(xl[idx[keep]], xr[idx[keep]], np.asarray(sp.points)[keep], cov, idx[keep], noise, s)
+    points = np.asarray(sp.points)[keep]
+    if second_order:
+        points = points - triangulation_bias(rig, points, s)   # unbiased to O(sigma^2)
+    return StereoMatches(xl[idx[keep]], xr[idx[keep]], points, cov, idx[keep], noise, s)
 
 
 def _chi2_1(p):

@@ -261,7 +261,8 @@ class _Engine:
         sel = np.flatnonzero(ok)
         m = fe.triangulate_matches(self.rig, x_left[sel], x_r[sel], sigma=c.sigma,
                                    flag_probability=c.flag_probability, max_depth=c.max_depth,
-                                   trend_degree=c.trend_degree, fallback_sigma=self.last_sigma)
+                                   trend_degree=c.trend_degree, fallback_sigma=self.last_sigma,
+                                   second_order=False)
         if m.noise is not None:
             self.residuals.append(np.asarray(m.noise.chi2) * m.noise.sigma**2)
             self.last_sigma = m.noise.sigma
@@ -278,7 +279,7 @@ class _Engine:
 
     def new_ref(self, index, left, right):
         x = self.detect(left, np.empty((0, 2)))
-        m, _ = self.stereo(left, right, x) if len(x) else (fe.triangulate_matches(self.rig, x, x), None)
+        m, _ = self.stereo(left, right, x) if len(x) else (fe.triangulate_matches(self.rig, x, x, second_order=False), None)
         ids = np.arange(self.next_id, self.next_id + len(m))
         self.next_id += len(m)
         return _Ref(index, left, m.x_left, ids, m.points, m.covariances, m.sigma), m.sigma

@@ -55,6 +55,13 @@ The subpackage, by concept (every name below is re-exported here, so
 :mod:`.calibration`         :func:`read_calibration`, :func:`read_kitti_calib`,
                             :func:`read_opencv_calib`, :class:`CalibrationError`
                             (KITTI ``calib.txt``, OpenCV ``FileStorage``) [issue 11]
+:mod:`.rectified`           :func:`triangulate_rectified`: observations (uL, uR, v)
+                            of a rectified rig (GTSAM's ``StereoPoint2``)
+:mod:`.second_order`        :func:`triangulation_bias` (the O(sigma^2) bias of
+                            the point), :func:`covariances_at` (the covariance
+                            as a function of the point)
+:mod:`.links`               :func:`link_covariances`, :class:`LinkCovariances`:
+                            two frames' covariances at their fused points
 ``_kernels``, ``_inputs``   vectorized numerics; input checks
 ==========================  =====================================================
 
@@ -78,6 +85,9 @@ from .noise_level import (  # [issue 11] noise level
 )
 from .scene import PaperScene, paper_scene
 from .triangulation import Correction, StereoPoints, TriangulationError, correct_matches, triangulate
+from .rectified import triangulate_rectified
+from .second_order import covariances_at, triangulation_bias
+from .links import LinkCovariances, link_covariances
 
 __all__ = [
     "Camera",
@@ -89,6 +99,11 @@ __all__ = [
     "triangulate",
     "paper_scene",
     "PaperScene",
+    "triangulate_rectified",
+    "triangulation_bias",
+    "covariances_at",
+    "link_covariances",
+    "LinkCovariances",
     # [issue 11] calibration files
     "CalibrationError",
     "read_calibration",

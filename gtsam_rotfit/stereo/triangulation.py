@@ -42,6 +42,7 @@ from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
 from . import _kernels as _k
 from ._inputs import as_f0, as_matrix, as_pixels, as_sigma, normalized
 from .camera import DEFAULT_F0, StereoRig
+from .second_order import covariances_at, triangulation_bias
 
 __all__ = ["StereoPoints", "Correction", "TriangulationError", "correct_matches", "triangulate"]
 
@@ -112,12 +113,14 @@ class StereoPoints:
     Attributes
     ----------
     points : ndarray, shape (N, 3)
-        r^ in the world frame (camera 1's for :meth:`StereoRig.from_opencv`).
+        The points in the world frame (camera 1's for
+        :meth:`StereoRig.from_opencv`): the ML triangulation r^ less its
+        second-order bias (``r^ - bias``) when ``second_order``, else r^.
     covariances : ndarray, shape (N, 3, 3)
         sigma^2 V0[r^] (eq. 47), world units squared: pass as ``cov`` to
         :func:`gtsam_rotfit.fns`.
     x1, x2 : ndarray, shape (N, 2)
-        Corrected (undistorted) pixels; the rays through them meet at ``points``.
+        Corrected (undistorted) pixels; the rays through them meet at r^.
     pixel_covariances : ndarray, shape (N, 4, 4)
         Covariance of (x^1, y^1, x^2, y^2) in pixels^2: sigma^2 f0^2 times the
         blocks V0[x^], V0[x^, x^'], V0[x^'] of eq. (37) (rank 3: the
@@ -130,6 +133,20 @@ class StereoPoints:
         chi-square reading holds without distortion).
     sigma : float or ndarray, shape (N,)
         The pixel noise the covariances were computed for.
+    bias : ndarray, shape (N, 3)
+        The second-order bias subtracted from r^ (zeros unless
+        ``second_order``): :func:`~gtsam_rotfit.stereo.triangulation_bias`.
+    rig : StereoRig or None
+        The rig, for :meth:`covariances_at`.
+    model : {"two-view", "rectified"}
+        The measurement model (:mod:`gtsam_rotfit.stereo.second_order`).
+    metric : ndarray, shape (N, 4, 4), or None
+        Relative covariance of the undistorted pixels (lens distortion), None
+        for the identity.
+    second_order : bool
+        Whether the points are de-biased to second order; consumers that
+        know the stereo model (:func:`gtsam_rotfit.stereo_between_factor`)
+        then also evaluate the covariances at fused points.
     """
 
     points: np.ndarray
@@ -142,9 +159,47 @@ class StereoPoints:
     iterations: np.ndarray
     converged: np.ndarray
     sigma: float | np.ndarray
+    bias: np.ndarray | None = None
+    rig: StereoRig | None = None
+    model: str = "two-view"
+    metric: np.ndarray | None = None
+    second_order: bool = False
 
     def __len__(self) -> int:
         return self.points.shape[0]
+
+    def __getitem__(self, index) -> "StereoPoints":
+        """The points ``index`` (an integer array, a boolean mask or a slice) as a StereoPoints."""
+        if isinstance(index, (int, np.integer)):
+            raise ValueError(f"Expected an index array, mask or slice, got the integer {index}")
+        n = len(self)
+
+        def pick(a):
+            if a is None or np.ndim(a) == 0 or np.shape(a)[0] != n:
+                return a
+            out = np.ascontiguousarray(np.asarray(a)[index])
+            out.setflags(write=False)
+            return out
+
+        return StereoPoints(pick(self.points), pick(self.covariances), pick(self.x1), pick(self.x2),
+                            pick(self.pixel_covariances), pick(self.depths), pick(self.squared_error),
+                            pick(self.iterations), pick(self.converged), pick(self.sigma), pick(self.bias),
+                            self.rig, self.model, pick(self.metric), self.second_order)
+
+    def covariances_at(self, points) -> np.ndarray:
+        """The covariances of these observations as if their points were ``points`` (N, 3), shape (N, 3, 3).
+
+        The first-order covariance of the same measurement model (eq. 47, or
+        the rectified sigma^2 J J^T) at the given world points, e.g. at an
+        estimate of the true points that is independent of these
+        observations' noise (:func:`gtsam_rotfit.stereo_between_factor`).
+        """
+        if self.rig is None:
+            raise ValueError("Expected StereoPoints made by triangulate or triangulate_rectified, got no rig")
+        points = np.asarray(points, dtype=np.float64)
+        if points.shape != (len(self), 3):
+            raise ValueError(f"Expected `points` of shape ({len(self)}, 3), got {points.shape}")
+        return covariances_at(self.rig, points, self.sigma, model=self.model, metric=self.metric)
 
 
 def _readonly(*arrays):
@@ -277,6 +332,7 @@ def triangulate(
     *,
     tol: float = DEFAULT_TOL,
     max_iter: int = DEFAULT_MAX_ITER,
+    second_order: bool = True,
 ) -> StereoPoints:
     """3-D points and their covariances from pixel correspondences.
 
@@ -294,6 +350,12 @@ def triangulate(
         Standard deviation of the pixel noise per coordinate.
     tol, max_iter
         Of the correction, as in :func:`correct_matches`.
+    second_order : bool, default True
+        Subtract the point's second-order bias (Box's formula,
+        :func:`~gtsam_rotfit.stereo.triangulation_bias`; the curvature of the
+        projection, not of the lens distortion), so that the points are
+        unbiased to O(sigma^2). False: the paper's first-order triangulation
+        r^ (the ML point; the reproduced experiment uses it).
 
     Returns
     -------
@@ -381,10 +443,24 @@ def triangulate(
     pcov = _k.corrected_covariance(normals, W)
     pcov *= np.reshape(s2, (-1, 1, 1))
 
-    points = np.ascontiguousarray(X.T)
+    r_hat = np.ascontiguousarray(X.T)
+    metric = None
+    if W is not None:
+        metric = np.zeros((n, 4, 4))
+        for c in range(2):
+            xx, xy, yy = W[3 * c:3 * c + 3]
+            metric[:, 2 * c, 2 * c], metric[:, 2 * c, 2 * c + 1] = xx, xy
+            metric[:, 2 * c + 1, 2 * c], metric[:, 2 * c + 1, 2 * c + 1] = xy, yy
+    if second_order:
+        bias = triangulation_bias(rig, r_hat, sigma, metric=metric)
+        points = r_hat - bias
+    else:
+        bias = np.zeros_like(r_hat)
+        points = r_hat
     x1h = np.ascontiguousarray(hat[:2].T) * f0
     x2h = np.ascontiguousarray(hat[2:].T) * f0
     depths = np.ascontiguousarray(np.stack([d1, d2], axis=1))
-    _readonly(points, cov, x1h, x2h, pcov, depths, sq, iterations, converged, sigma)
-    return StereoPoints(points, cov, x1h, x2h, pcov, depths, sq, iterations, converged, sigma)
+    _readonly(points, cov, x1h, x2h, pcov, depths, sq, iterations, converged, sigma, bias, metric)
+    return StereoPoints(points, cov, x1h, x2h, pcov, depths, sq, iterations, converged, sigma, bias, rig,
+                        "two-view", metric, bool(second_order))
 
