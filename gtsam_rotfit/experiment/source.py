@@ -66,11 +66,17 @@ class StereoSource:
     angle_deg : float
     scene : dict
         Keyword arguments of :func:`gtsam_rotfit.stereo.paper_scene`.
+    second_order : bool, default False
+        False: the paper's first-order stereo model (``triangulate(...,
+        second_order=False)``: the ML points r̂), as in its section 7 and the
+        reproduced figure 4. True: the points de-biased to second order (the
+        stereo layer's default).
     """
 
     axis: tuple = (1.0, 2.0, 2.0)
     angle_deg: float = 10.0
     scene: dict = field(default_factory=dict)
+    second_order: bool = False
 
     @classmethod
     def from_config(cls, config: ExperimentConfig) -> "StereoSource":
@@ -95,8 +101,8 @@ class StereoSource:
         x = rig.project(P)
         xp = rig.project(Pp)
         # V0 at the true points: the covariance predicted for noise-free pixels at sigma = 1 (eq. 47).
-        V0 = np.array(stereo.triangulate(rig, x[0], x[1], 1.0).covariances)
-        V0p = np.array(stereo.triangulate(rig, xp[0], xp[1], 1.0).covariances)
+        V0 = np.array(stereo.triangulate(rig, x[0], x[1], 1.0, second_order=False).covariances)
+        V0p = np.array(stereo.triangulate(rig, xp[0], xp[1], 1.0, second_order=False).covariances)
         truth = Truth(P, Pp, R, V0, V0p, np.asarray(rig.viewing_axes(P)), np.asarray(rig.viewing_axes(Pp)))
         return scene, x, xp, truth
 
@@ -112,7 +118,8 @@ class StereoSource:
         noise = sigma * rng.standard_normal((4, n, N, 2))
         out = []
         for a, b, na, nb in ((x1, x2, noise[0], noise[1]), (x1p, x2p, noise[2], noise[3])):
-            sp = stereo.triangulate(scene.rig, (a + na).reshape(-1, 2), (b + nb).reshape(-1, 2), sigma)
+            sp = stereo.triangulate(scene.rig, (a + na).reshape(-1, 2), (b + nb).reshape(-1, 2), sigma,
+                                    second_order=self.second_order)
             out.append((np.asarray(sp.points).reshape(n, N, 3), np.asarray(sp.covariances).reshape(n, N, 3, 3)))
         return Draw(out[0][0], out[1][0], out[0][1], out[1][1])
 
