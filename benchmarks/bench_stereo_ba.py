@@ -6,6 +6,7 @@ Reproduce (from the repository root):
     python benchmarks/bench_stereo_ba.py --seeds 10      # more seeds
     python benchmarks/bench_stereo_ba.py --no-kitti --sigmas 0.1 0.25 0.5
     python benchmarks/bench_stereo_ba.py --perturbed-seeds 3   # BA from a perturbed start on more seeds
+    python benchmarks/bench_stereo_ba.py --all-settings  # the five stereo settings (which part of the bias each removes)
 
 Synthetic (``kitti_like_tracks``: KITTI's rig, 30 frames 1 m apart with
 gentle yaw, 3200 landmarks at 4-60 m each seen in 15 consecutive frames,
@@ -16,11 +17,12 @@ gentle yaw, 3200 landmarks at 4-60 m each seen in 15 consecutive frames,
 - ``graph``: links k -> k+1 and k -> k+2 (weights 1), LM;
 - ``BA``: GTSAM's ``GenericStereoFactor3D`` bundle adjustment (landmarks as
   variables), started from the corrected graph's solution, and once per
-  sigma from a realistic start: the true poses perturbed by 5 cm / 0.1 deg
+  seed from a realistic start (at the largest sigma): the true poses perturbed by 5 cm / 0.1 deg
   (per axis, Gaussian) with landmarks triangulated from their first
   observation (iterations and time are reported).
 
-Each landmark-free method is run in two stereo settings:
+Each landmark-free method is run in the stereo settings below (by default
+``first-order`` and ``default``; ``--all-settings`` for the five):
 
 - ``first-order``: ``stereo.triangulate(rig, (uL, v), (uR, v), sigma,
   second_order=False)``, the paper's stereo layer as it was (the row counted
@@ -30,8 +32,10 @@ Each landmark-free method is run in two stereo settings:
 - ``debias``: rectified, points de-biased (second order), covariances at the
   noisy points;
 - ``fused-cov``: rectified, covariances re-evaluated at the fused points
-  (``stereo_between_factor(..., debias=False)``), points not de-biased;
-- ``default``: the package default (``stereo_between_factor``: both).
+  (``triangulate_rectified(..., second_order=False)`` and
+  ``stereo_between_factor(..., fused_covariances=True)``), points not de-biased;
+- ``default``: the package default (``triangulate_rectified`` and
+  ``stereo_between_factor`` as the README's example: both).
 
 Reported per method: mean step-length error per frame (mm; over all frames
 and seeds) with its standard error (sd / sqrt(#steps)) and t = mean / SE;
@@ -193,7 +197,7 @@ def perturbed(truth, rng, pos=0.05, rot_deg=0.1):
 
 # ------------------------------------------------------------------ synthetic
 def synthetic(args):
-    settings = ["first-order"] + (["rectified-1st", "debias", "fused-cov", "default"] if HAS_SECOND_ORDER else [])
+    settings = _settings(args)
     methods = [(s, "chain", (1,)) for s in settings] + [(s, "graph", (1, 2)) for s in settings]
     for sigma in args.sigmas:
         acc = {m: {"step": [], "rpe_t": [], "rpe_r": [], "ate": [], "time": []} for m in methods + ["BA"]}
@@ -220,7 +224,7 @@ def synthetic(args):
             a["step"].append(st); a["rpe_t"].append(rt); a["rpe_r"].append(rr); a["ate"].append(ate)
             a["time"].append(dt)
             a.setdefault("its", []).append(its)
-            if seed < args.perturbed_seeds:
+            if seed < args.perturbed_seeds and sigma == max(args.sigmas):
                 p0 = perturbed(truth, np.random.default_rng(2000 + seed))
                 poses, its, dtp, _, _ = solve_ba(tracks, sigma, p0, max_iter=args.ba_max_iter)
                 _, rtp, _, atep = metrics(poses, truth)
@@ -278,7 +282,7 @@ def kitti(args):
     sel = tracks.select(disp >= args.min_disparity)
     print(f"landmark-free graphs use disparity >= {args.min_disparity} px (depth <= "
           f"{tracks.fx * tracks.baseline / args.min_disparity:.0f} m): {len(sel)} observations")
-    settings = ["first-order"] + (["rectified-1st", "debias", "fused-cov", "default"] if HAS_SECOND_ORDER else [])
+    settings = _settings(args)
     print("\n| graph | stereo setting | RMS Mahalanobis per dof (BA sd units) | median | RMS position (m) | "
           "RMS rotation (deg) | time (s) |")
     print("|---|---|---:|---:|---:|---:|---:|")
@@ -294,6 +298,14 @@ def kitti(args):
           f"| {np.sqrt(np.mean(dm**2)):.3f} | {np.sqrt(np.mean(dd**2)):.3f} | - |")
 
 
+def _settings(args):
+    if not HAS_SECOND_ORDER:
+        return ["first-order"]
+    if args.all_settings:
+        return ["first-order", "rectified-1st", "debias", "fused-cov", "default"]
+    return ["first-order", "default"]
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sigmas", type=float, nargs="+", default=[0.25, 0.5])
@@ -301,6 +313,7 @@ def main():
     p.add_argument("--perturbed-seeds", type=int, default=1, help="seeds with BA from a perturbed start (per sigma)")
     p.add_argument("--ba-max-iter", type=int, default=100)
     p.add_argument("--min-disparity", type=float, default=4.0)
+    p.add_argument("--all-settings", action="store_true", help="all five stereo settings (default: first-order, default)")
     p.add_argument("--no-kitti", action="store_true")
     p.add_argument("--no-synthetic", action="store_true")
     args = p.parse_args()

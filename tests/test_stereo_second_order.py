@@ -304,3 +304,43 @@ def test_bad_input_messages():
         stereo.link_covariances(a, a[np.array([0, 1])])
     with pytest.raises(ValueError, match="index array"):
         a[0]
+
+
+# ------------------------------------------------------------ the README's stereo back-end example
+def _readme_chain(tracks, second_order):
+    """The README's calls: triangulate_rectified per frame -> stereo_between_factor links -> LM."""
+    gtsam = pytest.importorskip("gtsam")
+    rig = tracks.rig()
+    X = gtsam.symbol_shorthand.X
+    frames = []
+    for k in range(tracks.n_frames):
+        idx = tracks.in_frame(k)
+        frames.append((tracks.landmark[idx],
+                       triangulate_rectified(rig, tracks.pixels[idx], sigma=tracks.sigma, second_order=second_order)))
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+    initial = gtsam.Values()
+    for k in range(tracks.n_frames):
+        initial.insert(X(k), gtsam.Pose3())
+    for k in range(tracks.n_frames - 1):
+        (ids_i, a), (ids_j, b) = frames[k], frames[k + 1]
+        _, ia, ib = np.intersect1d(ids_i, ids_j, return_indices=True)
+        graph.add(gr.stereo_between_factor(X(k), X(k + 1), a[ia], b[ib]))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
+    return np.array([result.atPose3(X(k)).matrix() for k in range(tracks.n_frames)])
+
+
+def test_readme_stereo_backend_example_is_unbiased():
+    from gtsam_rotfit.odometry import kitti_like_tracks
+
+    tracks = kitti_like_tracks(np.random.default_rng(0), n_frames=6, n_landmarks=800, sigma=0.5)
+    steps = np.linalg.norm(np.diff(tracks.true_poses[:, :3, 3], axis=0), axis=1)
+    err = {}
+    for so in (False, True):
+        p = _readme_chain(tracks, so)
+        err[so] = np.linalg.norm(np.diff(p[:, :3, 3], axis=0), axis=1) - steps
+    # five 1 m steps over ~400 common landmarks each (tracks of 3 frames). Measured over seeds 0-7: the mean of
+    # the five step errors is -6.5 mm first order and +0.2 mm with the defaults, with a seed-to-seed sd of 2.2 mm
+    # for each (seed 0: -4.9 and +1.9 mm); the thresholds sit ~1.5 sd from each
+    assert err[False].mean() < -3e-3
+    assert abs(err[True].mean()) < 3e-3 and abs(err[True].mean()) < abs(err[False].mean()) / 2, err
