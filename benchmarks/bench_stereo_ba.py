@@ -47,9 +47,13 @@ observations): BA converged from GTSAM's VO poses (the files' initial
 estimate, as ``StereoVOExample_large``), its pixel sigma estimated from its
 residuals, ``gtsam.Marginals`` of its poses; then the distance of each
 landmark-free trajectory (links k -> k+1 and k -> k+2, observations with
-disparity >= ``--min-disparity`` px) from the BA, per pose as the 6-dof
+disparity >= ``--min-disparity`` px, default 4: at the residual sigma of
+0.36 px the relative depth error sqrt(2) sigma / d is at most 13%, the
+second-order point bias 2 sigma^2 / d^2 at most 1.6% and the next order
+~0.1%; depth <= 97 m) from the BA, per pose as the 6-dof
 Mahalanobis distance in the BA's marginal covariance (reported as its RMS per
-degree of freedom, "sd units") and in metres / degrees.
+degree of freedom, "sd units") and in metres / degrees, and the mean
+difference of the step lengths from the BA's (the scale bias).
 
 The machine may be shared: times are wall-clock in one run; the load is printed.
 """
@@ -284,18 +288,22 @@ def kitti(args):
           f"{tracks.fx * tracks.baseline / args.min_disparity:.0f} m): {len(sel)} observations")
     settings = _settings(args)
     print("\n| graph | stereo setting | RMS Mahalanobis per dof (BA sd units) | median | RMS position (m) | "
-          "RMS rotation (deg) | time (s) |")
-    print("|---|---|---:|---:|---:|---:|---:|")
+          "RMS rotation (deg) | step length - BA's (mm/frame, +- SE) | time (s) |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
     for setting in settings:
         frames = frame_points(sel, sigma, setting)
         for name, hops in (("chain", (1,)), ("graph", (1, 2))):
             poses, dtg = solve_links(frames, tracks.poses[0], setting, hops)
             d2, dm, dd = pose_distances(poses, poses_ba, covs)
+            ds = step_errors(poses, poses_ba) * 1e3
             print(f"| {name} | {setting} | {np.sqrt(np.mean(d2) / 6):.2f} | {np.sqrt(np.median(d2) / 6):.2f} | "
-                  f"{np.sqrt(np.mean(dm**2)):.3f} | {np.sqrt(np.mean(dd**2)):.3f} | {dtg:.2f} |")
+                  f"{np.sqrt(np.mean(dm**2)):.3f} | {np.sqrt(np.mean(dd**2)):.3f} | "
+                  f"{ds.mean():+.2f} +- {ds.std(ddof=1) / np.sqrt(ds.size):.2f} | {dtg:.2f} |")
     d2, dm, dd = pose_distances(tracks.poses, poses_ba, covs)
+    ds = step_errors(tracks.poses, poses_ba) * 1e3
     print(f"| the files' VO poses (BA's start) | - | {np.sqrt(np.mean(d2) / 6):.2f} | {np.sqrt(np.median(d2) / 6):.2f} "
-          f"| {np.sqrt(np.mean(dm**2)):.3f} | {np.sqrt(np.mean(dd**2)):.3f} | - |")
+          f"| {np.sqrt(np.mean(dm**2)):.3f} | {np.sqrt(np.mean(dd**2)):.3f} | "
+          f"{ds.mean():+.2f} +- {ds.std(ddof=1) / np.sqrt(ds.size):.2f} | - |")
 
 
 def _settings(args):

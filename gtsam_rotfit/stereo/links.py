@@ -70,8 +70,9 @@ def link_covariances(a: StereoPoints, b: StereoPoints, *, iterations: int = 2) -
         :func:`triangulate` or :func:`triangulate_rectified`, indexed to the
         matches: ``a[ia]``, ``b[ib]``).
     iterations : int, default 2
-        Re-evaluations (motion -> fused points -> covariances); the second
-        changes the motion by ~1e-3 of its standard deviation.
+        Re-evaluations (motion -> fused points -> covariances). Measured (400
+        points at 5-50 m, 0.5 px): after one, a third moves the motion by up
+        to 0.07 of its standard deviation; after two, by up to 3e-3.
 
     Returns
     -------
