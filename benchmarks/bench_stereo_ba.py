@@ -278,6 +278,19 @@ def kitti(args):
     sigma = float(np.sqrt(2 * err / dof))
     print(f"BA from the files' VO poses (landmarks from first observations): {its} iterations, {dt:.1f} s; "
           f"residual sigma {sigma:.3f} px (2E / dof, dof = {dof})")
+    # the residuals per coordinate: is the noise iid on uL, uR and v, as the model (and the bias 2 sigma^2/d^2) says?
+    lm = np.array([result.atPoint3(L(int(j))) for j in range(tracks.n_landmarks)])
+    T = poses_ba[tracks.frame]
+    pc = np.einsum("mji,mj->mi", T[:, :3, :3], lm[tracks.landmark] - T[:, :3, 3])
+    pred = np.stack([tracks.fx * pc[:, 0] / pc[:, 2] + tracks.cx,
+                     tracks.fx * (pc[:, 0] - tracks.baseline) / pc[:, 2] + tracks.cx,
+                     tracks.fy * pc[:, 1] / pc[:, 2] + tracks.cy], 1)
+    res = tracks.pixels - pred
+    rms = np.sqrt(np.mean(res**2, axis=0))
+    dres = res[:, 0] - res[:, 1]
+    print(f"BA residual RMS (px): uL {rms[0]:.3f}, uR {rms[1]:.3f}, v {rms[2]:.3f}; disparity / sqrt(2) "
+          f"{np.sqrt(np.mean(dres**2) / 2):.3f}; correlation of the uL and uR residuals "
+          f"{np.corrcoef(res[:, 0], res[:, 1])[0, 1]:+.2f}")
     t0 = time.perf_counter()
     marg = gtsam.Marginals(graph, result)
     covs = np.array([marg.marginalCovariance(X(k)) * sigma**2 for k in range(tracks.n_frames)])
