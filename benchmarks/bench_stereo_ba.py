@@ -51,9 +51,10 @@ disparity >= ``--min-disparity`` px, default 4: at the residual sigma of
 0.36 px the relative depth error sqrt(2) sigma / d is at most 13%, the
 second-order point bias 2 sigma^2 / d^2 at most 1.6% and the next order
 ~0.1%; depth <= 97 m) from the BA, per pose as the 6-dof
-Mahalanobis distance in the BA's marginal covariance (reported as its RMS per
-degree of freedom, "sd units") and in metres / degrees, and the mean
-difference of the step lengths from the BA's (the scale bias).
+Mahalanobis distance in the BA's marginal covariance (reported per degree of
+freedom, "sd units": RMS over the poses, median and worst pose) and in
+metres / degrees, and the mean difference of the step lengths from the BA's
+(the scale bias).
 
 The machine may be shared: times are wall-clock in one run; the load is printed.
 """
@@ -300,9 +301,9 @@ def kitti(args):
     print(f"landmark-free graphs use disparity >= {args.min_disparity} px (depth <= "
           f"{tracks.fx * tracks.baseline / args.min_disparity:.0f} m): {len(sel)} observations")
     settings = _settings(args)
-    print("\n| graph | stereo setting | RMS Mahalanobis per dof (BA sd units) | median | RMS position (m) | "
+    print("\n| graph | stereo setting | RMS Mahalanobis per dof (BA sd units) | median | worst | RMS position (m) | "
           "RMS rotation (deg) | step length - BA's (mm/frame, +- SE) | time (s) |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for setting in settings:
         frames = frame_points(sel, sigma, setting)
         for name, hops in (("chain", (1,)), ("graph", (1, 2))):
@@ -310,12 +311,12 @@ def kitti(args):
             d2, dm, dd = pose_distances(poses, poses_ba, covs)
             ds = step_errors(poses, poses_ba) * 1e3
             print(f"| {name} | {setting} | {np.sqrt(np.mean(d2) / 6):.2f} | {np.sqrt(np.median(d2) / 6):.2f} | "
-                  f"{np.sqrt(np.mean(dm**2)):.3f} | {np.sqrt(np.mean(dd**2)):.3f} | "
+                  f"{np.sqrt(d2.max() / 6):.2f} | {np.sqrt(np.mean(dm**2)):.3f} | {np.sqrt(np.mean(dd**2)):.3f} | "
                   f"{ds.mean():+.2f} +- {ds.std(ddof=1) / np.sqrt(ds.size):.2f} | {dtg:.2f} |")
     d2, dm, dd = pose_distances(tracks.poses, poses_ba, covs)
     ds = step_errors(tracks.poses, poses_ba) * 1e3
     print(f"| the files' VO poses (BA's start) | - | {np.sqrt(np.mean(d2) / 6):.2f} | {np.sqrt(np.median(d2) / 6):.2f} "
-          f"| {np.sqrt(np.mean(dm**2)):.3f} | {np.sqrt(np.mean(dd**2)):.3f} | "
+          f"| {np.sqrt(d2.max() / 6):.2f} | {np.sqrt(np.mean(dm**2)):.3f} | {np.sqrt(np.mean(dd**2)):.3f} | "
           f"{ds.mean():+.2f} +- {ds.std(ddof=1) / np.sqrt(ds.size):.2f} | - |")
 
 
