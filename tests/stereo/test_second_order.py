@@ -344,3 +344,31 @@ def test_readme_stereo_backend_example_is_unbiased():
     # for each (seed 0: -4.9 and +1.9 mm); the thresholds sit ~1.5 sd from each
     assert err[False].mean() < -3e-3
     assert abs(err[True].mean()) < 3e-3 and abs(err[True].mean()) < abs(err[False].mean()) / 2, err
+
+
+def _readme_block(heading):
+    """The first ```python block after ``heading`` in the repository's README.md (skips if not shipped)."""
+    from pathlib import Path
+
+    readme = Path(gr.__file__).resolve().parent.parent / "README.md"
+    if not readme.exists():
+        pytest.skip("README.md is not next to the package (installed without the repository)")
+    text = readme.read_text(encoding="utf-8")
+    start = text.index(heading)
+    body = text[text.index("```python\n", start) + len("```python\n"):]
+    return body[:body.index("```")]
+
+
+def test_readme_stereo_backend_example_runs_as_written():
+    """The README's stereo back-end block, executed verbatim, is the defaults' chain tested above."""
+    pytest.importorskip("gtsam")
+    ns = {}
+    exec(compile(_readme_block("### A stereo back-end"), "README.md", "exec"), ns)
+    tracks, result, X = ns["tracks"], ns["result"], ns["X"]
+    poses = np.array([result.atPose3(X(k)).matrix() for k in range(tracks.n_frames)])
+    # the same calls in the same order (the README's start and LM parameters): the same optimum to LM's
+    # convergence, far below the 2 mm sd of a step's error
+    np.testing.assert_allclose(poses, _readme_chain(tracks, True), rtol=0, atol=1e-6)
+    err = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) - np.linalg.norm(
+        np.diff(tracks.true_poses[:, :3, 3], axis=0), axis=1)
+    assert abs(err.mean()) < 3e-3, err
