@@ -5,7 +5,8 @@ Recipe: OpenCV ORB, 3000 features per image; stereo matches by the ratio test
 (0.8) on the Hamming distance, on the same row within 1.5 px, disparity 1-150
 px; temporal matches between the left images of frames k and k+1 (ratio 0.8)
 among the stereo-matched features; points within 60 m (depth); both frames
-triangulated with :func:`gtsam_rotfit.stereo.triangulate` at sigma = 0.35 px.
+triangulated with :func:`gtsam_rotfit.stereo.triangulate` at sigma = 0.35 px
+(first order: ``second_order=False``).
 The sequence folder has the layout ``image_l/ image_r/ calib.txt poses.txt``
 (the public snippets of niconielsen32/VisualSLAM, from KITTI odometry) or
 ``image_0/ image_1/``.
@@ -78,7 +79,8 @@ class OrbStereo:
         disp = a[:, 0] - b[:, 0]
         ok = (np.abs(a[:, 1] - b[:, 1]) <= MAX_DY) & (disp >= DISPARITY[0]) & (disp <= DISPARITY[1])
         m = m[ok]
-        sp = gr.stereo.triangulate(self.rig, xl[m[:, 0]], xr[m[:, 1]], SIGMA)
+        # the first-order stereo model (the recipe of the measurements; the odometry front-end's too)
+        sp = gr.stereo.triangulate(self.rig, xl[m[:, 0]], xr[m[:, 1]], SIGMA, second_order=False)
         pts, cov = np.asarray(sp.points), np.asarray(sp.covariances)
         near = pts[:, 2] <= MAX_DEPTH
         out = (xl[m[near, 0]], dl[m[near, 0]], pts[near], cov[near])

@@ -33,6 +33,7 @@ from .pose import PointPairBetweenFactor, PointSetBetweenFactor, PosePointPairFa
 from .robust import GncTlsParams
 from .robust_fit import RansacParams
 from .rotation import PointPairFactor, PointSetFactor
+from .stereo import stereo_between_factor
 from .similarity import (
     SimilarityPointPairBetweenFactor,
     SimilarityPointPairFactor,
@@ -47,6 +48,7 @@ __all__ = [
     "PosePointSetFactor",
     "PointPairBetweenFactor",
     "PointSetBetweenFactor",
+    "stereo_between_factor",
     "fit_rotation",
     "fit_pose",
     "GncTlsParams",

@@ -81,7 +81,8 @@ def _visible(uv, disp):
 def _triangulate(uv, disp, rng, noise=1.0):
     xl = uv + noise * SIGMA * rng.standard_normal(uv.shape)
     xr = np.stack([uv[:, 0] - disp, uv[:, 1]], 1) + noise * SIGMA * rng.standard_normal(uv.shape)
-    sp = gr.stereo.triangulate(_rig(), xl, xr, SIGMA)
+    # the first-order stereo model (the points as triangulated, not de-biased), as the odometry front-end's
+    sp = gr.stereo.triangulate(_rig(), xl, xr, SIGMA, second_order=False)
     return np.asarray(sp.points), np.asarray(sp.covariances)
 
 
