@@ -73,7 +73,8 @@ from importlib import metadata as _metadata
 
 from . import stereo
 from .core.exceptions import ConvergenceWarning, DegenerateGeometryError, RotfitError
-from .core.results import KCRBound, PoseEstimate, RotationEstimate
+from .core.results import KCRBound, PoseEstimate, RobustDiagnostics, RotationEstimate
+from .estimators.consensus import RansacParams
 from .estimators.fns import fns
 from .estimators.kcr import kcr_bound
 from .estimators.pose import pose_ml
@@ -97,6 +98,7 @@ _LAZY = {
     "fit_rotation": ".factors",
     "PointPairBetweenFactor": ".factors",
     "PointSetBetweenFactor": ".factors",
+    "stereo_between_factor": ".factors",
     "PosePointPairFactor": ".factors",
     "PosePointSetFactor": ".factors",
     "GncTlsParams": ".factors",
@@ -141,10 +143,13 @@ __all__ = [
     "PosePointSetFactor",
     "PointPairBetweenFactor",
     "PointSetBetweenFactor",
+    "stereo_between_factor",
     "fit_rotation",
     "fit_pose",
     "PoseEstimate",
     "GncTlsParams",
+    "RansacParams",
+    "RobustDiagnostics",
     "umeyama_similarity",
     "similarity_ml",
     "similarity_kcr_bound",

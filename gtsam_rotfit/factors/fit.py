@@ -56,7 +56,7 @@ from ..core.validation import PairData, as_rotation_matrix, check_sides_not_coll
 from ..estimators.pose import centre_pose_data
 from .lm import KEY, STATIONARITY_TOL, default_lm_params, lm_params, roundoff_floor, stationarity
 from .pose import PosePointPairFactor, PosePointSetFactor
-from .problem import robust_mode, solve
+from .problem import consensus_mode, robust_mode, solve
 from .rotation import PointPairFactor, PointSetFactor
 from . import whitening
 
@@ -104,6 +104,9 @@ class RigidProblem:
     def distances(self, x) -> np.ndarray:
         return 2.0 * self.base.pair_errors(x)
 
+    def subset(self, mask) -> "RigidProblem":
+        return RigidProblem(self.data.pairs(mask), self.translation)
+
     def floor_of(self, weights=None):
         """values -> :func:`roundoff_floor` at that estimate (weights: an
         array, or a callable of the estimate for robust kernels)."""
@@ -125,7 +128,7 @@ class RigidProblem:
         ]
 
 
-def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None) -> RotationEstimate:
+def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None, rng=None) -> RotationEstimate:
     r"""Maximum-likelihood rotation by GTSAM Levenberg-Marquardt, with its
     marginal covariance.
 
@@ -142,10 +145,14 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         Points before and after the rotation, r' = R r, N >= 3.
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
         Absolute covariances of r and r'.
-    robust : None, 'gnc-tls', GncTlsParams or gtsam.noiseModel.mEstimator.Base
-        None: plain ML. ``'gnc-tls'`` or a :class:`~gtsam_rotfit.GncTlsParams`: graduated
-        non-convexity with a truncated least-squares loss on the set factor (the ML estimate from
-        the pairs it keeps). A gtsam mEstimator kernel (e.g. ``mEstimator.Cauchy.Create(3.0)``, on
+    robust : None, 'ransac', 'gnc-tls', RansacParams, GncTlsParams or gtsam.noiseModel.mEstimator.Base
+        None: plain ML. ``'ransac'`` / :class:`~gtsam_rotfit.RansacParams`: a consensus of minimal
+        samples (2 pairs; 3 for a pose) scored by Mahalanobis distance, the exact ML on it,
+        re-classified until stable. ``'gnc-tls'`` / :class:`~gtsam_rotfit.GncTlsParams`: graduated
+        non-convexity with a truncated least-squares loss on the set factor, started from that
+        consensus (the ML estimate from the pairs it keeps). Both are ``converged=False`` when the
+        support is too small to test the model, a second disjoint consensus of comparable size
+        exists, or the kept pairs' chi-square is inconsistent (:mod:`.robust_fit`). A gtsam mEstimator kernel (e.g. ``mEstimator.Cauchy.Create(3.0)``, on
         the Mahalanobis distance): N per-pair factors with it (slower; needs a start in the basin).
         Past its breakdown point the answer is flagged (``converged=False``): the kept pairs must fit
         as their covariances say (:func:`kept_chi_square_range`) and leave more dof than parameters.
@@ -153,7 +160,10 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         LM's settings (iteration limit, tolerances, damping); default :func:`default_lm_params`.
     initial : array-like, shape (3, 3), gtsam.Rot3 or array-like, shape (4,), optional
         Start of LM: rotation matrix, ``gtsam.Rot3`` or unit quaternion (w, x, y, z). Default: the
-        FNS estimate, which LM then only verifies (0 iterations) unless a robust option is on.
+        FNS estimate, which LM then only verifies (0 iterations) unless a robust option is on. For
+        the consensus options: one more hypothesis (e.g. a prediction).
+    rng : numpy.random.Generator, optional
+        The consensus options' samples; default ``np.random.default_rng(0)`` (deterministic).
 
     Returns
     -------
@@ -162,7 +172,8 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         J (GNC: over the inliers; kernel: the robust cost); ``iterations`` LM's (summed over GNC
         rounds); ``converged`` (a stationary point; GNC settled); ``method`` ``"gtsam-lm"``
         (``"+gnc-tls"``, ``"+robust"``); ``covariance`` (3, 3) from ``gtsam.Marginals`` in the Rot3
-        right tangent, rad^2; ``message`` what the solver did; ``inliers`` (N,) bool or None.
+        right tangent, rad^2; ``message`` what the solver did; ``inliers`` (N,) bool or None;
+        ``diagnostics`` (:class:`~gtsam_rotfit.RobustDiagnostics`) for the consensus options.
 
     Raises
     ------
@@ -183,7 +194,9 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
     data = validate_pairs(r, r_prime, cov, cov_prime)  # includes the collinearity check
     lm = lm_params(params)
     robust_mode(robust)  # fail fast on a bad argument
-    if initial is None:
+    if initial is None and consensus_mode(robust):
+        R0 = np.eye(3)  # (not used: the consensus finds its own start)
+    elif initial is None:
         from ..estimators.fns import fns_from_data
 
         with warnings.catch_warnings():
@@ -193,7 +206,8 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         R0 = as_rotation_matrix(initial, "initial")
     problem = RigidProblem(data, pose=False)
     # from the FNS optimum LM only verifies (one linearization) unless a robust option is on
-    sol = solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3, at_optimum=initial is None)
+    sol = solve(problem, gtsam.Rot3(R0), robust, lm, min_pairs=3, at_optimum=initial is None, rng=rng,
+                extra=initial is not None)
     R, msg = sol.state.matrix(), sol.message
     from ..estimators.iteration import rotation_note
 
@@ -202,7 +216,7 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         msg = f"{msg}; {note}"
     return RotationEstimate(R=R, q=matrix_to_quat(R), cost=sol.cost, iterations=sol.iterations,
                             converged=sol.converged, method=sol.method, covariance=sol.covariance, message=msg,
-                            inliers=sol.inliers)
+                            inliers=sol.inliers, diagnostics=sol.diagnostics)
 
 
 def centroid_pose(r, r_prime, cov, cov_prime):
@@ -255,7 +269,7 @@ def pose_from_centred(R: np.ndarray, t_c: np.ndarray, cov_c, c: np.ndarray, cp: 
     return R, t, 0.5 * (C + C.T)
 
 
-def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None) -> PoseEstimate:
+def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None, rng=None) -> PoseEstimate:
     r"""Maximum-likelihood rigid motion r' = R r + t by GTSAM
     Levenberg-Marquardt, with its 6x6 marginal covariance.
 
@@ -274,14 +288,18 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
         Points before and after the motion, r' = R r + t; N >= 3, not all on one line.
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
         Absolute covariances of r and r' (one (3, 3): the same for every pair).
-    robust : None, 'gnc-tls', GncTlsParams or gtsam.noiseModel.mEstimator.Base
-        None: plain ML; ``'gnc-tls'`` / :class:`~gtsam_rotfit.GncTlsParams`: GNC with a truncated
-        least-squares loss on the set factor; an mEstimator kernel (on the Mahalanobis distance):
-        N per-pair factors with it, flagged past its breakdown point (see :func:`fit_rotation`).
+    robust : None, 'ransac', 'gnc-tls', RansacParams, GncTlsParams or gtsam.noiseModel.mEstimator.Base
+        None: plain ML; ``'ransac'`` / :class:`~gtsam_rotfit.RansacParams`: a consensus of 3-pair
+        samples, the exact ML on it; ``'gnc-tls'`` / :class:`~gtsam_rotfit.GncTlsParams`: GNC with a
+        truncated least-squares loss on the set factor from that consensus; an mEstimator kernel
+        (on the Mahalanobis distance): N per-pair factors with it. Flags as :func:`fit_rotation`.
     params : gtsam.LevenbergMarquardtParams, optional
         LM's settings (iteration limit, tolerances, damping); default :func:`default_lm_params`.
     initial : gtsam.Pose3 or array-like, shape (4, 4), optional
         Start of LM, [[R, t], [0, 1]] in the caller's frame. Default: the numpy exact-ML pose.
+        For the consensus options: one more hypothesis (e.g. a prediction).
+    rng : numpy.random.Generator, optional
+        The consensus options' samples; default ``np.random.default_rng(0)`` (deterministic).
 
     Returns
     -------
@@ -291,7 +309,8 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
         optimum; summed over GNC rounds); ``converged`` (a stationary point; GNC settled);
         ``method`` ``"gtsam-lm"`` (``"+gnc-tls"``, ``"+robust"``); ``covariance`` (6, 6) in the Pose3
         tangent (omega, v), T_hat = T Exp(xi), caller's frame; ``message`` what the solver did;
-        ``inliers`` (N,) bool or None. Properties ``q``, ``pose3``, ``matrix`` (4, 4), ``rotvec``.
+        ``inliers`` (N,) bool or None; ``diagnostics`` (:class:`~gtsam_rotfit.RobustDiagnostics`)
+        for the consensus options. Properties ``q``, ``pose3``, ``matrix`` (4, 4), ``rotvec``.
 
     Raises
     ------
@@ -319,7 +338,9 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
     check_sides_not_collinear(centred.r, centred.rp, centred=True)
     lm = lm_params(params)
     robust_mode(robust)
-    if initial is None:
+    if initial is None and consensus_mode(robust):
+        R0, t0 = np.eye(3), np.zeros(3)  # (not used: the consensus finds its own start)
+    elif initial is None:
         # the exact ML pose in numpy on the same validated, centred pairs
         from ..estimators.pose import solve_centred
 
@@ -336,8 +357,10 @@ def fit_pose(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=No
         R0 = as_rotation_matrix(a[:3, :3], "initial")
         t0 = pose_to_centred(R0, a[:3, 3], c, cp)
     problem = RigidProblem(centred, pose=True)
-    sol = solve(problem, gtsam.Pose3(gtsam.Rot3(R0), t0), robust, lm, min_pairs=3, at_optimum=initial is None)
+    sol = solve(problem, gtsam.Pose3(gtsam.Rot3(R0), t0), robust, lm, min_pairs=3, at_optimum=initial is None,
+                rng=rng, extra=initial is not None)
     T = sol.state
     R, t, C = pose_from_centred(T.rotation().matrix(), np.asarray(T.translation()), sol.covariance, c, cp)
     return PoseEstimate(R=R, t=t, cost=sol.cost, iterations=sol.iterations, converged=sol.converged,
-                        method=sol.method, covariance=C, message=sol.message, inliers=sol.inliers)
+                        method=sol.method, covariance=C, message=sol.message, inliers=sol.inliers,
+                        diagnostics=sol.diagnostics)

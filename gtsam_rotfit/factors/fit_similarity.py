@@ -20,7 +20,7 @@ from ..core.validation import PairData
 from ..estimators.similarity import similarity_ml_from_data
 from ..estimators.similarity_cost import validate_similarity_pairs
 from .lm import KEY, lm_params, roundoff_floor
-from .problem import robust_mode, solve
+from .problem import consensus_mode, robust_mode, solve
 from .similarity import SimilarityPointPairFactor, SimilarityPointSetFactor, _as_similarity
 
 __all__ = ["fit_similarity", "SimilarityProblem"]
@@ -101,6 +101,9 @@ class SimilarityProblem:
     def distances(self, x) -> np.ndarray:
         return 2.0 * self.base.pair_errors(x)
 
+    def subset(self, mask) -> "SimilarityProblem":
+        return SimilarityProblem(self.data.pairs(mask))
+
     def pair_factors(self, loss):
         d = self.data
         return [
@@ -111,7 +114,8 @@ class SimilarityProblem:
         ]
 
 
-def fit_similarity(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None) -> SimilarityEstimate:
+def fit_similarity(r, r_prime, cov, cov_prime, *, robust=None, params=None, initial=None,
+                   rng=None) -> SimilarityEstimate:
     r"""Maximum-likelihood similarity r' = s R r + t by GTSAM
     Levenberg-Marquardt on :class:`SimilarityPointSetFactor`, with its 7x7
     marginal covariance.
@@ -130,13 +134,17 @@ def fit_similarity(r, r_prime, cov, cov_prime, *, robust=None, params=None, init
         N >= 3 pairs; neither side's points all coincident or on one line.
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
         Absolute covariances of r and r'.
-    robust : None, 'gnc-tls', GncTlsParams or gtsam.noiseModel.mEstimator.Base
-        None: plain ML; ``'gnc-tls'`` / :class:`~gtsam_rotfit.GncTlsParams`: GNC with a truncated
-        least-squares loss on the set factor; an mEstimator kernel: N per-pair factors with it.
+    robust : None, 'ransac', 'gnc-tls', RansacParams, GncTlsParams or gtsam.noiseModel.mEstimator.Base
+        None: plain ML; ``'ransac'`` / :class:`~gtsam_rotfit.RansacParams`: a consensus of 3-pair
+        samples and the exact ML on it; ``'gnc-tls'`` / :class:`~gtsam_rotfit.GncTlsParams`: GNC with
+        a truncated least-squares loss on the set factor from that consensus; an mEstimator kernel:
+        N per-pair factors with it. Flags as :func:`~gtsam_rotfit.fit_rotation`.
     params : gtsam.LevenbergMarquardtParams, optional
         LM's settings; default :func:`gtsam_rotfit.factors.fit.default_lm_params`.
     initial : gtsam.Similarity3, SimilarityEstimate or 4x4 [[s R, t], [0, 1]], optional
-        Start; default the ``similarity_ml`` estimate.
+        Start; default the ``similarity_ml`` estimate (consensus options: one more hypothesis).
+    rng : numpy.random.Generator, optional
+        The consensus options' samples; default ``np.random.default_rng(0)`` (deterministic).
 
     Returns
     -------
@@ -144,7 +152,7 @@ def fit_similarity(r, r_prime, cov, cov_prime, *, robust=None, params=None, init
         ``R`` (3, 3); ``s`` > 0; ``t`` (3,) in r' units; ``cost`` (2 cost ~ chi-square(3N - 7));
         ``iterations`` LM's; ``converged``; ``method`` ``"gtsam-lm"`` (``"+gnc-tls"``, ``"+robust"``);
         ``covariance`` (7, 7) from ``gtsam.Marginals`` in the Similarity3 tangent (omega, u, lambda);
-        ``message``; ``inliers`` (N,) bool or None.
+        ``message``; ``inliers`` (N,) bool or None; ``diagnostics`` for the consensus options.
 
     Raises
     ------
@@ -162,15 +170,18 @@ def fit_similarity(r, r_prime, cov, cov_prime, *, robust=None, params=None, init
     lm = lm_params(params)
     robust_mode(robust)  # fail fast on a bad argument
     frame = _Centred(data)
-    if initial is None:
+    R0, tg0, s0 = np.eye(3), np.zeros(3), 1.0  # (unused by the consensus options: they find their start)
+    if initial is None and not consensus_mode(robust):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)  # a start only; LM decides
             est = similarity_ml_from_data(data)
         R0, tg0, s0 = np.array(est.R), np.array(est.t) / est.s, est.s
-    else:
+    elif initial is not None:
         R0, tg0, s0 = _as_similarity(initial)
     problem = SimilarityProblem(frame.data)
-    sol = solve(problem, frame.to_normalized(R0, tg0, s0), robust, lm, min_pairs=3)
+    sol = solve(problem, frame.to_normalized(R0, tg0, s0), robust, lm, min_pairs=3, rng=rng,
+                extra=initial is not None)
     R, s, t, C = frame.from_normalized(sol.state, sol.covariance)
     return SimilarityEstimate(R=R, s=s, t=t, cost=sol.cost, iterations=sol.iterations, converged=sol.converged,
-                              method=sol.method, covariance=C, message=sol.message, inliers=sol.inliers)
+                              method=sol.method, covariance=C, message=sol.message, inliers=sol.inliers,
+                              diagnostics=sol.diagnostics)

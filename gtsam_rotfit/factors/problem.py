@@ -2,7 +2,8 @@
 and what it does with one (:func:`solve`).
 
 :func:`solve` builds the graph for the robust option (the problem's set
-factor; its per-pair factors with a kernel; GNC-TLS over the set factor),
+factor; its per-pair factors with a kernel; the consensus options of
+:mod:`.robust_fit`, which end in the plain fit on their inliers),
 runs LM and its polish (:mod:`.lm`), checks stationarity against
 ``STATIONARITY_TOL`` or the round-off floor of the data, and computes the
 marginal covariance. A problem is one unknown (gtsam.Rot3, gtsam.Pose3 or
@@ -27,9 +28,10 @@ from ..estimators.roundoff import FLOOR_FACTOR, step_floor_from
 from .lm import (
     FAR_POLISH_TRUST, LM, POLISH_TOL, STATIONARITY_TOL, graph_of, linear_error, marginal_covariance, optimize,
 )
-from .robust import _KEPT_CHI2_ALPHA, GncTlsParams, chi2_quantile, gnc_tls, kept_chi_square_range
+from .robust import _KEPT_CHI2_ALPHA, GncTlsParams, chi2_quantile, kept_chi_square_range
+from .robust_fit import RansacParams, fit_consensus
 
-__all__ = ["FitProblem", "Solution", "solve", "robust_mode"]
+__all__ = ["FitProblem", "Solution", "solve", "robust_mode", "consensus_mode"]
 
 
 class FitProblem(Protocol):
@@ -74,6 +76,10 @@ class FitProblem(Protocol):
     def pair_factors(self, loss) -> list:
         """One factor per pair with the robust kernel ``loss``."""
 
+    def subset(self, mask) -> "FitProblem":
+        """The same problem on the pairs ``mask`` (same frame): the consensus
+        options' fit on their inliers."""
+
 
 # Pairs whose squared Mahalanobis distance exceeds this quantile of
 # chi-square(3) are reported as outliers by the robust-kernel option.
@@ -81,22 +87,29 @@ _KERNEL_INLIER_PROBABILITY = 0.99
 
 
 def robust_mode(robust):
-    """The robust option: None, a GncTlsParams or a gtsam kernel (validated)."""
+    """The robust option: None, a RansacParams, a GncTlsParams or a gtsam kernel (validated)."""
     if robust is None:
         return None
     if isinstance(robust, str):
         if robust.lower() in ("gnc-tls", "gnc", "tls"):
             return GncTlsParams()
-        raise ValueError(f"Expected `robust` to be None, 'gnc-tls', a GncTlsParams or a gtsam mEstimator, got {robust!r}")
-    if isinstance(robust, GncTlsParams):
+        if robust.lower() == "ransac":
+            return RansacParams()
+        raise ValueError(f"Expected `robust` to be {_ROBUST_KINDS}, got {robust!r}")
+    if isinstance(robust, (GncTlsParams, RansacParams)):
         return robust
     if isinstance(robust, (gtsam.noiseModel.mEstimator.Base, gtsam.noiseModel.Robust)):
         return robust
-    raise TypeError(
-        "Expected `robust` to be None, 'gnc-tls', a GncTlsParams or a gtsam.noiseModel.mEstimator kernel, "
-        f"got {type(robust).__name__}"
-    )
+    raise TypeError(f"Expected `robust` to be {_ROBUST_KINDS}, got {type(robust).__name__}")
 
+
+_ROBUST_KINDS = "None, 'ransac', 'gnc-tls', a RansacParams, a GncTlsParams or a gtsam.noiseModel.mEstimator kernel"
+
+
+def consensus_mode(robust) -> bool:
+    """Whether ``robust`` is a consensus option (``"ransac"``, ``"gnc-tls"``):
+    those find their own start and need no fit over all pairs."""
+    return isinstance(robust_mode(robust), (RansacParams, GncTlsParams))
 
 
 def _kernel_weights(kernel, problem: FitProblem):
@@ -123,13 +136,22 @@ class Solution:
     message: str
     inliers: np.ndarray | None
     method: str
+    diagnostics: object = None
 
 
-def solve(problem: FitProblem, x0, robust, lm, min_pairs: int, at_optimum: bool = False) -> Solution:
-    """Build the graph for ``robust``, run LM (and GNC), check stationarity and
+def solve(problem: FitProblem, x0, robust, lm, min_pairs: int, at_optimum: bool = False, rng=None,
+          extra: bool = False) -> Solution:
+    """Build the graph for ``robust``, run LM, check stationarity and
     compute the marginal covariance. ``at_optimum``: x0 is the numpy ML
     estimate (fns, pose_ml), which LM then only verifies unless a robust
-    option is on (:func:`.lm.optimize`)."""
+    option is on (:func:`.lm.optimize`). The consensus options
+    (:func:`.robust_fit.fit_consensus`) draw their samples from ``rng`` and
+    take x0 as one more hypothesis if ``extra``."""
+    mode = robust_mode(robust)
+    if isinstance(mode, (RansacParams, GncTlsParams)):
+        sol, converged, message, mask, method, diag = fit_consensus(problem, mode, lm, min_pairs, rng,
+                                                                    x0 if extra else None, solve)
+        return Solution(sol.state, sol.cost, sol.iterations, converged, sol.covariance, message, mask, method, diag)
     return _solve_with(problem, x0, robust, LM(lm, graph_of([problem.base]), x0), min_pairs, at_optimum)
 
 
@@ -138,7 +160,7 @@ def _solve_with(problem: FitProblem, x0, robust, lm: LM, min_pairs: int, at_opti
     # noise: e.g. 1e-5 relative noise, LM stopping 5e-6 sd short)
     trust = FAR_POLISH_TRUST if problem.translation or far_from_origin(problem.data) else 0.0
     mode = robust_mode(robust)
-    robust_kernel = mode is not None and not isinstance(mode, GncTlsParams)
+    robust_kernel = mode is not None
     notes = []
     inliers = None
     if mode is None:
@@ -146,28 +168,6 @@ def _solve_with(problem: FitProblem, x0, robust, lm: LM, min_pairs: int, at_opti
         values, iters, s, steps, floor, gfg = optimize(graph, x0, lm, problem.floor_of(), trust, at_optimum)
         converged = True
         method = "gtsam-lm"
-    elif isinstance(mode, GncTlsParams):
-        total = [0]
-
-        def solve_weighted(w, x, at_opt=False):
-            g = graph_of([problem.base.with_weights(w)])
-            vals, it, _, _, _, _ = optimize(g, x, lm, problem.floor_of(w), trust, at_opt)
-            total[0] += it
-            return problem.get(vals)
-
-        x_ls = solve_weighted(np.ones(problem.data.n), x0, at_optimum)
-        res = gnc_tls(solve_weighted, problem.distances, x_ls, problem.data.n, mode, min_pairs)
-        w_in = res.inliers.astype(float)
-        graph = graph_of([problem.base.with_weights(w_in)])
-        # res.state already solves these weights (gnc_tls's last solve, unless
-        # it had too few pairs): LM only verifies it then
-        values, iters, s, steps, floor, gfg = optimize(graph, res.state, lm, problem.floor_of(w_in), trust,
-                                                        res.final_solved)
-        iters += total[0]
-        converged = res.converged
-        inliers = res.inliers
-        notes.append(res.message)
-        method = "gtsam-lm+gnc-tls"
     else:
         graph = graph_of(problem.pair_factors(mode))
         values, iters, s, steps, floor, gfg = optimize(graph, x0, lm, problem.floor_of(_kernel_weights(mode, problem)),
@@ -205,8 +205,7 @@ def _solve_with(problem: FitProblem, x0, robust, lm: LM, min_pairs: int, at_opti
                 f"chi-square(3) truncated at {c2:.3g} per pair): past the kernel's breakdown point, "
                 "or misstated covariances"
             )
-    # (for GNC, iters sums the inner solves and says nothing about the budget)
-    hit_max = iters >= lm.params.getMaxIterations() and not isinstance(mode, GncTlsParams)
+    hit_max = iters >= lm.params.getMaxIterations()
     floor_tol = FLOOR_FACTOR * floor
     at_floor = np.isfinite(s) and POLISH_TOL < s <= floor_tol
     notes.insert(0, f"LM: {iters} iterations{' (the maximum)' if hit_max else ''}, "

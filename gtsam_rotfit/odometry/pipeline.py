@@ -70,7 +70,7 @@ class OdometryConfig:
         :func:`~gtsam_rotfit.stereo.estimate_noise_level_rectified`.
     Motion
         ``inlier_probability`` (0.99) chi-square(3) inlier quantile;
-        ``ransac_iterations`` (200); ``min_inliers`` (12); ``seed`` (0) of
+        ``ransac_iterations`` (2000, the cap of the adaptive count); ``min_inliers`` (12); ``seed`` (0) of
         the RANSAC generator; ``robust`` ("ransac": RANSAC inliers then
         ML refits until the inlier set is stable; "gnc-tls": ``fit_pose(...,
         robust="gnc-tls")`` from the RANSAC motion), see
@@ -101,7 +101,7 @@ class OdometryConfig:
     flag_probability: float = 0.999
     trend_degree: int = 2
     inlier_probability: float = 0.99
-    ransac_iterations: int = 200
+    ransac_iterations: int = 2000
     min_inliers: int = 12
     robust: str = "ransac"
     seed: int = 0
@@ -162,7 +162,8 @@ class _Engine:
         sel = np.flatnonzero(ok)
         m = fe.triangulate_matches(self.rig, x_left[sel], x_r[sel], sigma=c.sigma,
                                    flag_probability=c.flag_probability, max_depth=c.max_depth,
-                                   trend_degree=c.trend_degree, fallback_sigma=self.last_sigma)
+                                   trend_degree=c.trend_degree, fallback_sigma=self.last_sigma,
+                                   second_order=False)
         if m.noise is not None:
             self.residuals.append(np.asarray(m.noise.chi2) * m.noise.sigma**2)
             self.last_sigma = m.noise.sigma
@@ -179,7 +180,7 @@ class _Engine:
 
     def new_ref(self, index, left, right):
         x = self.detect(left, np.empty((0, 2)))
-        m, _ = self.stereo(left, right, x) if len(x) else (fe.triangulate_matches(self.rig, x, x), None)
+        m, _ = self.stereo(left, right, x) if len(x) else (fe.triangulate_matches(self.rig, x, x, second_order=False), None)
         ids = np.arange(self.next_id, self.next_id + len(m))
         self.next_id += len(m)
         return _Ref(index, left, m.x_left, ids, m.points, m.covariances, m.sigma), m.sigma

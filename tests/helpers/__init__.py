@@ -16,7 +16,12 @@ not a tautology.
 - :mod:`.similarity`: similarity data (``make_similarity``, a geodetic
   network) and the similarity ML reference;
 - :mod:`.scene`: the factor tests' stereo-like ``Scene`` and outliers;
-- :mod:`.kitti`: the optional real KITTI snippets (``kitti_sequence``).
+- :mod:`.kitti`: the optional real KITTI snippets (``kitti_sequence``);
+- :mod:`.robust_campaign`: KITTI-like frame pairs with the outliers
+  front-ends make (``frame_pair``, ``OUTLIER_KINDS``) and the pose distance
+  to a reference fit (``pose_distance2``). It uses the package's stereo
+  triangulation for the points' covariances (an input of the fits under
+  test, not a result compared with them).
 """
 
 from .hard_problems import (
@@ -39,6 +44,7 @@ from .hard_problems import (
     summed_covariance,
 )
 from .kitti import KITTI_DIR_VARIABLE, KITTI_HOWTO, kitti_sequence
+from .robust_campaign import OUTLIER_KINDS, frame_pair, pose_distance2
 from .problems import angle_between, make_problem, ml_reference, random_rotation, ray_covariances, rotation_about, sample
 from .scene import DEPTH_RATIO, Scene, stereo_covariances, with_outliers
 from .similarity import geodetic_network, make_similarity, random_covariances, similarity_reference
@@ -46,6 +52,7 @@ from .similarity import geodetic_network, make_similarity, random_covariances, s
 __all__ = [
     "DEPTH_RATIO",
     "EPS",
+    "OUTLIER_KINDS",
     "KITTI_DIR_VARIABLE",
     "KITTI_HOWTO",
     "Scene",
@@ -54,6 +61,7 @@ __all__ = [
     "cost_roundoff",
     "cost_terms_independent",
     "fisher_independent",
+    "frame_pair",
     "full_covs",
     "geodetic_network",
     "kitti_sequence",
@@ -64,6 +72,7 @@ __all__ = [
     "ml_points",
     "ml_points_pose",
     "ml_reference",
+    "pose_distance2",
     "random_covariances",
     "random_rotation",
     "random_spd",
