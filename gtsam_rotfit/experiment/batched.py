@@ -1,9 +1,11 @@
 """The experiment's built-in numpy estimators on all trials of a block at once.
 
 SVD, renormalization and FNS take the block's n trials as one stack (n, N, 3)
-(:mod:`gtsam_rotfit.estimators.batch`), whose row t is the single call on
-trial t to round-off; the other estimators (the GTSAM factor, peers, yours)
-run trial by trial in the runner.
+(:mod:`gtsam_rotfit.estimators.batch`), and so does the GTSAM factor, started
+from the SVD estimates (:mod:`gtsam_rotfit.factors.fit_batch`: one LM run on
+the graph of all n trials), whose row t is the single call on trial t to
+round-off; the other estimators (peers, yours) run trial by trial in the
+runner.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 __all__ = ["BATCHED", "BlockOutcome", "run_batched"]
 
 #: The built-in methods that run batched.
-BATCHED = ("svd", "renormalization", "fns")
+BATCHED = ("svd", "renormalization", "fns", "gtsam-lm")
 
 
 @dataclass(frozen=True)
@@ -35,10 +37,11 @@ class BlockOutcome:
     message: str | None
 
 
-def run_batched(spec: str, d, start: int) -> BlockOutcome:
+def run_batched(spec: str, d, start: int, initial=None) -> BlockOutcome:
     """The built-in method ``spec`` (one of :data:`BATCHED`) on all trials of
     the draw ``d`` (r, r_prime (n, N, 3), cov, cov_prime (n, N, 3, 3));
-    ``start``: the first trial's index, for the failure message. Bad input
+    ``start``: the first trial's index, for the failure message; ``initial``:
+    the starts (n, 3, 3) of the GTSAM factor (its ``initial``). Bad input
     in a trial (a ValueError naming it) fails that trial; the others are
     solved by the batched call again without it."""
     from .config import estimator
@@ -50,7 +53,8 @@ def run_batched(spec: str, d, start: int) -> BlockOutcome:
     message = None
     while True:
         try:
-            res = f(d.r[keep], d.r_prime[keep], d.cov[keep], d.cov_prime[keep])
+            extra = {} if initial is None else {"initial": initial[keep]}
+            res = f(d.r[keep], d.r_prime[keep], d.cov[keep], d.cov_prime[keep], **extra)
             break
         except ValueError as exc:
             text = str(exc)

@@ -138,9 +138,22 @@ def _run_block(source, estimators, sigma_index, sigma, blocks) -> _Block:
     with warnings.catch_warnings():
         # Non-convergence is recorded per trial in `converged`, not shouted per trial.
         warnings.simplefilter("ignore", ConvergenceWarning)
-        for k in batched:  # all trials of the block in one call (experiment.batched)
+        # all trials of the block in one call (experiment.batched); the GTSAM
+        # factor last, from the SVD estimates (its start, as in _one_trial)
+        batched.sort(key=lambda k: estimators[k].spec == "gtsam-lm")
+        lm_trials = np.zeros(n, dtype=bool)  # the trials the GTSAM factor ran on batched
+        for k in batched:
             t1 = time.perf_counter()
-            out = run_batched(estimators[k].spec, d, start)
+            initial = None
+            if estimators[k].spec == "gtsam-lm":
+                if svd_Rs is None:
+                    svd_Rs = np.asarray(run_batched("svd", d, start).R)
+                lm_trials = ~np.isnan(svd_Rs).any(axis=(1, 2))
+                if not lm_trials.all():  # a trial without its SVD start: the block's trials one at a time, below
+                    tm[k] += time.perf_counter() - t1
+                    continue
+                initial = svd_Rs
+            out = run_batched(estimators[k].spec, d, start, initial)
             ok = ~out.failed
             sq[ok, k] = [_quat_error_sq(out.q[t], q_bars[t]) for t in np.flatnonzero(ok)]
             chi2[ok, k], iters[ok, k], conv[ok, k] = out.chi2[ok], out.iterations[ok], out.converged[ok]
@@ -154,7 +167,7 @@ def _run_block(source, estimators, sigma_index, sigma, blocks) -> _Block:
             args = (d.r[t], d.r_prime[t], d.cov[t], d.cov_prime[t])
             svd_R = None if svd_Rs is None or np.isnan(svd_Rs[t]).any() else svd_Rs[t]
             for k, est in enumerate(estimators):
-                if k in batched:
+                if k in batched and (est.spec != "gtsam-lm" or lm_trials.all()):
                     continue
                 t1 = time.perf_counter()
                 try:

@@ -142,7 +142,10 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
     Parameters
     ----------
     r, r_prime : array-like, shape (N, 3)
-        Points before and after the rotation, r' = R r, N >= 3.
+        Points before and after the rotation, r' = R r, N >= 3. With a leading batch axis,
+        (B, N, 3) and covariances (B, N, 3, 3) or (3, 3): B problems at once
+        (:func:`~gtsam_rotfit.factors.fit_batch.fit_rotation_batch`; ``robust`` must be None),
+        returning a :class:`~gtsam_rotfit.core.batch_results.RotationBatch`.
     cov, cov_prime : array-like, shape (N, 3, 3) or (3, 3)
         Absolute covariances of r and r'.
     robust : None, 'ransac', 'gnc-tls', RansacParams, GncTlsParams or gtsam.noiseModel.mEstimator.Base
@@ -191,8 +194,19 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         not settle, or a robust kernel's kept pairs are inconsistent with
         the covariances.
     """
+    if np.ndim(r) == 3:  # B problems at once (factors.fit_batch)
+        from .fit_batch import fit_rotation_batch
+
+        if robust is not None:
+            raise ValueError(f"Expected robust=None for a stack of problems (the robust options run one problem at "
+                             f"a time: loop over them), got {robust!r}")
+        return fit_rotation_batch(r, r_prime, cov, cov_prime, params=params, initial=initial)
     data = validate_pairs(r, r_prime, cov, cov_prime)  # includes the collinearity check
-    lm = lm_params(params)
+    return fit_rotation_from_data(data, lm_params(params), robust, initial, rng)
+
+
+def fit_rotation_from_data(data: PairData, lm, robust=None, initial=None, rng=None) -> RotationEstimate:
+    """:func:`fit_rotation` on validated pairs ``data`` with LM settings ``lm``."""
     robust_mode(robust)  # fail fast on a bad argument
     if initial is None and consensus_mode(robust):
         R0 = np.eye(3)  # (not used: the consensus finds its own start)
