@@ -6,7 +6,8 @@ Reproduce (from the repository root, package importable):
     python benchmarks/bench_batch.py --batches 100 1000 --sizes 10 --loop 300
 
 For each (B, N) and estimator (fns, renormalization, svd_rotation,
-kcr_bound, pose_ml) it times one batched call on B problems (validation, start,
+kcr_bound, pose_ml, fit_rotation from its default FNS start and from the
+SVD estimates as the experiment starts it) it times one batched call on B problems (validation, start,
 iteration, checks and covariance included, as a user calls it) and a
 Python loop of single calls. The loop's cost per problem does not depend on
 B, so it is timed on the first min(B, --loop) problems and scaled to B
@@ -61,7 +62,8 @@ def main(argv=None):
     warnings.simplefilter("ignore", gr.ConvergenceWarning)
     rng = np.random.default_rng(args.seed)
     methods = [("fns", gr.fns), ("renormalization", gr.renormalization), ("svd_rotation", gr.svd_rotation),
-               ("kcr_bound", gr.kcr_bound), ("pose_ml", gr.pose_ml)]
+               ("kcr_bound", gr.kcr_bound), ("pose_ml", gr.pose_ml), ("fit_rotation", gr.fit_rotation),
+               ("fit_rotation svd0", gr.fit_rotation)]
     print(f"{'B':>6} {'N':>4} {'method':>16} {'batched ms':>11} {'us/problem':>11} {'loop us/problem':>16} "
           f"{'looped on':>9} {'ratio':>7}")
     verdicts = []
@@ -70,12 +72,14 @@ def main(argv=None):
         for B in args.batches:
             r, rp, V, Vp, R = (x[:B] for x in data)
             m = min(B, args.loop)
+            R0 = np.asarray(gr.svd_rotation(r, rp).R)  # the GTSAM column's starts in the experiment
             for name, f in methods:
                 extra = (R,) if name == "kcr_bound" else ()
-                tb = best_time(lambda: f(r, rp, V, Vp, *extra), args.repeats)
+                kw = {"initial": R0} if name == "fit_rotation svd0" else {}
+                tb = best_time(lambda: f(r, rp, V, Vp, *extra, **kw), args.repeats)
                 t0 = time.perf_counter()
                 for b in range(m):
-                    f(r[b], rp[b], V[b], Vp[b], *(x[b] for x in extra))
+                    f(r[b], rp[b], V[b], Vp[b], *(x[b] for x in extra), **{k: v[b] for k, v in kw.items()})
                 tl = (time.perf_counter() - t0) / m
                 ratio = tl / (tb / B)
                 print(f"{B:>6} {n:>4} {name:>16} {1e3 * tb:>11.1f} {1e6 * tb / B:>11.1f} {1e6 * tl:>16.1f} "

@@ -44,7 +44,7 @@ from ..core.results import KCRBound
 from ..core.validation import SINGULAR_RTOL, as_rotation_matrix
 from . import batch_kernels as bk
 
-__all__ = ["solve_batch", "svd_rotation_batch", "kcr_bound_batch"]
+__all__ = ["solve_batch", "solve_validated_batch", "svd_rotation_batch", "kcr_bound_batch"]
 
 # Pairs per chunk of problems: the chunk's ~40 (B, k, N) arrays stay within
 # a few tens of MB however large the batch.
@@ -72,8 +72,10 @@ def _starts(data: BatchData, initial) -> np.ndarray:
     return R0.copy()
 
 
-def _solve_batch(data: BatchData, degenerate: dict, initial, tol, max_iter, method: str, single) -> RotationBatch:
-    """The batched kernels on every problem, ``single(pairs, R0_or_None)`` on those they leave."""
+def solve_validated_batch(data: BatchData, degenerate: dict, initial, tol, max_iter, method: str, single) -> RotationBatch:
+    """:func:`solve_batch` on validated problems (``data``, ``degenerate`` from
+    :func:`~gtsam_rotfit.core.batch_validation.validate_batch`): the batched
+    kernels on every problem, ``single(pairs, R0_or_None)`` on those they leave."""
     B = data.b
     R = np.full((B, 3, 3), np.nan)
     C = np.full((B, 3, 3), np.nan)
@@ -147,7 +149,7 @@ def solve_batch(method: str, r, r_prime, cov, cov_prime, *, initial, tol: float,
     from R0 (None: its default start), for the problems the batched kernels
     leave. See the module docstring."""
     data, degenerate = validate_batch(r, r_prime, cov, cov_prime)
-    return _solve_batch(data, degenerate, initial, tol, max_iter, method, single)
+    return solve_validated_batch(data, degenerate, initial, tol, max_iter, method, single)
 
 
 def _costs(data: BatchData, R: np.ndarray) -> np.ndarray:

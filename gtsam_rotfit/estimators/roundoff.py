@@ -29,7 +29,7 @@ from ..core.validation import PairData
 from .cost import DENSE_INFO_RTOL, FACTOR_INFO_RTOL, far_from_origin
 
 __all__ = ["FLOOR_FACTOR", "STATIONARITY_TOL", "roundoff_floor",
-           "residual_roundoff_bound", "step_floor", "step_floor_from"]
+           "residual_roundoff_bound", "step_floor", "step_floor_from", "largest_eigenvalues"]
 
 # The floor is an RMS value; the step's round-off is a sum of many terms, so
 # nearly Gaussian: 10 RMS is never exceeded in practice (and covers the unit
@@ -160,7 +160,7 @@ def step_floor_from(data: PairData, R: np.ndarray, floor: float, pose: bool) -> 
     return max(FLOOR_FACTOR * floor, bound)
 
 
-def _lam_max(S: np.ndarray) -> np.ndarray:
+def largest_eigenvalues(S: np.ndarray) -> np.ndarray:
     """Largest eigenvalue of each symmetric 3x3 (6, N), closed form (the
     trigonometric solution of the characteristic cubic; accurate to ~1e-15
     relative for the largest eigenvalue, which is all the floor needs)."""
@@ -228,7 +228,7 @@ def _roundoff_floor(data, R, t, weights):
     t_size = 0.0 if t is None else float(np.linalg.norm(t))
     norm = lambda v: np.sqrt(np.einsum("in,in->n", v, v))  # noqa: E731
     p_size = norm(p)
-    c = eps * (norm(data.r) + norm(data.rp) + t_size + _lam_max(Sigma) * p_size)
+    c = eps * (norm(data.r) + norm(data.rp) + t_size + largest_eigenvalues(Sigma) * p_size)
     w = np.ones(data.n) if weights is None else np.asarray(weights, dtype=float)
     pose = t is not None
     # sum_a w_a^2 c_a^2 / 3 D_a^T Sigma_a^-2 D_a: the information with W^2 w^2 c^2 / 3 for W

@@ -33,6 +33,7 @@ import numpy as np
 from ..core import linalg as la
 from ..estimators import batch_kernels as bk
 from ..estimators.cost import DENSE_INFO_RTOL
+from ..estimators.roundoff import largest_eigenvalues
 from . import whitening
 from ._guard import _COMPRESS_CHOLESKY_RTOL
 from .rotation import RotationPairsModel
@@ -159,9 +160,7 @@ def roundoff_floor_batch(r, rp, V, Vp, R):
         p = la.matvec(W, e)
         p_size = np.sqrt(np.einsum("ibn,ibn->bn", p, p))
         norm = lambda v: np.sqrt(np.einsum("ibn,ibn->bn", v, v))  # noqa: E731
-        from ..estimators.roundoff import _lam_max
-
-        c = eps * (norm(r) + norm(rp) + _lam_max(Sigma) * p_size)
+        c = eps * (norm(r) + norm(rp) + largest_eigenvalues(Sigma) * p_size)
         Wf = W[la.FULL_INDEX]
         W2 = np.stack([np.einsum("kbn,kbn->bn", Wf[i], Wf[:, j]) for i, j in la.SYM_INDEX])
         W2 *= c * c / 3.0

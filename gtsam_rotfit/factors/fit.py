@@ -200,7 +200,8 @@ def fit_rotation(r, r_prime, cov, cov_prime, *, robust=None, params=None, initia
         if robust is not None:
             raise ValueError(f"Expected robust=None for a stack of problems (the robust options run one problem at "
                              f"a time: loop over them), got {robust!r}")
-        return fit_rotation_batch(r, r_prime, cov, cov_prime, params=params, initial=initial)
+        return fit_rotation_batch(r, r_prime, cov, cov_prime, params=params, initial=initial,
+                                  single_fit=lambda pairs, lm, R0: fit_rotation_from_data(pairs, lm, None, R0))
     data = validate_pairs(r, r_prime, cov, cov_prime)  # includes the collinearity check
     return fit_rotation_from_data(data, lm_params(params), robust, initial, rng)
 

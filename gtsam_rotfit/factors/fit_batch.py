@@ -23,7 +23,7 @@ The pipeline of the single fit (:mod:`.fit`), with the work shared:
    computes it) batched per problem in numpy, from the same rows.
 
 A problem that leaves this common case is solved by the single fit
-(:func:`.fit.fit_rotation_from_data`) with all its safeguards, so its row is
+(``fit_rotation_from_data`` of :mod:`.fit`) with all its safeguards, so its row is
 that call's result exactly: points far from the origin (the polish's trust
 region), a Cholesky that the single fit would replace by QR at the start, an
 LM run that raises or uses its whole budget, a floor the batched formula
@@ -58,13 +58,13 @@ def _starts(data, degenerate, initial):
     B = data.b
     single = np.zeros(B, dtype=bool)
     if initial is None:
-        from ..estimators.batch import _solve_batch
+        from ..estimators.batch import solve_validated_batch
         from ..estimators.fns import fns_from_data
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)  # a start only; LM decides
             # (fns_from_data's defaults, as the single fit's start)
-            res = _solve_batch(data, degenerate, None, 1e-10, 100, "fns", lambda pairs, R0: fns_from_data(pairs))
+            res = solve_validated_batch(data, degenerate, None, 1e-10, 100, "fns", lambda pairs, R0: fns_from_data(pairs))
         single |= res.failed
         R0 = np.where(single[:, None, None], np.eye(3), res.R)
         return R0, single
@@ -216,7 +216,7 @@ def _finish(data, st, idx, single):
     return C, s, J, ok
 
 
-def fit_rotation_batch(r, r_prime, cov, cov_prime, *, params=None, initial=None) -> RotationBatch:
+def fit_rotation_batch(r, r_prime, cov, cov_prime, *, single_fit, params=None, initial=None) -> RotationBatch:
     """:func:`~gtsam_rotfit.fit_rotation` (``robust=None``) on B problems at once.
 
     Parameters
@@ -229,6 +229,9 @@ def fit_rotation_batch(r, r_prime, cov, cov_prime, *, params=None, initial=None)
         LM's settings for the joint graph; default :func:`~gtsam_rotfit.factors.lm.default_lm_params`.
     initial : array-like, shape (B, 3, 3), optional
         Starts of LM (rotation matrices). Default: the FNS estimates, which LM then only verifies.
+    single_fit : callable
+        ``single_fit(pairs, lm, R0_or_None)``: the single fit on validated pairs
+        (:func:`.fit.fit_rotation_from_data`), for the problems that leave the common case.
 
     Returns
     -------
@@ -248,8 +251,6 @@ def fit_rotation_batch(r, r_prime, cov, cov_prime, *, params=None, initial=None)
     ConvergenceWarning
         Once for the batch if some problem did not converge (see ``converged`` and ``message``).
     """
-    from .fit import fit_rotation_from_data
-
     data, degenerate = validate_batch(r, r_prime, cov, cov_prime)
     lm = lm_params(params)
     B = data.b
@@ -305,7 +306,7 @@ def fit_rotation_batch(r, r_prime, cov, cov_prime, *, params=None, initial=None)
         warnings.simplefilter("ignore", ConvergenceWarning)  # one warning for the batch, below
         for b in np.flatnonzero(single & ~failed):
             try:
-                est = fit_rotation_from_data(shared.problems[b], lm, None, None if initial is None else R0[b])
+                est = single_fit(shared.problems[b], lm, None if initial is None else R0[b])
             except (ValueError, DegenerateGeometryError) as exc:
                 failed[b], messages[b] = True, f"{type(exc).__name__}: {exc}"
                 continue

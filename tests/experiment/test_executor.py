@@ -1,6 +1,6 @@
 """The experiment's batched estimators and its work units on any executor:
-the batched SVD / renormalization / FNS columns equal the per-trial calls to
-round-off; the results do not depend on the executor (a thread pool, a Dask
+the batched SVD / renormalization / FNS / GTSAM columns equal the
+per-trial calls to round-off; the results do not depend on the executor (a thread pool, a Dask
 LocalCluster of 2 workers: the same results.json); a failed unit is
 reported and the others kept."""
 
@@ -35,6 +35,26 @@ def test_batched_columns_equal_per_trial_calls():
         np.testing.assert_allclose(res.chi2[..., k], res.chi2[..., k + 3], rtol=1e-12, atol=0)
         np.testing.assert_array_equal(res.iterations[..., k], res.iterations[..., k + 3])
         np.testing.assert_array_equal(res.trial_converged[..., k], res.trial_converged[..., k + 3])
+
+
+def test_batched_gtsam_column_equals_per_trial_fits(monkeypatch):
+    """The GTSAM column batched per work unit (one LM run on the graph of
+    the unit's trials) against the runner's trial-by-trial fits (BATCHED
+    without it), both from the same SVD starts: the rotations agree to
+    round-off (both at the Gauss-Newton fixed point to its floor, as the
+    rows of fit_rotation on a stack; sq_error ~1e-6 to a relative 1e-9),
+    2J and convergence exactly as far as round-off goes, the table the
+    same; the iteration counts are the joint run's and may differ."""
+    cfg = ExperimentConfig(trials=12, sigmas=(0.5, 2.0), block=6)
+    batched = run_experiment(cfg)
+    monkeypatch.setattr(runner, "BATCHED", ("svd", "renormalization", "fns"))
+    single = run_experiment(cfg)
+    k = list(cfg.methods).index("gtsam-lm")
+    np.testing.assert_allclose(batched.sq_error[..., k], single.sq_error[..., k], rtol=1e-9, atol=0)
+    np.testing.assert_allclose(batched.chi2[..., k], single.chi2[..., k], rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(batched.trial_converged, single.trial_converged)
+    np.testing.assert_array_equal(batched.sq_error[..., :k], single.sq_error[..., :k])
+    assert batched.markdown_table() == single.markdown_table()
 
 
 def _doc(res, tmp_path, name):
