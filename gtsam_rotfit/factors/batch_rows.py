@@ -15,8 +15,9 @@ factor would.
 
 :class:`SharedRowsFactor` is one problem's set factor in a graph of B
 ``gtsam.Rot3`` keys: the first factor GTSAM evaluates at a new Values
-computes the rows of all B problems there (reading all B rotations) and
-caches them; the others read their slice after checking that their own
+computes the rows of all B problems there, with their Jacobians also for
+an error (LM linearizes next where it accepts a candidate), reading all B
+rotations, and caches them; the others read their slice after checking that their own
 rotation equals the cached one bit for bit (else they compute again). A
 factor's rows depend on its own rotation only, so the check is exact. The
 graph stays block-diagonal: one 3x3 block per problem.
@@ -55,7 +56,9 @@ class BatchRows:
         self._arrays = [[np.require(x, np.float64, ("C", "A")) for x in (d.r, d.rp, d.V, d.Vp)]
                         for d in self.problems]
         self._models = {}
-        self.cache = None  # (rotations (B, 3, 3), rows (B, 4), A (B, 4, 3) or None, error rows (B, 4))
+        # (rotations' bytes per problem, rows (B, 4), A^T (B, 3, 4) or None, error rows (B, 4)):
+        # A^T in C order, so that A^T[b].T is the Fortran-ordered Jacobian GTSAM copies as it is
+        self.cache = None
 
     def _model(self, b: int) -> RotationPairsModel:
         if b not in self._models:
@@ -119,7 +122,8 @@ class BatchRows:
         problem b) and cache the result."""
         R = np.stack([values.atRot3(k).matrix() for k in keys])
         rows, A, err, _ = self.rows(R, jacobian)
-        self.cache = (R, rows, A, err)
+        At = None if A is None else np.ascontiguousarray(A.transpose(0, 2, 1))
+        self.cache = ([x.tobytes() for x in R], rows, At, err)
         return self.cache
 
 
@@ -134,10 +138,11 @@ class SharedRowsFactor(gtsam.CustomFactor):
         def error_func(this, values, H):
             R = values.atRot3(key).matrix()
             c = shared.cache
-            if c is None or (H is not None and c[2] is None) or not np.array_equal(c[0][b], R):
-                c = shared.at(values, keys, H is not None)
+            if c is None or c[0][b] != R.tobytes():
+                # with the Jacobians also for an error: LM linearizes next where it accepts a candidate
+                c = shared.at(values, keys, True)
             if H is not None:
-                H[0] = np.asfortranarray(c[2][b])
+                H[0] = c[2][b].T
                 return c[1][b]
             return c[3][b]
 

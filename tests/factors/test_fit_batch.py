@@ -164,11 +164,11 @@ def test_shared_factor_cache_recomputes_where_its_key_moved():
                 assert np.allclose(bf, bg, rtol=0, atol=64 * 9 * EPS * np.abs(bg).max())
     # factor 0 evaluated at v2 after factor 1 cached v1: its rotation is the same, its slice is read
     factors[1].error(v1)
-    cached = shared.cache[0].copy()
+    cached = shared.cache
     factors[0].error(v2)
-    assert np.array_equal(shared.cache[0], cached)
+    assert shared.cache is cached
     factors[1].error(v2)  # key 1 moved: recomputed at v2
-    assert np.array_equal(shared.cache[0][1], moved[1])
+    assert shared.cache is not cached and shared.cache[0][1] == moved[1].tobytes()
 
 
 def test_batched_roundoff_floor_equals_the_single_one():
