@@ -11,7 +11,7 @@ The pipeline of the single fit (:mod:`.fit`), with the work shared:
 3. from the FNS optimum (no ``initial``) LM only verifies: one batched
    evaluation of every problem's set factor there, and the problems whose
    Gauss-Newton step is below the tolerance are done with 0 iterations;
-4. the others in one graph: problem b's set factor (compressed rows) on key
+4. the others in graphs of up to 256 problems: problem b's set factor (compressed rows) on key
    b, all factors sharing one evaluator (:class:`.batch_rows.SharedRowsFactor`),
    and GTSAM's Levenberg-Marquardt on it. The graph is block-diagonal, so
    its steps are each problem's own; LM's damping and stopping rule are the
@@ -51,6 +51,12 @@ from .batch_rows import BatchRows, SharedRowsFactor, roundoff_floor_batch
 from .lm import POLISH_TOL, STATIONARITY_TOL, _HESSIAN_RTOL, _MAX_POLISH, lm_params
 
 __all__ = ["fit_rotation_batch"]
+
+# Problems per joint graph: LM's cost per problem grows again in larger
+# graphs (GTSAM's own work on the graph), and one damping for fewer
+# problems lets each converge at its own pace; benchmarks/bench_batch.py
+# ("fit_rotation svd0") times it.
+_GRAPH_PROBLEMS = 256
 
 
 def _starts(data, degenerate, initial):
@@ -281,7 +287,8 @@ def fit_rotation_batch(r, r_prime, cov, cov_prime, *, single_fit, params=None, i
         single[run[own]] = True
         run = run[~own]
     if run.size:
-        _lm(shared, st, run, lm, single)
+        for part in np.array_split(run, -(-run.size // _GRAPH_PROBLEMS)):
+            _lm(shared, st, part, lm, single)
         run = run[~single[run]]
         _polish(shared, data, st, run, single)
     done = np.flatnonzero(~single & ~failed)
