@@ -442,6 +442,10 @@ class Arena:
         self._busy = False
         self._lock = threading.Lock()
 
+    def __reduce__(self):
+        # scratch, not state: a pickled arena is a new empty one
+        return Arena, ()
+
     @contextlib.contextmanager
     def lease(self):
         """This arena for one evaluation, or FRESH while it is leased."""

@@ -31,6 +31,7 @@ import numpy as np
 
 from ..core import linalg as la
 from ..core.validation import PairData, validate_pairs
+from . import pickling
 
 _KEY_MAX = 2**64
 
@@ -133,7 +134,8 @@ def unit_or_robust_noise(dim: int, loss, owner: str):
                 f"(its residual is already whitened), got dimension {loss.dim()} around "
                 f"{type(loss.noise()).__name__}"
             )
-        return loss
+        # a copy: every factor has its own noise-model object (pickling finds the factor by it)
+        return gtsam.noiseModel.Robust.Create(loss.robust(), loss.noise())
     raise TypeError(
         "Expected `loss` to be None, a gtsam.noiseModel.mEstimator kernel (e.g. "
         f"gtsam.noiseModel.mEstimator.Cauchy.Create(1.0)) or a gtsam.noiseModel.Robust, got {type(loss).__name__}"
@@ -344,6 +346,14 @@ class GuardedFactor(gtsam.CustomFactor):
         super().__init__(noise_model, keys, error_func)
         self._model = model
         self._owner = owner
+        # what pickling needs to build the factor again (pickling.py; the
+        # graph's reducer finds it through the noise model)
+        pickling.register(self, error_func, (keys, dims, tuple(fetchers), model, noise_model, owner))
+
+    _guarded_init = __init__  # for pickling.rebuild_factor (the subclasses' __init__ take other arguments)
+
+    def __reduce__(self):
+        return pickling.rebuild_factor, pickling.recipe_of(self)
 
 
 class SetFactorMixin:

@@ -42,7 +42,7 @@ import numpy as np
 
 from ..core import linalg as la
 from ._guard import (
-    GuardedFactor, SetFactorMixin, check_key, check_weights, flatten, pair_inputs, pose3_at, set_inputs, set_rows,
+    GuardedFactor, SetFactorMixin, check_key, check_weights, compress, flatten, pair_inputs, pose3_at, set_inputs, set_rows,
     unit_or_robust_noise,
 )
 from ..core.validation import PairData
@@ -65,6 +65,9 @@ def _as_pose(T):
     if a.shape != (4, 4):
         raise ValueError(f"Expected a gtsam.Pose3 or a 4x4 matrix, got shape {a.shape}")
     return as_rotation_matrix(a[:3, :3]), a[:3, 3].copy()
+
+
+_BETWEEN_ORDER = np.r_[0:3, 6:9, 3:6, 9:12]  # (omega_i, omega_j, v_i, v_j) -> (omega_i, v_i, omega_j, v_j)
 
 
 class PosePairsModel:
@@ -104,23 +107,26 @@ class PosePairsModel:
 class BetweenPairsModel:
     """N landmarks seen from two poses: T_i r_i,a = T_j r_j,a."""
 
-    def __init__(self, data: PairData, sqrt_w):
+    def __init__(self, data: PairData, sqrt_w, compressed: bool = False):
         # data.r, data.V: observations in frame i; data.rp, data.Vp: frame j
         self.data = data
         self.sqrt_w = sqrt_w
-        self.dim = 3 * data.n
+        self.compressed = compressed
+        self.dim = 13 if compressed else 3 * data.n
 
-    def whitened(self, Ri, ti, Rj, tj, jacobian):
+    def whitened(self, Ri, ti, Rj, tj, jacobian, sl: slice = slice(None), offset: int = 0):
+        """z (3, B) and dz/dx (12, 3, B) in the order (omega_i, v_i, omega_j,
+        v_j) of the pairs ``sl`` (all by default)."""
         d = self.data
-        si = la.apply(Ri, d.r)
-        sj = la.apply(Rj, d.rp)
-        Ui = la.apply(la.congruence_matrix(Ri), d.V)
-        Uj = la.apply(la.congruence_matrix(Rj), d.Vp)
+        si = la.apply(Ri, d.r[:, sl])
+        sj = la.apply(Rj, d.rp[:, sl])
+        Ui = la.apply(la.congruence_matrix(Ri), d.V[:, sl])
+        Uj = la.apply(la.congruence_matrix(Rj), d.Vp[:, sl])
         Sigma = Ui + Uj
         e = (si + ti[:, None]) - (sj + tj[:, None])
         if not jacobian:
-            return whiten(e, Sigma, None, None), None
-        n = d.n
+            return whiten(e, Sigma, None, None, offset)
+        n = si.shape[1]
         # rotation coordinates first (they move Sigma): (omega_i, omega_j, v_i, v_j)
         e_D_x = np.empty((12, 3, n))
         for k in range(3):
@@ -129,20 +135,21 @@ class BetweenPairsModel:
             e_D_x[6 + k] = Ri[:, k : k + 1]
             e_D_x[9 + k] = -Rj[:, k : k + 1]
         Sigma_D_x = np.concatenate([commutator_right(Ui, Ri), commutator_right(Uj, Rj)])
-        z, z_D_x = whiten(e, Sigma, e_D_x, Sigma_D_x)
-        order = np.r_[0:3, 6:9, 3:6, 9:12]  # -> (omega_i, v_i, omega_j, v_j)
-        return (z, z_D_x), order
+        z, z_D_x = whiten(e, Sigma, e_D_x, Sigma_D_x, offset)
+        return z, z_D_x[_BETWEEN_ORDER]
 
     def evaluate(self, states, jacobian):
         (Ri, ti), (Rj, tj) = states
-        (z, z_D_x), order = self.whitened(Ri, ti, Rj, tj, jacobian)
-        if not jacobian:
-            return flatten(z, None, self.sqrt_w)[0], None
-        zv, H = flatten(z, z_D_x[order], self.sqrt_w)
-        return zv, [H[:, :6], H[:, 6:]]
+        if self.compressed:
+            zv, H = compress(lambda sl, jac, o: self.whitened(Ri, ti, Rj, tj, jac, sl, o), self.data.n, self.sqrt_w,
+                             12, jacobian)
+        else:
+            z, z_D_x = self.whitened(Ri, ti, Rj, tj, jacobian)
+            zv, H = flatten(z, z_D_x, self.sqrt_w)
+        return zv, ([H[:, :6], H[:, 6:]] if jacobian else None)
 
     def pair_errors(self, Ri, ti, Rj, tj):
-        (z, _), _ = self.whitened(Ri, ti, Rj, tj, False)
+        z, _ = self.whitened(Ri, ti, Rj, tj, False)
         return 0.5 * np.einsum("in,in->n", z, z)
 
 
@@ -177,9 +184,6 @@ class PosePairModel:
     def pair_errors(self, R, t):
         z, _ = self.whitened(R, t, False)
         return np.array([0.5 * float(z @ z)])
-
-
-_BETWEEN_ORDER = np.r_[0:3, 6:9, 3:6, 9:12]  # (omega_i, omega_j, v_i, v_j) -> (omega_i, v_i, omega_j, v_j)
 
 
 class BetweenPairModel:
@@ -323,17 +327,22 @@ class PointSetBetweenFactor(SetFactorMixin, GuardedFactor):
         Their absolute covariances, each in its own frame.
     weights : array-like, shape (N,), optional
         Non-negative per-pair weights.
+    compressed : bool, optional
+        Return the residual in compressed form, 13 rows instead of 3N: the
+        same error, gradient, Gauss-Newton and LM steps and marginals (as
+        :class:`PosePointSetFactor`'s). Prefer it in a SLAM graph. Default
+        False.
     """
 
-    def __init__(self, key_i, key_j, r_i, r_j, cov_i, cov_j, *, weights=None):
+    def __init__(self, key_i, key_j, r_i, r_j, cov_i, cov_j, *, weights=None, compressed: bool = False):
         key_i, key_j = check_key(key_i, "key_i"), check_key(key_j, "key_j")
         if key_i == key_j:
             raise ValueError(f"Expected two different keys, got {key_i} twice")
         data = _between_inputs(r_i, r_j, cov_i, cov_j, single=False)
-        self._init(key_i, key_j, data, check_weights(weights, data.n))
+        self._init(key_i, key_j, data, check_weights(weights, data.n), compressed=bool(compressed))
 
-    def _init(self, key_i, key_j, data, sqrt_w):
-        model = BetweenPairsModel(data, sqrt_w)
+    def _init(self, key_i, key_j, data, sqrt_w, compressed: bool = False):
+        model = BetweenPairsModel(data, sqrt_w, compressed)
         super().__init__([key_i, key_j], [6, 6], [pose3_at, pose3_at], model,
                          unit_or_robust_noise(model.dim, None, "PointSetBetweenFactor"), "PointSetBetweenFactor")
         self._keys = (key_i, key_j)
