@@ -33,7 +33,7 @@ PUBLIC = {
         "svd_rotation", "renormalization", "fns", "pose_ml", "kcr_bound", "KCRBound", "RotationEstimate", "RotfitError",
         "DegenerateGeometryError", "ConvergenceWarning", "stereo", "PointPairFactor", "PointSetFactor",
         "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor",
-        "fit_rotation", "fit_pose", "PoseEstimate", "GncTlsParams",
+        "PointTrackFactor", "fit_rotation", "fit_pose", "PoseEstimate", "GncTlsParams",
         # similarity (issue 13)
         "umeyama_similarity", "similarity_ml", "similarity_kcr_bound", "SimilarityBound", "SimilarityEstimate",
         "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
@@ -55,7 +55,7 @@ PUBLIC = {
     "gtsam_rotfit.testing": ["Efficiency", "efficiency", "assert_efficient", "SCENES", "get_scene"],
     "gtsam_rotfit.factors": [
         "PointPairFactor", "PointSetFactor", "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor",
-        "PointSetBetweenFactor", "fit_rotation", "fit_pose", "GncTlsParams",
+        "PointSetBetweenFactor", "PointTrackFactor", "fit_rotation", "fit_pose", "GncTlsParams",
         # similarity (issue 13)
         "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
         "SimilarityPointPairBetweenFactor", "fit_similarity",

@@ -65,6 +65,7 @@ def all_factors(rng):
         gr.SimilarityPointSetFactor(S[0], r, rp, V, Vp),
         gr.SimilarityPointPairBetweenFactor(S[0], S[1], r[0], rp[0], V[0], Vp[0]),
         gr.SimilarityPointSetBetweenFactor(S[0], S[1], r, rp, V, Vp),
+        _track(rng),
     ]
 
 
@@ -87,7 +88,7 @@ def assert_same_linearization(a, b, values):
     assert np.array_equal(Aa, Ab) and np.array_equal(ba, bb)
 
 
-@pytest.mark.parametrize("index", range(15))
+@pytest.mark.parametrize("index", range(16))
 def test_factor_round_trip_is_bitwise(index):
     rng = np.random.default_rng(index)
     f = all_factors(rng)[index]
@@ -176,7 +177,7 @@ def test_registry_forgets_dead_factors():
         g.add(f)
     del f
     gc.collect()
-    assert len(pickling._LIVE) == before + 15  # held by the graph
+    assert len(pickling._LIVE) == before + 16  # held by the graph
     del g
     gc.collect()
     assert len(pickling._LIVE) == before

@@ -15,6 +15,10 @@
                             :class:`SimilarityPointSetBetweenFactor` (and
                             one-pair versions) on Similarity3 keys,
                             :func:`fit_similarity`
+:mod:`.track`                :class:`PointTrackFactor`: landmarks seen from
+                            many Pose3 keys, eliminated (exact 3-D ML)
+:mod:`.pickling`            pickling of the factors and of the graphs and
+                            Values holding them
 :mod:`.whitening`           whitened residuals and their exact Jacobians
 ``_guard``                  the guarded bridge to ``gtsam.CustomFactor``
 ==========================  ==================================================
@@ -24,6 +28,7 @@ from .fit import fit_pose, fit_rotation
 from .pose import PointPairBetweenFactor, PointSetBetweenFactor, PosePointPairFactor, PosePointSetFactor
 from .robust import GncTlsParams
 from .rotation import PointPairFactor, PointSetFactor
+from .track import PointTrackFactor
 from .similarity import (
     SimilarityPointPairBetweenFactor,
     SimilarityPointPairFactor,
@@ -39,6 +44,7 @@ __all__ = [
     "PosePointSetFactor",
     "PointPairBetweenFactor",
     "PointSetBetweenFactor",
+    "PointTrackFactor",
     "fit_rotation",
     "fit_pose",
     "GncTlsParams",

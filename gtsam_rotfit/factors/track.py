@@ -1,0 +1,329 @@
+r"""One GTSAM factor for many landmarks, each seen from several poses, with
+every landmark eliminated: the exact 3-D ML cost of the poses alone.
+
+Symbols (GTSAM conventions; ``docs/derivations.md``, "landmark tracks"):
+
+============  ==============================================================
+T_k           camera-to-world Pose3 of key k, T_k = (R_k, t_k); tangent
+              (omega, v), T -> T Exp(xi)
+p_m, C_m      observation m: landmark l = landmark[m] at p_m in the frame
+              of key k = frame[m], covariance C_m = L_m L_m^T (camera frame)
+y_m           R_k p_m + t_k, the observation in the world
+Lambda_m      (R_k C_m R_k^T)^-1 = R_k C_m^-1 R_k^T, its world information
+A_l, X_l      sum_m Lambda_m, and the landmark at its information-weighted
+              mean X_l = A_l^-1 sum_m Lambda_m y_m (over l's observations)
+u_m           T_k^-1 X_l = R_k^T (X_l - t_k)
+z_m           L_m^-1 (u_m - p_m), so |z_m|^2 = (y_m - X_l)^T Lambda_m (y_m - X_l)
+============  ==============================================================
+
+The error is :math:`\frac12 \sum_m |z_m|^2` at the X_l above: the minimum
+over the landmarks of the 3-D ML cost of a graph with the landmarks as
+``Point3`` variables and one factor z_m per observation (variable
+projection). The world covariance R_k C_m R_k^T rotates with the pose; in the
+camera-frame form z_m the weight is constant and the rotation enters through
+u_m and through J_X = L_m^-1 R_k^T, the residual's derivative in X_l.
+
+Per observation, in the tangent of key k (eq. numbers of the derivation):
+
+* J_x = L^-1 [[u]x, -I]               (dz/dxi at fixed X, eq. T1)
+* J_X = L^-1 R_k^T                     (dz/dX, eq. T2)
+* G   = J_X^T J_x = R_k C^-1 [[u]x, -I] (eq. T3)
+
+Two forms of the rows:
+
+``compressed`` (the default when it has fewer rows): the Gauss-Newton model
+of the landmark graph with the landmarks eliminated, i.e. its Schur
+complement H = sum_m J_x^T J_x - sum_l G_l^T A_l^-1 G_l (eq. T4), gradient
+g = sum_m J_x^T z (eq. T5) and error, as 6K + 1 rows [A; 0], [d; rho] with
+A^T A = H, A^T d = g, |d|^2 + rho^2 = |z|^2 (A from the eigendecomposition
+of H, whose gauge, the rigid motion of all poses and landmarks together, is
+a null space). Its marginals are the landmark graph's.
+
+full rows: the 3M residuals z_m(x, X(x)) with their exact derivative
+J_x + J_X dX/dx, dX_l/dx = -A_l^-1 sum_m (G_m + E_m), E_m = [-R_k [w_m]x, 0],
+w_m = C_m^-1 (u_m - p_m), the derivative of the weight (eq. T6). Its
+gradient is g; its J^T J exceeds H by a term of the order of the residuals
+(Golub and Pereyra's derivative against the Schur complement), so its
+marginals are larger by that much.
+
+References
+----------
+G. Golub, V. Pereyra, "Separable nonlinear least squares: the variable
+projection method and its applications", Inverse Problems 19 (2003) R1-R26.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..core.covariance_checks import as_covariances
+from ..core import linalg as la
+from ..estimators.cost import SingularCovarianceError
+from ._guard import GuardedFactor, check_key, pose3_at, unit_or_robust_noise
+
+__all__ = ["PointTrackFactor"]
+
+# Eigenvalues of H below this fraction of the largest are its gauge (the rigid
+# motion of everything: exactly 0, computed as ~eps |sum J_x^T J_x| after
+# the subtraction of eq. T4), and their rows are left zero.
+_GAUGE_RTOL = 1e-11
+# A_l and C_m count as singular when their condition number exceeds ~1e13
+# (relative_min_eigenvalue's bound), as the pair factors' covariances.
+_SINGULAR_RTOL = 1e-13
+
+
+def _skew_rows(u: np.ndarray) -> np.ndarray:
+    """[u]x for each row of u (M, 3) -> (M, 3, 3)."""
+    S = np.zeros(u.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -u[..., 2], u[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = u[..., 2], -u[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -u[..., 1], u[..., 0]
+    return S
+
+
+def _index_array(x, name: str, m: int | None, upper: int | None = None) -> np.ndarray:
+    a = np.asarray(x)
+    if a.ndim != 1 or (m is not None and a.shape[0] != m):
+        want = "(M,)" if m is None else f"({m},)"
+        raise ValueError(f"Expected `{name}` to have shape {want}, got {np.shape(x)}")
+    if a.size and not np.issubdtype(a.dtype, np.integer):
+        if not (np.issubdtype(a.dtype, np.floating) and np.isfinite(a).all() and (a == np.round(a)).all()):
+            raise ValueError(f"Expected `{name}` to hold integers, got dtype {a.dtype}")
+    a = a.astype(np.int64)
+    if a.size and a.min() < 0:
+        raise ValueError(f"Expected `{name}` >= 0, got {int(a.min())} at index {int(np.argmin(a))}")
+    if upper is not None and a.size and a.max() >= upper:
+        i = int(np.argmax(a >= upper))
+        raise ValueError(f"Expected `{name}` in [0, {upper}) (an index into `keys`), got {int(a[i])} at index {i}")
+    return a
+
+
+class TrackData:
+    """Validated observations, grouped: M observations of L landmarks by K
+    poses (landmark labels renumbered 0..L-1 in order of first appearance
+    of each label's sorted value)."""
+
+    def __init__(self, n_keys: int, frame, landmark, points, covariances):
+        pts = np.asarray(points, dtype=np.float64) if not isinstance(points, np.ndarray) else points.astype(np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"Expected `points` to have shape (M, 3), got {np.shape(points)}")
+        m = pts.shape[0]
+        if m == 0:
+            raise ValueError("Expected at least one observation, got 0")
+        if not np.isfinite(pts).all():
+            i = int(np.argmax(~np.isfinite(pts).all(axis=1)))
+            raise ValueError(f"Expected finite `points`, got {pts[i].tolist()} at index {i}")
+        self.frame = _index_array(frame, "frame", m, n_keys)
+        labels = _index_array(landmark, "landmark", m)
+        self.labels, self.landmark = np.unique(labels, return_inverse=True)
+        self.landmark = self.landmark.reshape(-1)
+        self.points = pts.copy()
+        V = as_covariances(covariances, "covariances", m)  # (6, M) or (6, 1) shared
+        rel = la.relative_min_eigenvalue(V)
+        if not (rel > _SINGULAR_RTOL).all():
+            i = int(np.argmax(~(rel > _SINGULAR_RTOL)))
+            raise ValueError(f"Expected positive definite `covariances`, got a singular one at index {i}")
+        C = np.broadcast_to(la.from_sym6(V), (m, 3, 3))
+        Lc = np.linalg.cholesky(C)
+        self.Li = np.linalg.inv(Lc)  # L_m^-1 (lower triangular)
+        self.Ci = np.swapaxes(self.Li, 1, 2) @ self.Li  # C_m^-1
+        self.n_keys, self.n, self.n_landmarks = n_keys, m, self.labels.size
+        ones = np.ones(m)
+        # group sums as sparse products: (K, M) and (L, M) indicators
+        self.by_frame = sp.csr_matrix((ones, (self.frame, np.arange(m))), shape=(n_keys, m))
+        self.by_landmark = sp.csr_matrix((ones, (self.landmark, np.arange(m))), shape=(self.n_landmarks, m))
+        self._pairs = None
+
+    def pairs(self):
+        """(a, b): every ordered pair of observations of one landmark (a
+        and b may be equal), for the full rows' dX/dx."""
+        if self._pairs is None:
+            order = np.argsort(self.landmark, kind="stable")
+            counts = np.bincount(self.landmark, minlength=self.n_landmarks)
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            n_of = counts[self.landmark[order]]  # the group size of each sorted observation
+            a = np.repeat(order, n_of)
+            first = np.repeat(starts[self.landmark[order]], n_of)
+            within = np.arange(a.size) - np.repeat(np.cumsum(n_of) - n_of, n_of)
+            self._pairs = (a, order[first + within])
+        return self._pairs
+
+
+class TrackModel:
+    """The residual model of :class:`PointTrackFactor` (see the module)."""
+
+    def __init__(self, data: TrackData, compressed: bool):
+        self.data = data
+        self.compressed = compressed
+        P = 6 * data.n_keys
+        self.dim = P + 1 if compressed else 3 * data.n
+
+    # ---------------------------------------------------------- the terms
+    def landmarks(self, Rs: np.ndarray, ts: np.ndarray):
+        """(Rf, tf, A, X): the poses per observation, A_l and X_l (eliminated)."""
+        d = self.data
+        Rf, tf = Rs[d.frame], ts[d.frame]
+        y = np.einsum("mij,mj->mi", Rf, d.points) + tf
+        Lam = Rf @ d.Ci @ np.swapaxes(Rf, 1, 2)  # world information, eq. (T0)
+        A = (d.by_landmark @ Lam.reshape(-1, 9)).reshape(-1, 3, 3)
+        b = d.by_landmark @ np.einsum("mij,mj->mi", Lam, y)
+        rel = la.relative_min_eigenvalue(la.to_sym6(A))
+        if not (rel > _SINGULAR_RTOL).all():
+            i = int(np.argmax(~(rel > _SINGULAR_RTOL)))
+            raise SingularCovarianceError(
+                f"Expected the summed information of every landmark to be positive definite, got a singular one "
+                f"for landmark {int(d.labels[i])}"
+            )
+        X = np.linalg.solve(A, b[..., None])[..., 0]  # information-weighted mean
+        return Rf, tf, A, X
+
+    def residuals(self, Rs, ts):
+        d = self.data
+        Rf, tf, A, X = self.landmarks(Rs, ts)
+        u = np.einsum("mji,mj->mi", Rf, X[d.landmark] - tf)  # T_k^-1 X_l
+        z = np.einsum("mij,mj->mi", d.Li, u - d.points)
+        return Rf, A, u, z
+
+    # ------------------------------------------------------------ the rows
+    def evaluate(self, states, jacobian):
+        Rs = np.array([s[0] for s in states])
+        ts = np.array([s[1] for s in states])
+        d = self.data
+        Rf, A, u, z = self.residuals(Rs, ts)
+        K, P = d.n_keys, 6 * d.n_keys
+        if self.compressed and not jacobian:
+            r = np.zeros(P + 1)
+            r[P] = np.sqrt(la.dot(z.ravel(), z.ravel()))
+            return r, None
+        if not jacobian:
+            return z.ravel(), None
+        Q = np.zeros((d.n, 3, 6))  # du/dxi = [[u]x, -I], eq. (T1)
+        Q[:, :, :3] = _skew_rows(u)
+        Q[:, :, 3:] = -np.eye(3)
+        Jx = d.Li @ Q
+        G = Rf @ d.Ci @ Q  # J_X^T J_x, eq. (T3)
+        if self.compressed:
+            r, rows = self._compressed(z, Q, Jx, G, A)
+            return r, [rows[:, 6 * k : 6 * k + 6] for k in range(K)]
+        return self._full(Rf, A, u, z, Jx, G)
+
+    def normal_equations(self, z, Q, Jx, G, A):
+        """(|z|^2, H, g): the Schur complement of the landmarks, eq. (T4),
+        and the gradient, eq. (T5)."""
+        d = self.data
+        K = d.n_keys
+        Hd = (d.by_frame @ np.einsum("mai,mab,mbj->mij", Q, d.Ci, Q).reshape(-1, 36)).reshape(K, 6, 6)
+        g = (d.by_frame @ np.einsum("mai,ma->mi", Jx, z)).reshape(-1)
+        LA = np.linalg.cholesky(A)
+        F = np.linalg.solve(LA[d.landmark], G)  # L_A^-1 G_m (M, 3, 6)
+        rows = (3 * d.landmark[:, None, None] + np.arange(3)[None, :, None]) * np.ones((1, 1, 6), dtype=np.int64)
+        cols = (6 * d.frame[:, None, None] + np.arange(6)[None, None, :]) * np.ones((1, 3, 1), dtype=np.int64)
+        Fs = sp.csr_matrix((F.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * d.n_landmarks, 6 * K))
+        H = -(Fs.T @ Fs).toarray()
+        for k in range(K):  # K diagonal blocks (not a loop over observations)
+            H[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] += Hd[k]
+        return la.dot(z.ravel(), z.ravel()), 0.5 * (H + H.T), g
+
+    def _compressed(self, z, Q, Jx, G, A):
+        zz, H, g = self.normal_equations(z, Q, Jx, G, A)
+        P = H.shape[0]
+        w, V = np.linalg.eigh(H)
+        keep = w > _GAUGE_RTOL * max(w[-1], 0.0)
+        sw = np.sqrt(w[keep])
+        Arows = np.zeros((P + 1, P))
+        r = np.zeros(P + 1)
+        Arows[: sw.size] = sw[:, None] * V[:, keep].T
+        r[: sw.size] = (V[:, keep].T @ g) / sw
+        r[P] = np.sqrt(max(zz - float(r[:P] @ r[:P]), 0.0))
+        return r, Arows
+
+    def _full(self, Rf, A, u, z, Jx, G):
+        d = self.data
+        K, m = d.n_keys, d.n
+        w = np.einsum("mij,mj->mi", d.Ci, u - d.points)  # C^-1 (u - p) = L^-T z
+        E = np.zeros((m, 3, 6))
+        E[:, :, :3] = -Rf @ _skew_rows(w)  # the weight's derivative, eq. (T6)
+        N = np.linalg.solve(A[d.landmark], G + E)  # -dX/dx contributions, per observation
+        JX = d.Li @ np.swapaxes(Rf, 1, 2)
+        out = np.zeros((m * K, 3, 6))
+        np.add.at(out, np.arange(m) * K + d.frame, Jx)
+        a, b = d.pairs()
+        np.add.at(out, a * K + d.frame[b], -(JX[a] @ N[b]))
+        out = out.reshape(m, K, 3, 6)
+        return z.ravel(), [np.ascontiguousarray(out[:, k]).reshape(3 * m, 6) for k in range(K)]
+
+
+class PointTrackFactor(GuardedFactor):
+    r"""Landmarks seen from several ``gtsam.Pose3`` keys, every landmark
+    eliminated: the exact 3-D ML cost of the poses.
+
+    Observation m is landmark ``landmark[m]`` seen from the pose
+    ``keys[frame[m]]`` (camera-to-world) at ``points[m]`` in that camera's
+    frame, with covariance ``covariances[m]``. The error is
+
+    .. math:: \frac12 \sum_m (y_m - X_l)^T (R_k C_m R_k^T)^{-1} (y_m - X_l),
+              \qquad y_m = T_k p_m,
+
+    with each landmark X_l at its information-weighted mean in the world,
+    the minimum over X_l: the same error, optimum and pose marginals as a
+    graph with the landmarks as ``Point3`` variables and one 3-D factor per
+    observation (the :mod:`gtsam_rotfit.factors.track` module gives the
+    rows and Jacobians).
+
+    Parameters
+    ----------
+    keys : sequence of int, length K
+        Keys of the poses (distinct; integers or ``gtsam.Symbol``).
+    frame : array-like of int, shape (M,)
+        Index into ``keys`` of each observation's pose.
+    landmark : array-like of int, shape (M,)
+        Landmark label of each observation (any non-negative integers).
+    points : array-like, shape (M, 3)
+        The observations, each in its camera's frame.
+    covariances : array-like, shape (M, 3, 3) or (3, 3)
+        Their covariances (positive definite), in the camera frame.
+    compressed : bool, optional
+        6K + 1 rows holding the landmark graph's Gauss-Newton model (Schur
+        complement) instead of the 3M residuals with their exact derivative;
+        default: compressed when that has fewer rows (6K + 1 < 3M).
+    """
+
+    def __init__(self, keys, frame, landmark, points, covariances, *, compressed: bool | None = None):
+        keys = [check_key(k, f"keys[{i}]") for i, k in enumerate(keys)]
+        if not keys:
+            raise ValueError("Expected at least one key, got 0")
+        if len(set(keys)) != len(keys):
+            raise ValueError(f"Expected distinct `keys`, got {len(keys) - len(set(keys))} repeated")
+        data = TrackData(len(keys), frame, landmark, points, covariances)
+        if compressed is None:
+            compressed = 6 * len(keys) + 1 < 3 * data.n
+        model = TrackModel(data, bool(compressed))
+        super().__init__(keys, [6] * len(keys), [pose3_at] * len(keys), model,
+                         unit_or_robust_noise(model.dim, None, "PointTrackFactor"), "PointTrackFactor")
+        self._keys = tuple(keys)
+
+    @property
+    def n(self) -> int:
+        """Number of observations M."""
+        return self._model.data.n
+
+    @property
+    def n_landmarks(self) -> int:
+        return self._model.data.n_landmarks
+
+    def landmarks(self, values):
+        """The eliminated landmarks at the poses of ``values``: (labels (L,),
+        world points X (L, 3)), X_l the information-weighted mean."""
+        Rs, ts = self._poses(values)
+        return self._model.data.labels.copy(), self._model.landmarks(Rs, ts)[3]
+
+    def observation_errors(self, values) -> np.ndarray:
+        """|z_m|^2 / 2 per observation at the poses of ``values``, shape (M,)."""
+        Rs, ts = self._poses(values)
+        z = self._model.residuals(Rs, ts)[3]
+        return 0.5 * np.einsum("mi,mi->m", z, z)
+
+    def _poses(self, values):
+        st = [pose3_at(values, k, "PointTrackFactor") for k in self._keys]
+        return np.array([s[0] for s in st]), np.array([s[1] for s in st])
