@@ -281,3 +281,21 @@ def test_bad_values_are_reported():
     v.insert(X[1], gtsam.Rot3())
     with pytest.raises(TypeError, match="Pose3"):
         f.error(v)
+
+
+def test_dense_and_pair_sums_of_the_schur_complement_agree(monkeypatch):
+    """The landmarks' term of the Schur complement by dense BLAS (-F^T F) or
+    by the pairs' 6x6 blocks: the same H to round-off (1e-12 relative)."""
+    from gtsam_rotfit.factors import track
+
+    rng = np.random.default_rng(8)
+    poses, _, frame, landmark, pts, covs = _scene(rng, K=5, L=15)
+    v = _values(poses, rng)
+    out = []
+    for cost in (1e30, 0.0):  # dense always, pairs always
+        monkeypatch.setattr(track, "_PAIR_COST", cost)
+        f = gr.PointTrackFactor(X[:5], frame, landmark, pts, covs, compressed=True)
+        A, b = f.linearize(v).jacobian()
+        out.append((A.T @ A, A.T @ b))
+    np.testing.assert_allclose(out[1][0], out[0][0], rtol=0, atol=1e-12 * np.abs(out[0][0]).max())
+    np.testing.assert_allclose(out[1][1], out[0][1], rtol=0, atol=1e-12 * np.abs(out[0][1]).max())

@@ -5,6 +5,7 @@ exit statuses, bad input in one line)."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import warnings
 from types import SimpleNamespace
@@ -229,6 +230,18 @@ def test_cli_explicit_folders_and_options(rendered, tmp_path, capsys):
     P = read_kitti_poses(out / "trajectory_kitti.txt")
     # --window 0: the back-end is off, the estimate is the frame-to-frame chain
     np.testing.assert_allclose(P, read_kitti_poses(out / "frame_to_frame_kitti.txt"), atol=1e-12)
+
+
+def test_cli_isam2_backend_prints_its_per_frame_times(rendered, tmp_path, capsys):
+    seq, root = rendered
+    out = tmp_path / "out"
+    status, text, err = run(["odometry", str(root), "-o", str(out), "--backend", "isam2", "--no-plot",
+                             "--no-progress"], capsys)
+    assert status == 0, err
+    assert re.search(r"back-end \(isam2\): per frame median [0-9.]+ ms", text), text
+    P = read_kitti_poses(out / "trajectory_kitti.txt")
+    rpe = relative_pose_error(P, seq.poses)
+    assert rpe.translation_rms < 0.02 and rpe.rotation_rms_deg < 0.05  # as the window's, loosely
 
 
 def test_cli_lost_frame_exit_1(rendered, tmp_path, capsys):

@@ -309,7 +309,8 @@ def test_bad_input(sequence):
 def test_window_weights_give_the_eliminated_cost():
     """The 2/k weights of the pairwise factors reproduce the exact cost of a landmark
     seen k times with the landmark eliminated, (1/2) sum |y_m - mean|^2 / s^2, for
-    equal isotropic covariances s^2 I (backend module docstring)."""
+    equal isotropic covariances s^2 I (the pairwise terms the windowed back-end
+    used before its landmark-track factor; PointTrackFactor gives the same)."""
     import gtsam
 
     import gtsam_rotfit as gr
@@ -329,6 +330,13 @@ def test_window_weights_give_the_eliminated_cost():
             total += f.error(v)
     exact = 0.5 * np.sum((Y - Y.mean(axis=0)) ** 2) / s**2
     assert total == pytest.approx(exact, rel=1e-12)
+    keys = [gtsam.symbol("x", i) for i in range(k)]
+    track = gr.PointTrackFactor(keys, np.repeat(np.arange(k), n), np.tile(np.arange(n), k), Y.reshape(-1, 3),
+                                s**2 * np.eye(3))
+    v = gtsam.Values()
+    for key in keys:
+        v.insert(key, I)
+    assert track.error(v) == pytest.approx(exact, rel=1e-12)
 
 
 def test_sliding_window_holds_and_finalizes():

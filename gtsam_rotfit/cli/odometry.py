@@ -64,6 +64,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
     g = o.add_argument_group("engine (gtsam_rotfit.odometry.OdometryConfig)")
     g.add_argument("--window", type=_non_negative_int, default=None, metavar="K",
                    help="frames in the sliding-window back-end (0 or 1: frame-to-frame only; default 5)")
+    g.add_argument("--backend", choices=("window", "isam2"), default=None,
+                   help="back-end: the sliding window (default) or ISAM2 over all frames on landmark tracks")
     g.add_argument("--sigma", type=_positive_float, default=None, metavar="PX",
                    help="pixel noise of the features (default: estimated per frame from the stereo residuals)")
     g.add_argument("--max-features", type=_positive_int, default=None, metavar="N",
@@ -103,7 +105,7 @@ _positive_float = _number(float, None, "a positive finite number")
 # ------------------------------------------------------------------- run
 def _config(args):
     """The OdometryConfig of the command-line options (None: all defaults)."""
-    kw = {name: getattr(args, name) for name in ("window", "sigma", "max_features", "seed")
+    kw = {name: getattr(args, name) for name in ("window", "backend", "sigma", "max_features", "seed")
           if getattr(args, name, None) is not None}
     if not kw:
         return None
@@ -183,6 +185,12 @@ def run(args) -> int:
         json.dump(report, fh, indent=2)
     paths["metrics"] = out / "metrics.json"
     print(_text(report))
+    if result.backend_times:
+        import numpy as np
+
+        bt = 1e3 * np.asarray(result.backend_times)
+        print(f"back-end ({_config(args).backend if _config(args) else 'window'}): per frame median "
+              f"{np.median(bt):.1f} ms, 90% {np.percentile(bt, 90):.1f} ms, max {bt.max():.1f} ms over {bt.size} frames")
     if not args.no_plot:
         from importlib.util import find_spec
 

@@ -35,9 +35,9 @@ Two forms of the rows:
 of the landmark graph with the landmarks eliminated, i.e. its Schur
 complement H = sum_m J_x^T J_x - sum_l G_l^T A_l^-1 G_l (eq. T4), gradient
 g = sum_m J_x^T z (eq. T5) and error, as 6K + 1 rows [A; 0], [d; rho] with
-A^T A = H, A^T d = g, |d|^2 + rho^2 = |z|^2 (A from the eigendecomposition
-of H, whose gauge, the rigid motion of all poses and landmarks together, is
-a null space). Its marginals are the landmark graph's.
+A^T A = H, A^T d = g, |d|^2 + rho^2 = |z|^2 (A the
+(pivoted Cholesky factor of H, whose gauge, the rigid motion of all poses
+and landmarks together, is a null space). Its marginals are the landmark graph's.
 
 full rows: the 3M residuals z_m(x, X(x)) with their exact derivative
 J_x + J_X dX/dx, dX_l/dx = -A_l^-1 sum_m (G_m + E_m), E_m = [-R_k [w_m]x, 0],
@@ -56,6 +56,8 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.linalg import solve_triangular
+from scipy.linalg.lapack import dpstrf
 
 from ..core.covariance_checks import as_covariances
 from ..core import linalg as la
@@ -68,6 +70,11 @@ __all__ = ["PointTrackFactor"]
 # motion of everything: exactly 0, computed as ~eps |sum J_x^T J_x| after
 # the subtraction of eq. T4), and their rows are left zero.
 _GAUGE_RTOL = 1e-11
+# The landmarks' term of eq. (T4) as -F^T F with F (3L x 6K) dense (BLAS,
+# 3L (6K)^2 flops) while that costs less than this many flops per pair of
+# observations of one landmark (the pairs' 6x6 blocks in numpy: ~108 flops
+# each, at ~100x BLAS's cost per flop in small blocks, measured)
+_PAIR_COST = 10000
 # A_l and C_m count as singular when their condition number exceeds ~1e13
 # (relative_min_eigenvalue's bound), as the pair factors' covariances.
 _SINGULAR_RTOL = 1e-13
@@ -99,6 +106,18 @@ def _index_array(x, name: str, m: int | None, upper: int | None = None) -> np.nd
     return a
 
 
+def _lower_inverse(L: np.ndarray) -> np.ndarray:
+    """Inverses of lower-triangular 3x3 matrices (M, 3, 3), in closed form."""
+    a, b, c = L[:, 0, 0], L[:, 1, 1], L[:, 2, 2]
+    d, e, f = L[:, 1, 0], L[:, 2, 0], L[:, 2, 1]
+    out = np.zeros_like(L)
+    out[:, 0, 0], out[:, 1, 1], out[:, 2, 2] = 1.0 / a, 1.0 / b, 1.0 / c
+    out[:, 1, 0] = -d / (a * b)
+    out[:, 2, 1] = -f / (b * c)
+    out[:, 2, 0] = (d * f - b * e) / (a * b * c)
+    return out
+
+
 class TrackData:
     """Validated observations, grouped: M observations of L landmarks by K
     poses (landmark labels renumbered 0..L-1 in order of first appearance
@@ -125,14 +144,17 @@ class TrackData:
             i = int(np.argmax(~(rel > _SINGULAR_RTOL)))
             raise ValueError(f"Expected positive definite `covariances`, got a singular one at index {i}")
         C = np.broadcast_to(la.from_sym6(V), (m, 3, 3))
-        Lc = np.linalg.cholesky(C)
-        self.Li = np.linalg.inv(Lc)  # L_m^-1 (lower triangular)
+        self.Li = _lower_inverse(np.linalg.cholesky(C))  # L_m^-1
         self.Ci = np.swapaxes(self.Li, 1, 2) @ self.Li  # C_m^-1
         self.n_keys, self.n, self.n_landmarks = n_keys, m, self.labels.size
         ones = np.ones(m)
         # group sums as sparse products: (K, M) and (L, M) indicators
         self.by_frame = sp.csr_matrix((ones, (self.frame, np.arange(m))), shape=(n_keys, m))
         self.by_landmark = sp.csr_matrix((ones, (self.landmark, np.arange(m))), shape=(self.n_landmarks, m))
+        # at most one observation of a landmark per frame: the blocks of
+        # eq. (T4) are then filled by assignment (else summed)
+        cell = self.landmark * n_keys + self.frame
+        self.one_per_frame = np.unique(cell).size == m
         self._pairs = None
 
     def pairs(self):
@@ -213,14 +235,26 @@ class TrackModel:
         and the gradient, eq. (T5)."""
         d = self.data
         K = d.n_keys
-        Hd = (d.by_frame @ np.einsum("mai,mab,mbj->mij", Q, d.Ci, Q).reshape(-1, 36)).reshape(K, 6, 6)
-        g = (d.by_frame @ np.einsum("mai,ma->mi", Jx, z)).reshape(-1)
-        LA = np.linalg.cholesky(A)
-        F = np.linalg.solve(LA[d.landmark], G)  # L_A^-1 G_m (M, 3, 6)
-        rows = (3 * d.landmark[:, None, None] + np.arange(3)[None, :, None]) * np.ones((1, 1, 6), dtype=np.int64)
-        cols = (6 * d.frame[:, None, None] + np.arange(6)[None, None, :]) * np.ones((1, 3, 1), dtype=np.int64)
-        Fs = sp.csr_matrix((F.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * d.n_landmarks, 6 * K))
-        H = -(Fs.T @ Fs).toarray()
+        CQ = d.Ci @ Q
+        Hd = (d.by_frame @ (np.swapaxes(Q, 1, 2) @ CQ).reshape(-1, 36)).reshape(K, 6, 6)
+        g = (d.by_frame @ (np.swapaxes(Jx, 1, 2) @ z[:, :, None]).reshape(-1, 6)).reshape(-1)
+        F = _lower_inverse(np.linalg.cholesky(A))[d.landmark] @ G  # L_A^-1 G_m (M, 3, 6)
+        a, b = d.pairs()
+        if 3 * d.n_landmarks * (6 * K) ** 2 <= _PAIR_COST * a.size:
+            # few keys: F as a dense (3L, 6K) matrix, H = -F^T F by BLAS
+            Fd = np.zeros((d.n_landmarks, K, 3, 6))
+            if d.one_per_frame:
+                Fd[d.landmark, d.frame] = F
+            else:
+                np.add.at(Fd, (d.landmark, d.frame), F)
+            Fd = np.swapaxes(Fd, 1, 2).reshape(3 * d.n_landmarks, 6 * K)
+            H = -(Fd.T @ Fd)
+        else:  # many keys: the 6x6 blocks F_a^T F_b of every pair (a, b) of one landmark, summed per key pair
+            blocks = np.einsum("pki,pkj->pij", F[a], F[b])
+            cell = d.frame[a] * K + d.frame[b]
+            flat = np.bincount((cell[:, None] * 36 + np.arange(36)).ravel(), weights=blocks.reshape(-1),
+                               minlength=K * K * 36)
+            H = -np.swapaxes(flat.reshape(K, K, 6, 6), 1, 2).reshape(6 * K, 6 * K)
         for k in range(K):  # K diagonal blocks (not a loop over observations)
             H[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] += Hd[k]
         return la.dot(z.ravel(), z.ravel()), 0.5 * (H + H.T), g
@@ -228,15 +262,20 @@ class TrackModel:
     def _compressed(self, z, Q, Jx, G, A):
         zz, H, g = self.normal_equations(z, Q, Jx, G, A)
         P = H.shape[0]
-        w, V = np.linalg.eigh(H)
-        keep = w > _GAUGE_RTOL * max(w[-1], 0.0)
-        sw = np.sqrt(w[keep])
-        Arows = np.zeros((P + 1, P))
+        rows = np.zeros((P + 1, P))
         r = np.zeros(P + 1)
-        Arows[: sw.size] = sw[:, None] * V[:, keep].T
-        r[: sw.size] = (V[:, keep].T @ g) / sw
-        r[P] = np.sqrt(max(zz - float(r[:P] @ r[:P]), 0.0))
-        return r, Arows
+        # pivoted Cholesky P^T H P = U^T U, stopped where the remaining pivots
+        # fall below _GAUGE_RTOL of the largest diagonal (the gauge)
+        U, piv, rank, info = dpstrf(H, tol=_GAUGE_RTOL * max(float(np.max(np.diag(H))), 0.0), lower=0)
+        if info < 0:  # pragma: no cover - LAPACK argument error
+            raise RuntimeError(f"internal error in PointTrackFactor: dpstrf info {info}")
+        piv = piv[:P] - 1
+        U = np.triu(U[:rank])
+        rows[:rank, piv] = U
+        d = solve_triangular(U[:, :rank], g[piv[:rank]], trans="T", lower=False, check_finite=False) if rank else r[:0]
+        r[:rank] = d
+        r[P] = np.sqrt(max(zz - float(d @ d), 0.0))
+        return r, rows
 
     def _full(self, Rf, A, u, z, Jx, G):
         d = self.data

@@ -1,29 +1,24 @@
-"""Sliding-window back-end on :class:`gtsam_rotfit.PointSetBetweenFactor`.
+"""Sliding-window back-end on :class:`gtsam_rotfit.PointTrackFactor`.
 
 The window holds the last ``size`` tracked frames (camera-to-world poses T_k
-of the left camera). Landmark a, observed (triangulated in its own frame,
-with its stereo covariance) in k_a frames of the window, contributes to every
-pair (i, j) of those frames a term of a ``PointSetBetweenFactor(X(i), X(j))``
+of the left camera). Every landmark observed (triangulated in its own frame,
+with its stereo covariance) in at least two frames of the window enters one
+``PointTrackFactor`` over the window's poses: its observations' 3-D ML cost
 
-    w_a/2 e^T (R_i V_i R_i^T + R_j V_j R_j^T)^-1 e,  e = T_i r_i,a - T_j r_j,a,
+    1/2 sum_m (T_k p_m - X)^T (R_k C_m R_k^T)^-1 (T_k p_m - X)
 
-with the weight w_a = 2 / k_a. Why 2 / k_a: eliminating the landmark from k
-observations with equal covariances sigma^2 I gives (1/2) sum_m
-|y_m - mean|^2 / sigma^2, and sum over pairs |y_i - y_j|^2 = k sum_m
-|y_m - mean|^2, so the pairwise terms (each with covariance 2 sigma^2) reproduce
-the exact eliminated cost with weight 2 / k. For k = 2 it is the factor's
-exact ML cost; for unequal covariances it is the approximation that keeps
-every pairwise whitening exact and counts each observation's information
-once on average (unweighted pairwise or star factors would count a shared
-observation k - 1 times).
+with the landmark X eliminated exactly (at its information-weighted mean),
+for unequal covariances too. (The pairwise ``PointSetBetweenFactor`` terms
+with weights 2 / k that this replaces are exact only for equal isotropic
+covariances.)
 
 The oldest pose of the window is held (a tight ``PriorFactorPose3``): the
 gauge and the information of the frames that left the window. A frame's
 pose is final when it leaves the window. Only landmarks kept as inliers by
 the frame-to-frame fits enter (an outlier track is ended by the
-front-end); after the solve, landmarks with a pairwise d^2 beyond the
-``inlier_probability`` quantile of chi-square(3) are dropped and the window
-is solved once more.
+front-end); after the solve, landmarks whose eliminated cost 2 J_l exceeds
+the ``inlier_probability`` quantile of chi-square(3 (k_l - 1)) (k_l its
+observations) are dropped and the window is solved once more.
 
 What the window can add to the frame-to-frame chain
 ---------------------------------------------------
@@ -37,8 +32,9 @@ window the windowed estimate is the frame-to-frame chain; it gains only from
 landmarks with different track lengths (entering, leaving), from the
 rotation coupling of the anisotropic covariances, and from the
 re-classification of outliers with more observations. Measured on the KITTI
-snippets: the windowed poses differ from the chain by ~0.002 degrees and ~1 mm
-per frame (see ``benchmarks/bench_odometry.py``).
+snippets with the pairwise terms: the windowed poses differed from the chain
+by ~0.002 degrees and ~1 mm per frame (see ``benchmarks/bench_odometry.py``).
+For landmark tracks over many frames, see :mod:`gtsam_rotfit.odometry.isam2`.
 """
 
 from __future__ import annotations
@@ -52,11 +48,25 @@ from scipy.stats import chi2
 
 from ..core.exceptions import ConvergenceWarning
 
-__all__ = ["SlidingWindow", "WindowFrame"]
+__all__ = ["SlidingWindow", "WindowFrame", "make_backend"]
 
 # The held pose: 1e-6 rad / m standard deviation, far below any estimate's
 # uncertainty (~1e-3), far above round-off.
 _HOLD_SIGMA = 1e-6
+
+
+def make_backend(kind: str = "window", size: int = 3, max_iterations: int = 30):
+    """The odometry back-end ``kind``: "window" (:class:`SlidingWindow` of
+    ``size`` frames; None for ``size`` < 2: frame-to-frame only) or "isam2"
+    (:class:`~gtsam_rotfit.odometry.isam2.Isam2Tracks`, landmark tracks over
+    all frames)."""
+    if kind == "isam2":
+        from .isam2 import Isam2Tracks
+
+        return Isam2Tracks()
+    if kind != "window":
+        raise ValueError(f"Expected the back-end 'window' or 'isam2', got {kind!r}")
+    return SlidingWindow(size=size, max_iterations=max_iterations) if size >= 2 else None
 
 
 def _key(i: int) -> int:
@@ -130,38 +140,33 @@ class SlidingWindow:
         return out
 
     # ------------------------------------------------------------------
-    def _pairs(self, drop=None):
-        """(i, j, idx_i, idx_j, weights) for every frame pair of the window."""
+    def _observations(self, drop=None):
+        """(frame positions, ids, points, covariances) of the landmarks seen
+        in >= 2 frames of the window (minus ``drop``)."""
         fr = self.frames
-        all_ids = np.concatenate([f.ids for f in fr])
-        uniq, counts = np.unique(all_ids, return_counts=True)
-        out = []
-        for a in range(len(fr)):
-            for b in range(a + 1, len(fr)):
-                common, ia, ib = np.intersect1d(fr[a].ids, fr[b].ids, assume_unique=True, return_indices=True)
-                if drop is not None and len(common):
-                    keep = ~np.isin(common, drop)
-                    common, ia, ib = common[keep], ia[keep], ib[keep]
-                if len(common) < 3:
-                    continue
-                k = counts[np.searchsorted(uniq, common)]
-                out.append((a, b, ia, ib, 2.0 / k))
-        return out
+        pos = np.concatenate([np.full(f.ids.size, a) for a, f in enumerate(fr)])
+        ids = np.concatenate([f.ids for f in fr])
+        pts = np.concatenate([f.points for f in fr])
+        covs = np.concatenate([f.covariances for f in fr])
+        uniq, inv, counts = np.unique(ids, return_inverse=True, return_counts=True)
+        use = counts[inv.reshape(-1)] >= 2
+        if drop is not None:
+            use &= ~np.isin(ids, drop)
+        return pos[use], ids[use], pts[use], covs[use]
 
-    def _graph(self, pairs):
-        from ..factors.pose import PointSetBetweenFactor
+    def _graph(self, obs):
+        from ..factors.track import PointTrackFactor
 
         fr = self.frames
+        pos, ids, pts, covs = obs
+        connected = np.unique(np.concatenate([[0], pos]))
         g = gtsam.NonlinearFactorGraph()
         g.add(gtsam.PriorFactorPose3(_key(fr[0].index), _pose3(fr[0].pose),
                                      gtsam.noiseModel.Isotropic.Sigma(6, _HOLD_SIGMA)))
-        factors = []
-        for a, b, ia, ib, w in pairs:
-            f = PointSetBetweenFactor(_key(fr[a].index), _key(fr[b].index), fr[a].points[ia], fr[b].points[ib],
-                                      fr[a].covariances[ia], fr[b].covariances[ib], weights=w)
-            g.add(f)
-            factors.append(f)
-        return g, factors
+        f = PointTrackFactor([_key(fr[a].index) for a in connected], np.searchsorted(connected, pos), ids, pts,
+                             covs)
+        g.add(f)
+        return g, f, [int(a) for a in connected]
 
     def _optimize(self, g, connected):
         v = gtsam.Values()
@@ -177,34 +182,31 @@ class SlidingWindow:
         return res, int(opt.iterations())
 
     def _solve(self):
-        pairs = self._pairs()
-        connected = sorted({0} | {a for a, *_ in pairs} | {b for _, b, *_ in pairs})
-        if len(connected) < 2:
+        obs = self._observations()
+        if obs[0].size == 0 or np.unique(obs[0]).size < 2:
             self.last_message, self.last_converged = "window: no landmark shared between frames", True
             return
-        g, factors = self._graph(pairs)
+        g, factor, connected = self._graph(obs)
         try:
             res, it = self._optimize(g, connected)
         except RuntimeError as exc:  # indeterminate (a frame without landmarks to the others)
             self.last_message, self.last_converged = f"window solve failed ({exc}); frame-to-frame kept", False
             warnings.warn(self.last_message, ConvergenceWarning, stacklevel=3)
             return
-        # drop landmarks inconsistent at the solution, solve once more
-        c2 = float(chi2.ppf(self.inlier_probability, 3))
-        bad = []
-        for (a, b, ia, ib, _), f in zip(pairs, factors):
-            d2 = 2.0 * f.pair_errors(res.atPose3(_key(self.frames[a].index)), res.atPose3(_key(self.frames[b].index)))
-            bad.append(self.frames[a].ids[ia][d2 > c2])
-        bad = np.unique(np.concatenate(bad)) if bad else np.empty(0)
-        msg = f"window {len(connected)} frames, {len(pairs)} factors, LM {it} iterations"
+        # drop landmarks inconsistent at the solution (chi-square(3 (k - 1)) of
+        # each landmark's eliminated cost), solve once more
+        err = factor.observation_errors(res)
+        uniq, inv, counts = np.unique(obs[1], return_inverse=True, return_counts=True)
+        d2 = 2.0 * np.bincount(inv.reshape(-1), weights=err, minlength=uniq.size)
+        bad = uniq[d2 > chi2.ppf(self.inlier_probability, 3 * (counts - 1))]
+        msg = f"window {len(connected)} frames, {uniq.size} landmarks, LM {it} iterations"
         if len(bad):
-            pairs2 = self._pairs(drop=bad)
-            conn2 = sorted({0} | {a for a, *_ in pairs2} | {b for _, b, *_ in pairs2})
-            if conn2 == connected:
-                g, factors = self._graph(pairs2)
+            obs2 = self._observations(drop=bad)
+            if obs2[0].size and [int(a) for a in np.unique(np.concatenate([[0], obs2[0]]))] == connected:
+                g, factor, _ = self._graph(obs2)
                 try:
                     res, it2 = self._optimize(g, connected)
-                    msg += f"; {len(bad)} landmarks beyond chi2_3 {self.inlier_probability:g} dropped, LM {it2}"
+                    msg += f"; {len(bad)} landmarks beyond chi2 {self.inlier_probability:g} dropped, LM {it2}"
                 except RuntimeError:
                     pass
         converged = it < self.max_iterations

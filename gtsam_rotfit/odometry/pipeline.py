@@ -6,9 +6,9 @@ where the image has none, KLT stereo matches on the rows of the rectified
 pair, triangulation with covariances at the noise level estimated from the
 frame's own stereo residuals (:mod:`gtsam_rotfit.stereo.noise_level`), the
 frame-to-frame motion by RANSAC + the exact ML fit
-(:func:`gtsam_rotfit.odometry.motion.estimate_motion`), and the sliding-window
-back-end (:class:`gtsam_rotfit.odometry.backend.SlidingWindow`) on the
-inlier tracks.
+(:func:`gtsam_rotfit.odometry.motion.estimate_motion`), and the back-end on
+the inlier tracks (:class:`gtsam_rotfit.odometry.backend.SlidingWindow`, or
+ISAM2 on landmark tracks: :mod:`gtsam_rotfit.odometry.isam2`).
 
 Lost frames
 -----------
@@ -36,7 +36,8 @@ from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
 from ..stereo import StereoRig
 from ..stereo.noise_level import estimate_noise_level
 from . import frontend as fe
-from .backend import SlidingWindow
+from .backend import make_backend
+from .correspondences import FrameCorrespondences
 from .motion import MotionEstimate, estimate_motion
 from .sequence import check_rectified
 
@@ -77,7 +78,9 @@ class OdometryConfig:
         ``window`` (3 frames; 0 or 1 disables it: poses = frame-to-frame;
         longer windows cost more and gain nothing measurable, see
         :mod:`~gtsam_rotfit.odometry.backend`);
-        ``backend_iterations`` (30) LM iterations per solve.
+        ``backend_iterations`` (30) LM iterations per solve;
+        ``backend`` ("window": the sliding window; "isam2": ISAM2 over all
+        frames on landmark tracks, :mod:`~gtsam_rotfit.odometry.isam2`).
     Lost frames
         ``max_gap`` (2): lost frames in a row before tracking restarts.
     Output
@@ -105,6 +108,7 @@ class OdometryConfig:
     seed: int = 0
     window: int = 3
     backend_iterations: int = 30
+    backend: str = "window"
     max_gap: int = 2
     keep_correspondences: bool = False
 
@@ -121,6 +125,8 @@ class OdometryConfig:
                 raise ValueError(f"Expected a positive `{name}`, got {getattr(self, name)!r}")
         if int(self.trend_degree) != self.trend_degree or self.trend_degree < -1:
             raise ValueError(f"Expected `trend_degree` to be an integer >= -1, got {self.trend_degree!r}")
+        if self.backend not in ("window", "isam2"):
+            raise ValueError(f"Expected `backend` to be 'window' or 'isam2', got {self.backend!r}")
         if self.robust not in ("ransac", "gnc-tls"):
             raise ValueError(f"Expected `robust` to be 'ransac' or 'gnc-tls', got {self.robust!r}")
         if self.sigma is not None and not (np.isfinite(self.sigma) and self.sigma > 0):
@@ -161,33 +167,6 @@ class FrameReport:
 
 
 @dataclass(frozen=True, eq=False)
-class FrameCorrespondences:
-    """The temporal correspondences of one frame (``keep_correspondences``).
-
-    ``r_ref``/``cov_ref``: landmarks in the reference frame ``ref_index``;
-    ``r``/``cov``: in this frame; ``x_left``: their left pixels in this frame;
-    ``inliers``: of the frame-to-frame fit; ``T``: the fitted motion (pose of
-    this frame in the reference frame); ``sigma``, ``sigma_ref``: the pixel
-    noise of the covariances of this frame and of the reference;
-    ``covariance``: the 6x6 ML covariance of ``T`` (GTSAM Pose3 tangent).
-    """
-
-    index: int
-    ref_index: int
-    r_ref: np.ndarray
-    cov_ref: np.ndarray
-    r: np.ndarray
-    cov: np.ndarray
-    x_left: np.ndarray
-    inliers: np.ndarray
-    T: np.ndarray
-    cost: float
-    sigma: float = float("nan")
-    sigma_ref: float = float("nan")
-    covariance: np.ndarray | None = None
-
-
-@dataclass(frozen=True, eq=False)
 class OdometryResult:
     """Result of :func:`run_odometry`.
 
@@ -208,6 +187,8 @@ class OdometryResult:
         Seconds spent in the ``"frontend"`` (features, matching,
         triangulation), ``"motion"`` (frame-to-frame fits) and ``"backend"``.
     correspondences : tuple of FrameCorrespondences or None
+    backend_times : tuple of float
+        Seconds of each frame's back-end update (empty without a back-end).
     """
 
     poses: np.ndarray
@@ -217,6 +198,7 @@ class OdometryResult:
     time: float = 0.0
     timings: dict = field(default_factory=dict)
     correspondences: tuple | None = field(default=None)
+    backend_times: tuple = ()
 
     @property
     def lost(self) -> np.ndarray:
@@ -343,7 +325,8 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
     total = len(frames) if hasattr(frames, "__len__") else None
     t_start = time.perf_counter()
     eng = _Engine(rig, cfg)
-    window = SlidingWindow(size=cfg.window, max_iterations=cfg.backend_iterations) if cfg.window >= 2 else None
+    window = make_backend(cfg.backend, cfg.window, cfg.backend_iterations)
+    backend_times = []
 
     f2f = []          # chained frame-to-frame poses
     reports = []
@@ -460,7 +443,8 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         if window is not None:
             t0 = clock()
             window.add(i, pose, ref.ids, ref.points, ref.cov)
-            tm["backend"] += clock() - t0
+            backend_times.append(clock() - t0)
+            tm["backend"] += backend_times[-1]
             if not window.last_converged:
                 r = reports[-1]
                 reports[-1] = FrameReport(r.index, r.converged, r.lost, r.inliers, r.matches, r.sigma,
@@ -495,5 +479,5 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         warnings.warn(f"run_odometry: {len(bad)} frames lost or not converged (frames {bad[:10]}); see `frames`",
                       ConvergenceWarning, stacklevel=2)
     return OdometryResult(poses, f2f, tuple(reports), sigma, time.perf_counter() - t_start, tm,
-                          tuple(corr) if cfg.keep_correspondences else None)
+                          tuple(corr) if cfg.keep_correspondences else None, tuple(backend_times))
 
