@@ -2,7 +2,9 @@
 compressed=True)``): the same error, Gauss-Newton matrix H = A^T A and
 gradient as its 3N whitened rows (the reference), in 13 rows.
 
-Tolerances as in test_factors_compressed.py: the two forms sum the same
+(The between factor has no compiled normal sums: its compressed rows come
+from the numpy blocks of factors._guard.compress.) Tolerances as in
+test_factors_compressed.py: the two forms sum the same
 squares and products in another order and through the Cholesky factor of
 the 12x12 H (rank 6 alone, the gauge: then the QR rows of [J z]), so they
 agree to ~eps sqrt(N) relative in the error and to ~eps sqrt(N) |H| in H and
@@ -21,16 +23,6 @@ from test_factors_common import random_rotation, stereo_covariances
 
 EPS = np.finfo(float).eps
 KI, KJ = gtsam.symbol("x", 0), gtsam.symbol("x", 1)
-
-
-@pytest.fixture(autouse=True, params=["numpy", "compiled"])
-def sums_path(request, monkeypatch):
-    from gtsam_rotfit.factors import whitening
-
-    if request.param == "compiled" and whitening._fastnormal is None:
-        pytest.skip("the compiled normal equations (gtsam_rotfit/factors/_fastnormal.c) are not built")
-    monkeypatch.setattr(whitening, "COMPILED", request.param == "compiled")
-    return request.param
 
 
 def _problem(n, seed=0):

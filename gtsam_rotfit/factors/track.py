@@ -64,7 +64,7 @@ from ..core import linalg as la
 from ..estimators.cost import SingularCovarianceError
 from ._guard import GuardedFactor, check_key, pose3_at, unit_or_robust_noise
 
-__all__ = ["PointTrackFactor"]
+__all__ = ["PointTrackFactor", "inverse_cholesky_factors"]
 
 # Eigenvalues of H below this fraction of the largest are its gauge (the rigid
 # motion of everything: exactly 0, computed as ~eps |sum J_x^T J_x| after
@@ -118,12 +118,31 @@ def _lower_inverse(L: np.ndarray) -> np.ndarray:
     return out
 
 
+def inverse_cholesky_factors(covariances, m: int) -> np.ndarray:
+    """L_m^-1 (M, 3, 3) of validated positive definite covariances (M, 3, 3)
+    or (3, 3), C_m = L_m L_m^T.
+
+    Raises
+    ------
+    ValueError
+        Wrong shape, not symmetric, not finite, or singular (condition
+        number beyond ~1e13).
+    """
+    V = as_covariances(covariances, "covariances", m)  # (6, M) or (6, 1) shared
+    rel = la.relative_min_eigenvalue(V)
+    if not (rel > _SINGULAR_RTOL).all():
+        i = int(np.argmax(~(rel > _SINGULAR_RTOL)))
+        raise ValueError(f"Expected positive definite `covariances`, got a singular one at index {i}")
+    C = np.broadcast_to(la.from_sym6(V), (m, 3, 3))
+    return _lower_inverse(np.linalg.cholesky(C))
+
+
 class TrackData:
     """Validated observations, grouped: M observations of L landmarks by K
     poses (landmark labels renumbered 0..L-1 in order of first appearance
     of each label's sorted value)."""
 
-    def __init__(self, n_keys: int, frame, landmark, points, covariances):
+    def __init__(self, n_keys: int, frame, landmark, points, covariances, inverse_factors: bool = False):
         pts = np.asarray(points, dtype=np.float64) if not isinstance(points, np.ndarray) else points.astype(np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"Expected `points` to have shape (M, 3), got {np.shape(points)}")
@@ -138,13 +157,7 @@ class TrackData:
         self.labels, self.landmark = np.unique(labels, return_inverse=True)
         self.landmark = self.landmark.reshape(-1)
         self.points = pts.copy()
-        V = as_covariances(covariances, "covariances", m)  # (6, M) or (6, 1) shared
-        rel = la.relative_min_eigenvalue(V)
-        if not (rel > _SINGULAR_RTOL).all():
-            i = int(np.argmax(~(rel > _SINGULAR_RTOL)))
-            raise ValueError(f"Expected positive definite `covariances`, got a singular one at index {i}")
-        C = np.broadcast_to(la.from_sym6(V), (m, 3, 3))
-        self.Li = _lower_inverse(np.linalg.cholesky(C))  # L_m^-1
+        self.Li = covariances if inverse_factors else inverse_cholesky_factors(covariances, m)  # L_m^-1
         self.Ci = np.swapaxes(self.Li, 1, 2) @ self.Li  # C_m^-1
         self.n_keys, self.n, self.n_landmarks = n_keys, m, self.labels.size
         ones = np.ones(m)
@@ -328,19 +341,32 @@ class PointTrackFactor(GuardedFactor):
         default: compressed when that has fewer rows (6K + 1 < 3M).
     """
 
-    def __init__(self, keys, frame, landmark, points, covariances, *, compressed: bool | None = None):
+    def __init__(self, keys, frame, landmark, points, covariances, *, compressed: bool | None = None,
+                 _inverse_factors: bool = False):
         keys = [check_key(k, f"keys[{i}]") for i, k in enumerate(keys)]
         if not keys:
             raise ValueError("Expected at least one key, got 0")
         if len(set(keys)) != len(keys):
             raise ValueError(f"Expected distinct `keys`, got {len(keys) - len(set(keys))} repeated")
-        data = TrackData(len(keys), frame, landmark, points, covariances)
+        data = TrackData(len(keys), frame, landmark, points, covariances, _inverse_factors)
         if compressed is None:
             compressed = 6 * len(keys) + 1 < 3 * data.n
         model = TrackModel(data, bool(compressed))
         super().__init__(keys, [6] * len(keys), [pose3_at] * len(keys), model,
                          unit_or_robust_noise(model.dim, None, "PointTrackFactor"), "PointTrackFactor")
         self._keys = tuple(keys)
+
+    @classmethod
+    def from_inverse_factors(cls, keys, frame, landmark, points, inverse_factors, *,
+                             compressed: bool | None = None) -> "PointTrackFactor":
+        """As the constructor, with ``inverse_factors`` (M, 3, 3) = L_m^-1 of
+        covariances already validated by :func:`inverse_cholesky_factors`
+        (for back-ends that rebuild factors of the same observations: no
+        second validation and factorization)."""
+        Li = np.asarray(inverse_factors, dtype=np.float64)
+        if Li.shape != (np.shape(points)[0], 3, 3):
+            raise ValueError(f"Expected `inverse_factors` of shape ({np.shape(points)[0]}, 3, 3), got {Li.shape}")
+        return cls(keys, frame, landmark, points, Li, compressed=compressed, _inverse_factors=True)
 
     @property
     def n(self) -> int:

@@ -89,7 +89,7 @@ class Isam2Tracks:
         self._isam = gtsam.ISAM2(p)
         self._frames = []          # frame indices, in order of arrival
         self._guess = {}           # frame -> the front-end's pose (for the relative motions)
-        self._open = None          # (frame, id, points, covariances) of the open tracks
+        self._open = None          # (frame, id, points, L^-1 of the covariances) of the open tracks
         self._open_factor = None   # ISAM2 index of the open-track factor
         self._link = gtsam.noiseModel.Diagonal.Sigmas(_LINK_SIGMAS)
         self._hold_next = True     # hold the next frame (the first, or the first after a reset)
@@ -99,13 +99,15 @@ class Isam2Tracks:
         """Add frame ``index`` (``pose``: the front-end's camera-to-world
         estimate, 4x4) with its observations: ``ids`` (M,) landmark ids,
         ``points`` (M, 3) in the camera frame, ``covariances`` (M, 3, 3)."""
-        from ..factors.track import PointTrackFactor
+        from ..factors.track import PointTrackFactor, inverse_cholesky_factors
 
         t0 = time.perf_counter()
         index = int(index)
         ids = np.asarray(ids, dtype=np.int64)
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        covs = np.asarray(covariances, dtype=np.float64).reshape(-1, 3, 3)
+        if ids.shape != (pts.shape[0],):
+            raise ValueError(f"Expected `ids` of shape ({pts.shape[0]},), got {ids.shape}")
+        covs = inverse_cholesky_factors(covariances, pts.shape[0])  # validated once, kept as L^-1
         new = gtsam.NonlinearFactorGraph()
         theta = gtsam.Values()
         pose = np.asarray(pose, dtype=np.float64)
@@ -181,7 +183,8 @@ class Isam2Tracks:
 
 def _tracks_factor(cls, obs):
     """One PointTrackFactor of the observations ``obs`` = (frame, id, points,
-    covariances), over the landmarks seen from >= 2 frames; None if none."""
+    L^-1 of their covariances), over the landmarks seen from >= 2 frames;
+    None if none."""
     frame, ids, pts, covs = obs
     if frame.size == 0:
         return None
@@ -193,4 +196,4 @@ def _tracks_factor(cls, obs):
     frames = np.unique(frame)
     if frames.size < 2:
         return None
-    return cls([_key(k) for k in frames], np.searchsorted(frames, frame), ids, pts, covs)
+    return cls.from_inverse_factors([_key(k) for k in frames], np.searchsorted(frames, frame), ids, pts, covs)
