@@ -179,6 +179,7 @@ def isam2_run(tracks, sigma, max_depth, relinearize_threshold, updates):
         b.add(k, tracks.poses[k], lm[s], pts[s], covs[s])
     total = time.perf_counter() - t0
     ms = 1e3 * np.array(b.frame_times)
+    cpu = 1e3 * np.array(b.frame_cpu_times)
     est = b.poses()
     g, v = tg.track_graph(tracks, max_depth=max_depth, sigma=sigma)
     batch, _, _ = _lm(g, v, rel_tol=1e-10, max_iter=200)
@@ -188,10 +189,52 @@ def isam2_run(tracks, sigma, max_depth, relinearize_threshold, updates):
                      [m.marginalCovariance(X(k)) for k in range(tracks.n_frames)])
     print(f"\n== ISAM2 on landmark tracks, KITTI-00 frame by frame (relinearize {relinearize_threshold}, "
           f"{updates} update(s) per frame): per frame median {np.median(ms):.1f} ms, 90% "
-          f"{np.percentile(ms, 90):.1f} ms, max {ms.max():.1f} ms; total {total:.2f} s for {len(ms)} frames; "
+          f"{np.percentile(ms, 90):.1f} ms, max {ms.max():.1f} ms (process CPU time: median {np.median(cpu):.1f} ms, "
+          f"90% {np.percentile(cpu, 90):.1f} ms); total {total:.2f} s for {len(ms)} frames; "
           f"final distance to the batch track optimum: worst {d.max():.3g} sd, median {np.median(d):.3g} sd")
-    return dict(median_ms=float(np.median(ms)), p90_ms=float(np.percentile(ms, 90)), max_ms=float(ms.max()),
+    return dict(median_ms=float(np.median(ms)), median_cpu_ms=float(np.median(cpu)), p90_ms=float(np.percentile(ms, 90)), max_ms=float(ms.max()),
                 worst_sd=float(d.max()))
+
+
+def isam2_ba_run(tracks, sigma, relinearize_threshold):
+    """The baseline in the same run: GTSAM's ISAM2 on the stereo BA factors,
+    frame by frame (a landmark enters at its first observation, started at
+    its triangulation from the frame's start pose)."""
+    L = gtsam.symbol_shorthand.L
+    K = gtsam.Cal3_S2Stereo(tracks.fx, tracks.fy, 0.0, tracks.cx, tracks.cy, tracks.baseline)
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, float(sigma))
+    p = gtsam.ISAM2Params()
+    p.setRelinearizeThreshold(relinearize_threshold)
+    p.relinearizeSkip = 1
+    isam = gtsam.ISAM2(p)
+    P = tracks.points_in_camera()
+    seen = np.zeros(tracks.n_landmarks, bool)
+    ms, cpu = [], []
+    for k in range(tracks.n_frames):
+        t0, c0 = time.perf_counter(), time.process_time()
+        s = np.flatnonzero(tracks.frame == k)
+        g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        if k == 0:
+            T = tracks.poses[0]
+            g.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+        else:
+            rel = np.linalg.solve(tracks.poses[k - 1], tracks.poses[k])
+            T = isam.calculateEstimatePose3(X(k - 1)).matrix() @ rel
+        v.insert(X(k), gtsam.Pose3(T))
+        for m in s:  # (the baseline's graph is built per observation)
+            uL, uR, vv = tracks.pixels[m]
+            j = int(tracks.landmark[m])
+            g.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(uL, uR, vv), noise, X(k), L(j), K))
+            if not seen[j]:
+                seen[j] = True
+                v.insert(L(j), gtsam.Point3(T[:3, :3] @ P[m] + T[:3, 3]))
+        isam.update(g, v)
+        ms.append(1e3 * (time.perf_counter() - t0))
+        cpu.append(1e3 * (time.process_time() - c0))
+    ms, cpu = np.array(ms), np.array(cpu)
+    print(f"== baseline: ISAM2 on GTSAM's stereo BA factors, frame by frame (relinearize {relinearize_threshold}): "
+          f"per frame median {np.median(ms):.1f} ms, 90% {np.percentile(ms, 90):.1f} ms (process CPU time: median "
+          f"{np.median(cpu):.1f} ms, 90% {np.percentile(cpu, 90):.1f} ms)")
 
 
 def main(argv=None):
@@ -218,6 +261,7 @@ def main(argv=None):
         if a.only != "isam2":
             compare("KITTI-00 (gtsam wheel)", tr, tr.poses, 1.0, a.max_depth)
         isam2_run(tr, 1.0, a.max_depth, a.relinearize, a.updates)
+        isam2_ba_run(tr, 1.0, a.relinearize)
 
 
 if __name__ == "__main__":

@@ -56,7 +56,9 @@ class Isam2Tracks:
 
     Same interface as :class:`~gtsam_rotfit.odometry.backend.SlidingWindow`
     (``add``, ``reset``, ``poses``, ``last_converged``, ``last_message``),
-    plus ``frame_times``: the wall time of each ``add`` (s).
+    plus ``frame_times`` and ``frame_cpu_times``: the wall and process CPU
+    time of each ``add`` (s; on a shared machine the CPU time is the
+    better measure of the work).
 
     Parameters
     ----------
@@ -73,6 +75,7 @@ class Isam2Tracks:
     updates: int = 1
     max_gap: int = 2
     frame_times: list = field(default_factory=list)
+    frame_cpu_times: list = field(default_factory=list)
     last_message: str = ""
     last_converged: bool = True
 
@@ -101,7 +104,7 @@ class Isam2Tracks:
         ``points`` (M, 3) in the camera frame, ``covariances`` (M, 3, 3)."""
         from ..factors.track import PointTrackFactor, inverse_cholesky_factors
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         index = int(index)
         ids = np.asarray(ids, dtype=np.int64)
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -152,6 +155,7 @@ class Isam2Tracks:
             self._isam.update()
         dt = time.perf_counter() - t0
         self.frame_times.append(dt)
+        self.frame_cpu_times.append(time.process_time() - c0)
         n_open = 0 if f is None else f.n_landmarks
         self.last_message = (f"isam2: {n_open} open tracks, {n_closed} closed; "
                              f"{res.getVariablesRelinearized()} relinearized, {1e3 * dt:.1f} ms")
