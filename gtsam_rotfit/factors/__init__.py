@@ -10,12 +10,15 @@
                             :class:`PointSetBetweenFactor` (two Pose3)
 :mod:`.fit`                 :func:`fit_rotation`, :func:`fit_pose`: LM with
                             Marginals covariances
+:mod:`.fit_similarity`      :func:`fit_similarity`, the same for Similarity3
+:mod:`.problem`             the fits' solver and what it needs from a problem
+                            (:class:`~.problem.FitProblem`)
+:mod:`.lm`                  GTSAM's LM, polish, stationarity and marginals
 :mod:`.robust`              GNC-TLS (:class:`GncTlsParams`)
 :mod:`.similarity`          :class:`SimilarityPointSetFactor`,
                             :class:`SimilarityPointSetBetweenFactor` (and
-                            one-pair versions) on Similarity3 keys,
-                            :func:`fit_similarity`
-:mod:`.track`                :class:`PointTrackFactor`: landmarks seen from
+                            one-pair versions) on Similarity3 keys
+:mod:`.track`               :class:`PointTrackFactor`: landmarks seen from
                             many Pose3 keys, eliminated (exact 3-D ML)
 :mod:`.pickling`            pickling of the factors and of the graphs and
                             Values holding them
@@ -25,6 +28,7 @@
 """
 
 from .fit import fit_pose, fit_rotation
+from .fit_similarity import fit_similarity
 from .pose import PointPairBetweenFactor, PointSetBetweenFactor, PosePointPairFactor, PosePointSetFactor
 from .robust import GncTlsParams
 from .rotation import PointPairFactor, PointSetFactor
@@ -34,7 +38,6 @@ from .similarity import (
     SimilarityPointPairFactor,
     SimilarityPointSetBetweenFactor,
     SimilarityPointSetFactor,
-    fit_similarity,
 )
 
 __all__ = [

@@ -20,9 +20,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
+from ..core.alignment import umeyama_alignment
+from ..core.rotation import expmap, skew
 from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
 
-__all__ = ["MotionEstimate", "kabsch", "ransac_motion", "estimate_motion", "mahalanobis2"]
+__all__ = ["MotionEstimate", "ransac_motion", "estimate_motion", "mahalanobis2"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,35 +67,12 @@ class MotionEstimate:
         return float(2.0 * self.cost / (3 * n - 6)) if n > 2 else float("nan")
 
 
-def kabsch(A: np.ndarray, B: np.ndarray, w: np.ndarray | None = None):
-    """Batched least-squares rigid motion B ~ R A + t (Kabsch/Umeyama without scale).
-
-    Parameters
-    ----------
-    A, B : ndarray (..., m, 3)
-    w : ndarray (..., m) or None
-        Non-negative weights.
-
-    Returns
-    -------
-    R : ndarray (..., 3, 3)
-    t : ndarray (..., 3)
-    """
-    if w is None:
-        w = np.ones(A.shape[:-1])
-    ws = w.sum(axis=-1, keepdims=True)
-    ca = (w[..., None] * A).sum(axis=-2) / ws
-    cb = (w[..., None] * B).sum(axis=-2) / ws
-    Ac, Bc = A - ca[..., None, :], B - cb[..., None, :]
-    H = np.einsum("...m,...mi,...mj->...ij", w, Ac, Bc)  # sum w a b^T
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
-    D = np.zeros(H.shape)
-    D[..., 0, 0] = 1.0
-    D[..., 1, 1] = 1.0
-    D[..., 2, 2] = d
-    R = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
-    t = cb - np.einsum("...ij,...j->...i", R, ca)
+def _rigid_alignment(A: np.ndarray, B: np.ndarray):
+    """Batched least-squares rigid motions B ~ R A + t of (..., m, 3) samples
+    (:func:`gtsam_rotfit.core.alignment.umeyama_alignment` without scale and
+    without the rank check: a collinear sample gives the SVD's choice, a
+    hypothesis scored like any other)."""
+    R, t, _ = umeyama_alignment(A, B, check_rank=False)
     return R, t
 
 
@@ -103,24 +82,6 @@ def mahalanobis2(R, t, r, rp, cov, covp) -> np.ndarray:
     e = rp - r @ R.T - t
     S = covp + np.einsum("ij,ajk,lk->ail", R, cov, R)
     return np.einsum("ai,ai->a", e, np.linalg.solve(S, e[..., None])[..., 0])
-
-
-def _skew_batch(s):
-    z = np.zeros(s.shape[:-1])
-    return np.stack([np.stack([z, -s[..., 2], s[..., 1]], -1),
-                     np.stack([s[..., 2], z, -s[..., 0]], -1),
-                     np.stack([-s[..., 1], s[..., 0], z], -1)], -2)
-
-
-def _so3_exp(w):
-    """Batched Rodrigues, w (..., 3) -> (..., 3, 3)."""
-    th = np.linalg.norm(w, axis=-1)[..., None, None]
-    K = _skew_batch(w)
-    small = th < 1e-8
-    ths = np.where(small, 1.0, th)
-    a = np.where(small, 1.0, np.sin(ths) / ths)
-    b = np.where(small, 0.5, (1.0 - np.cos(ths)) / ths**2)
-    return np.eye(3) + a * K + b * (K @ K)
 
 
 def gauss_newton_motion(R, t, r, rp, cov, covp, iterations: int = 3):
@@ -146,7 +107,7 @@ def gauss_newton_motion(R, t, r, rp, cov, covp, iterations: int = 3):
         s = np.einsum("hij,haj->hai", R, r)
         e = rp - s - t[:, None]
         W = np.linalg.inv(covp + np.einsum("hij,hajk,hlk->hail", R, cov, R))
-        J = np.concatenate([_skew_batch(s), np.broadcast_to(-np.eye(3), s.shape + (3,))], axis=-1)  # (H,m,3,6)
+        J = np.concatenate([skew(s), np.broadcast_to(-np.eye(3), s.shape + (3,))], axis=-1)  # (H,m,3,6)
         JW = np.einsum("haki,hakl->hail", J, W)                       # J^T W, (H, m, 6, 3)
         A = np.einsum("haik,hakj->hij", JW, J)
         g = np.einsum("haik,hak->hi", JW, e)
@@ -155,7 +116,7 @@ def gauss_newton_motion(R, t, r, rp, cov, covp, iterations: int = 3):
             d = -np.linalg.solve(A, g[..., None])[..., 0]
         except np.linalg.LinAlgError:
             break
-        R = _so3_exp(d[:, :3]) @ R
+        R = expmap(d[:, :3]) @ R
         t = t + d[:, 3:]
     return R, t
 
@@ -164,9 +125,9 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
                   isotropic: float | None = None, sample_size: int = 3, refine: int = 2):
     """RANSAC over minimal-sample hypotheses, scored on all pairs at once.
 
-    Hypotheses: Kabsch on ``sample_size`` random pairs, then (anisotropic
+    Hypotheses: the rigid alignment (Umeyama without scale) of ``sample_size`` random pairs, then (anisotropic
     scoring) ``refine`` batched Gauss-Newton steps on the same pairs with their
-    full covariances (:func:`gauss_newton_motion`): isotropic Kabsch on stereo
+    full covariances (:func:`gauss_newton_motion`): the isotropic alignment of stereo
     points is biased by the depth errors (a 0.4 degree rotation error on KITTI
     samples, which moves a 50 m point by 0.35 m laterally, many lateral
     standard deviations). The prediction (R0, t0), if given, is one more
@@ -186,7 +147,7 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
     rng : numpy.random.Generator or None
     R0, t0 : predicted motion or None
     isotropic : float or None
-        If given, plain Kabsch hypotheses scored by the Euclidean distance
+        If given, plain rigid-alignment hypotheses scored by the Euclidean distance
         |e_a| <= ``isotropic`` (the isotropic 3-D to 3-D baseline).
     sample_size : int, default 3
     refine : int, default 2
@@ -195,7 +156,7 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
     -------
     R, t, inliers
         The best hypothesis refined on its inliers (Gauss-Newton with the
-        covariances, or Kabsch when isotropic) and re-scored.
+        covariances, or the rigid alignment when isotropic) and re-scored.
     """
     rng = np.random.default_rng(0) if rng is None else rng
     n = len(r)
@@ -204,7 +165,7 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
     m = int(min(sample_size, n))
     # m distinct indices per hypothesis: the m smallest of n uniform keys
     idx = np.argpartition(rng.random((iterations, n)), m - 1, axis=1)[:, :m]
-    Rh, th = kabsch(r[idx], rp[idx])                                  # (H, 3, 3), (H, 3)
+    Rh, th = _rigid_alignment(r[idx], rp[idx])                                  # (H, 3, 3), (H, 3)
     if isotropic is None:
         if refine:
             Rh, th = gauss_newton_motion(Rh, th, r[idx], rp[idx], cov[idx], covp[idx], refine)
@@ -239,7 +200,7 @@ def ransac_motion(r, rp, cov, covp, *, threshold: float, iterations: int = 200, 
                                          covp[mask][None], 2)
             R, t = Rb[0], tb[0]
         else:
-            R, t = kabsch(r[mask], rp[mask])
+            R, t = _rigid_alignment(r[mask], rp[mask])
         new = score(rp - r @ R.T - t) <= thr
         if np.array_equal(new, mask):
             break
@@ -254,12 +215,13 @@ def _pose(R, t):
     return T
 
 
-# The ML fit counts as converged for odometry when the remaining
-# Gauss-Newton step is below this many standard deviations of the estimate
-# (fit_pose's own 1e-6 is stricter than LM's round-off floor reaches on
-# some frames, ~5e-6; 1e-3 standard deviations is far below any effect on
-# a trajectory).
-STATIONARITY_TOL = 1e-3
+# A frame's ML fit that stopped short of fit_pose's own convergence criterion
+# (the remaining Gauss-Newton step below STATIONARITY_TOL = 1e-6 standard
+# deviations) is still accepted as a motion when that step is below this:
+# the same measure, a looser meaning. LM's round-off floor reaches only
+# ~5e-6 on some frames, and 1e-3 standard deviations is far below any effect
+# on a trajectory.
+MOTION_ACCEPT_TOL = 1e-3
 
 
 def _stationary(R, t, r, rp, cov, covp) -> float:
@@ -333,7 +295,7 @@ def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransa
         raise DegenerateGeometryError(f"Expected at least {min_inliers} inliers of the ML fit, got {int(mask.sum())}")
     if not converged:
         step = _stationary(R, t, r[mask], rp[mask], cov[mask], covp[mask])
-        if step <= STATIONARITY_TOL:
+        if step <= MOTION_ACCEPT_TOL:
             converged = True
             notes.append(f"ML fit stationary to {step:.2g} standard deviations")
         else:
