@@ -1,6 +1,8 @@
 /* The normal equations of the compressed set factors (factors._guard.compress)
- * in one compiled pass over the pairs (optional: built when a C compiler is
- * there, else the same sums come from the numpy blocks of factors.whitening).
+ * in one compiled pass over the pairs, and those of the compressed track factor
+ * (factors.track, track_sums below) in one pass over the landmarks (optional:
+ * built when a C compiler is there, else the same sums come from the numpy
+ * blocks of factors.whitening and factors.track).
  *
  * normal_sums(r, rp, V, Vp, R, t, sqrt_w, pose, jacobian, H, g, pivot_rtol)
  *   r, rp      (3, N) float64, C order: the pairs (PairData.r, .rp)
@@ -30,6 +32,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdint.h>
 
 #define SUM_BLOCK 256
 
@@ -229,13 +232,202 @@ done:
     return result;
 }
 
+
+/* track_sums(Rs, ts, frame, order, starts, points, Ci, jacobian, H, g, F, rel_rtol)
+ *   Rs, ts     (K, 3, 3), (K, 3) float64, C order: the poses (camera to world)
+ *   frame      (M,) int64: each observation's pose
+ *   order      (M,) int64: the observations grouped by landmark, landmark l's
+ *              at order[starts[l]:starts[l + 1]]; starts (L + 1,) int64
+ *   points     (M, 3) float64; Ci (M, 3, 3) float64: C_m^-1 (camera frame)
+ *   jacobian   1: also H (the Schur complement, 6K x 6K) and g (6K,)
+ *   F          scratch of at least 18 n float64, n the largest track (jacobian)
+ *   returns    (|z|^2, index): index -1, or the first landmark whose summed
+ *              information A_l fails the condition test (linalg's
+ *              relative_min_eigenvalue <= rel_rtol; nothing else is
+ *              meaningful then)
+ *
+ * The same terms as factors.track.TrackModel (numpy), per landmark: A_l =
+ * sum R C^-1 R^T, X_l = A_l^-1 sum R C^-1 R^T y, y = R p + t; per observation
+ * u = R^T (X_l - t), e = u - p, |z|^2 = e^T C^-1 e, Q = [[u]x, -I],
+ * H_kk += Q^T C^-1 Q, g_k += Q^T C^-1 e, F = L_A^-1 R C^-1 Q (A_l = L_A L_A^T);
+ * per pair (a, b) of one landmark H_{k_a k_b} -= F_a^T F_b. Equal to the numpy
+ * sums to round-off, not bit for bit (another order of operations). */
+static PyObject *track_sums(PyObject *self, PyObject *args) {
+    Py_buffer Rb, tb, fb, ob, sb, pb, cb, Hb, gb, Fb;
+    int jacobian;
+    double rel_rtol;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*pw*w*w*d", &Rb, &tb, &fb, &ob, &sb, &pb, &cb, &jacobian, &Hb, &gb,
+                          &Fb, &rel_rtol))
+        return NULL;
+    PyObject *result = NULL;
+    const Py_ssize_t d = (Py_ssize_t)sizeof(double), q = (Py_ssize_t)sizeof(int64_t);
+    const Py_ssize_t K = Rb.len / (9 * d), M = fb.len / q, L = sb.len / q - 1, P = 6 * K;
+    if (Rb.len != 9 * K * d || tb.len != 3 * K * d || fb.len != M * q || ob.len != M * q || L < 0
+        || pb.len != 3 * M * d || cb.len != 9 * M * d || (jacobian && (Hb.len != P * P * d || gb.len != P * d))) {
+        PyErr_Format(PyExc_ValueError,
+                     "Expected buffers of 9K, 3K float64, M, M, L + 1 int64, 3M, 9M float64 (and 36K^2, 6K) "
+                     "values, got %zd, %zd, %zd, %zd, %zd, %zd, %zd, %zd and %zd bytes",
+                     Rb.len, tb.len, fb.len, ob.len, sb.len, pb.len, cb.len, Hb.len, gb.len);
+        goto done;
+    }
+    const double *Rs = Rb.buf, *ts = tb.buf, *pts = pb.buf, *Cis = cb.buf;
+    const int64_t *frame = fb.buf, *order = ob.buf, *starts = sb.buf;
+    double *H = Hb.buf, *g = gb.buf, *F = Fb.buf;
+    const Py_ssize_t Fcap = Fb.len / (18 * d);
+    double zz = 0.0;
+    Py_ssize_t bad = -1;
+    int err = 0;
+    if (jacobian) {
+        for (Py_ssize_t i = 0; i < P * P; i++)
+            H[i] = 0.0;
+        for (Py_ssize_t i = 0; i < P; i++)
+            g[i] = 0.0;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t l = 0; l < L && !err; l++) {
+        const Py_ssize_t s0 = (Py_ssize_t)starts[l], s1 = (Py_ssize_t)starts[l + 1], n = s1 - s0;
+        if (s0 < 0 || s1 < s0 || s1 > M || (jacobian && n > Fcap)) {
+            err = 1;
+            break;
+        }
+        double A[3][3] = {{0}}, b[3] = {0};
+        for (Py_ssize_t j = s0; j < s1; j++) {
+            const int64_t m = order[j];
+            if (m < 0 || m >= M || frame[m] < 0 || frame[m] >= K) {
+                err = 1;
+                break;
+            }
+            const double *R = Rs + 9 * frame[m], *t = ts + 3 * frame[m], *p = pts + 3 * m, *C = Cis + 9 * m;
+            double y[3], RC[3][3], Lam[3][3];
+            for (int i = 0; i < 3; i++) {
+                y[i] = R[3 * i] * p[0] + R[3 * i + 1] * p[1] + R[3 * i + 2] * p[2] + t[i];
+                for (int c = 0; c < 3; c++)
+                    RC[i][c] = R[3 * i] * C[c] + R[3 * i + 1] * C[3 + c] + R[3 * i + 2] * C[6 + c];
+            }
+            for (int i = 0; i < 3; i++)
+                for (int c = 0; c < 3; c++)
+                    Lam[i][c] = RC[i][0] * R[3 * c] + RC[i][1] * R[3 * c + 1] + RC[i][2] * R[3 * c + 2];
+            for (int i = 0; i < 3; i++) {
+                b[i] += Lam[i][0] * y[0] + Lam[i][1] * y[1] + Lam[i][2] * y[2];
+                for (int c = 0; c < 3; c++)
+                    A[i][c] += Lam[i][c];
+            }
+        }
+        if (err)
+            break;
+        /* the condition test of linalg.relative_min_eigenvalue, on A / tr A */
+        double tr = A[0][0] + A[1][1] + A[2][2];
+        double xx = A[0][0] / tr, yy = A[1][1] / tr, zq = A[2][2] / tr;
+        double xy = A[0][1] / tr, xz = A[0][2] / tr, yz = A[1][2] / tr;
+        double d1 = xx, l21 = xy / xx, l31 = xz / xx, d2 = yy - l21 * xy, tt = yz - l31 * xy;
+        double l32 = tt / d2, d3 = zq - l31 * xz - l32 * tt;
+        double c2 = (xx * yy - xy * xy) + (xx * zq - xz * xz) + (yy * zq - yz * yz);
+        double rel = (d1 * d2 * d3) / (c2 * (xx + yy + zq));
+        if (!(rel > rel_rtol)) {
+            bad = l;
+            break;
+        }
+        /* A = L L^T (upper triangle), X = A^-1 b, Li = L^-1 */
+        double c00 = sqrt(A[0][0]), c10 = A[0][1] / c00, c20 = A[0][2] / c00;
+        double c11 = sqrt(A[1][1] - c10 * c10), c21 = (A[1][2] - c20 * c10) / c11;
+        double c22 = sqrt(A[2][2] - c20 * c20 - c21 * c21);
+        double w0 = b[0] / c00, w1 = (b[1] - c10 * w0) / c11, w2 = (b[2] - c20 * w0 - c21 * w1) / c22;
+        double X[3];
+        X[2] = w2 / c22;
+        X[1] = (w1 - c21 * X[2]) / c11;
+        X[0] = (w0 - c10 * X[1] - c20 * X[2]) / c00;
+        double i00 = 1.0 / c00, i11 = 1.0 / c11, i22 = 1.0 / c22;
+        double i10 = -c10 / (c00 * c11), i21 = -c21 / (c11 * c22), i20 = (c10 * c21 - c11 * c20) / (c00 * c11 * c22);
+        for (Py_ssize_t j = s0; j < s1; j++) {
+            const int64_t m = order[j];
+            const int64_t k = frame[m];
+            const double *R = Rs + 9 * k, *t = ts + 3 * k, *p = pts + 3 * m, *C = Cis + 9 * m;
+            double dX[3] = {X[0] - t[0], X[1] - t[1], X[2] - t[2]}, u[3], e[3], w[3];
+            for (int i = 0; i < 3; i++) {
+                u[i] = R[i] * dX[0] + R[3 + i] * dX[1] + R[6 + i] * dX[2];
+                e[i] = u[i] - p[i];
+            }
+            for (int i = 0; i < 3; i++)
+                w[i] = C[3 * i] * e[0] + C[3 * i + 1] * e[1] + C[3 * i + 2] * e[2];
+            zz += e[0] * w[0] + e[1] * w[1] + e[2] * w[2];
+            if (!jacobian)
+                continue;
+            double Q[3][6] = {{0.0, -u[2], u[1], -1.0, 0.0, 0.0},
+                              {u[2], 0.0, -u[0], 0.0, -1.0, 0.0},
+                              {-u[1], u[0], 0.0, 0.0, 0.0, -1.0}};
+            double CQ[3][6], G[3][6];
+            for (int i = 0; i < 3; i++)
+                for (int c = 0; c < 6; c++)
+                    CQ[i][c] = C[3 * i] * Q[0][c] + C[3 * i + 1] * Q[1][c] + C[3 * i + 2] * Q[2][c];
+            double *Hk = H + 6 * k * P + 6 * k, *gk = g + 6 * k;
+            for (int a = 0; a < 6; a++) {
+                gk[a] += Q[0][a] * w[0] + Q[1][a] * w[1] + Q[2][a] * w[2];
+                for (int c = 0; c < 6; c++)
+                    Hk[a * P + c] += Q[0][a] * CQ[0][c] + Q[1][a] * CQ[1][c] + Q[2][a] * CQ[2][c];
+            }
+            for (int i = 0; i < 3; i++)
+                for (int c = 0; c < 6; c++)
+                    G[i][c] = R[3 * i] * CQ[0][c] + R[3 * i + 1] * CQ[1][c] + R[3 * i + 2] * CQ[2][c];
+            double *Fm = F + 18 * (j - s0);
+            for (int c = 0; c < 6; c++) {
+                Fm[c] = i00 * G[0][c];
+                Fm[6 + c] = i10 * G[0][c] + i11 * G[1][c];
+                Fm[12 + c] = i20 * G[0][c] + i21 * G[1][c] + i22 * G[2][c];
+            }
+        }
+        if (!jacobian)
+            continue;
+        for (Py_ssize_t a = 0; a < n; a++) {
+            const int64_t ka = frame[order[s0 + a]];
+            const double *Fa = F + 18 * a;
+            for (Py_ssize_t c = a; c < n; c++) {
+                const int64_t kc = frame[order[s0 + c]];
+                const double *Fc = F + 18 * c;
+                double *Hac = H + 6 * ka * P + 6 * kc, *Hca = H + 6 * kc * P + 6 * ka;
+                for (int r = 0; r < 6; r++)
+                    for (int s = 0; s < 6; s++) {
+                        double v = Fa[r] * Fc[s] + Fa[6 + r] * Fc[6 + s] + Fa[12 + r] * Fc[12 + s];
+                        Hac[r * P + s] -= v;
+                        if (c != a)
+                            Hca[s * P + r] -= v;
+                    }
+            }
+        }
+    }
+    Py_END_ALLOW_THREADS
+    if (err) {
+        PyErr_SetString(PyExc_ValueError, "Expected starts (L + 1,) from 0 to M, non-decreasing, orders in [0, M), "
+                                          "frames in [0, K) and a scratch of 18 n values for the largest track n");
+        goto done;
+    }
+    if (jacobian && bad < 0)
+        for (Py_ssize_t i = 0; i < P; i++)
+            for (Py_ssize_t c = 0; c < i; c++)
+                H[i * P + c] = H[c * P + i] = 0.5 * (H[i * P + c] + H[c * P + i]);
+    result = Py_BuildValue("(dn)", zz, bad);
+done:
+    PyBuffer_Release(&Rb);
+    PyBuffer_Release(&tb);
+    PyBuffer_Release(&fb);
+    PyBuffer_Release(&ob);
+    PyBuffer_Release(&sb);
+    PyBuffer_Release(&pb);
+    PyBuffer_Release(&cb);
+    PyBuffer_Release(&Hb);
+    PyBuffer_Release(&gb);
+    PyBuffer_Release(&Fb);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"normal_sums", normal_sums, METH_VARARGS,
      "normal_sums(r, rp, V, Vp, R, t, sqrt_w, pose, jacobian, H, g, pivot_rtol) -> (|z|^2, bad index or -1)"},
+    {"track_sums", track_sums, METH_VARARGS,
+     "track_sums(Rs, ts, frame, order, starts, points, Ci, jacobian, H, g, F, rel_rtol) -> (|z|^2, bad landmark or -1)"},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_fastnormal",
-                                    "the compressed set factors' normal equations in one compiled pass", -1,
+                                    "the compressed set and track factors' normal equations in one compiled pass", -1,
                                     methods};
 
 PyMODINIT_FUNC PyInit__fastnormal(void) { return PyModule_Create(&module); }

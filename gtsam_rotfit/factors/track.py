@@ -62,6 +62,7 @@ from scipy.linalg.lapack import dpstrf
 from ..core.covariance_checks import as_covariances
 from ..core import linalg as la
 from ..estimators.cost import SingularCovarianceError
+from . import whitening
 from ._guard import GuardedFactor, check_key, pose3_at, unit_or_robust_noise
 
 __all__ = ["PointTrackFactor", "inverse_cholesky_factors"]
@@ -78,6 +79,10 @@ _PAIR_COST = 10000
 # A_l and C_m count as singular when their condition number exceeds ~1e13
 # (relative_min_eigenvalue's bound), as the pair factors' covariances.
 _SINGULAR_RTOL = 1e-13
+# The compiled pass (whitening.COMPILED: factors/_fastnormal.c track_sums)
+# leaves landmarks within this factor of _SINGULAR_RTOL to the numpy terms
+# (its A_l rounds differently, by ~eps |A_l|): only they decide, and raise.
+_SINGULAR_MARGIN = 4.0
 
 
 def _skew_rows(u: np.ndarray) -> np.ndarray:
@@ -169,6 +174,12 @@ class TrackData:
         cell = self.landmark * n_keys + self.frame
         self.one_per_frame = np.unique(cell).size == m
         self._pairs = None
+        # the compiled pass's inputs: observations grouped by landmark
+        self.order = np.argsort(self.landmark, kind="stable").astype(np.int64)
+        counts = np.bincount(self.landmark, minlength=self.n_landmarks)
+        self.starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.longest = int(counts.max())
+        self.Ci_c = np.ascontiguousarray(self.Ci)
 
     def pairs(self):
         """(a, b): every ordered pair of observations of one landmark (a
@@ -221,12 +232,43 @@ class TrackModel:
         return Rf, A, u, z
 
     # ------------------------------------------------------------ the rows
+    def compiled_sums(self, Rs, ts, jacobian):
+        """(|z|^2, H, g) of the compressed rows in one compiled pass
+        (factors/_fastnormal.c track_sums: the terms of
+        :meth:`normal_equations`, summed per landmark); H, g None without
+        ``jacobian``. None, for the numpy terms to compute, where the pass is
+        not installed or switched off (whitening.COMPILED), or where a
+        landmark's summed information is within _SINGULAR_MARGIN of the
+        singularity test (the numpy terms decide, and raise, naming it)."""
+        if not whitening.COMPILED:
+            return None
+        d = self.data
+        P = 6 * d.n_keys
+        H, g = (np.empty((P, P)), np.empty(P)) if jacobian else (np.empty(0), np.empty(0))
+        F = np.empty(18 * d.longest if jacobian else 0)
+        zz, bad = whitening._fastnormal.track_sums(
+            np.ascontiguousarray(Rs, dtype=np.float64), np.ascontiguousarray(ts, dtype=np.float64), d.frame, d.order,
+            d.starts, d.points, d.Ci_c, jacobian, H, g, F, _SINGULAR_MARGIN * _SINGULAR_RTOL)
+        if bad >= 0:
+            return None
+        return (zz, H, g) if jacobian else (zz, None, None)
+
     def evaluate(self, states, jacobian):
         Rs = np.array([s[0] for s in states])
         ts = np.array([s[1] for s in states])
         d = self.data
-        Rf, A, u, z = self.residuals(Rs, ts)
         K, P = d.n_keys, 6 * d.n_keys
+        if self.compressed:
+            sums = self.compiled_sums(Rs, ts, jacobian)
+            if sums is not None:
+                zz, H, g = sums
+                if not jacobian:
+                    r = np.zeros(P + 1)
+                    r[P] = np.sqrt(zz)
+                    return r, None
+                r, rows = self._rows(zz, H, g)
+                return r, [rows[:, 6 * k : 6 * k + 6] for k in range(K)]
+        Rf, A, u, z = self.residuals(Rs, ts)
         if self.compressed and not jacobian:
             r = np.zeros(P + 1)
             r[P] = np.sqrt(la.dot(z.ravel(), z.ravel()))
@@ -273,7 +315,11 @@ class TrackModel:
         return la.dot(z.ravel(), z.ravel()), 0.5 * (H + H.T), g
 
     def _compressed(self, z, Q, Jx, G, A):
-        zz, H, g = self.normal_equations(z, Q, Jx, G, A)
+        return self._rows(*self.normal_equations(z, Q, Jx, G, A))
+
+    @staticmethod
+    def _rows(zz, H, g):
+        """The 6K + 1 rows of (|z|^2, H, g) (module docstring)."""
         P = H.shape[0]
         rows = np.zeros((P + 1, P))
         r = np.zeros(P + 1)

@@ -12,6 +12,10 @@ checked numerically here too). Tolerances:
   linearization at the same poses (landmarks at their eliminated value):
   both sum the same products in another order, ~eps sqrt(M) |J^T J|;
   asserted at 1e-10 relative to the largest entry.
+* the compiled sums (factors/_fastnormal.c) against the numpy terms: the
+  same products in another order, ~eps sqrt(M) relative; asserted at 1e-12
+  of the largest entry (the error at 1e-13 relative). The compressed rows'
+  tests run with both.
 * optima and marginals after LM on both graphs to relative error tolerance
   1e-15: the estimates agree to ~eps cond(H) in standard deviations (1e-6
   asserted), the marginals to 1e-7 relative (cond(H) ~1e6 here).
@@ -26,6 +30,7 @@ from gtsam.utils.numerical_derivative import numericalDerivative11, numericalDer
 
 import gtsam_rotfit as gr
 from gtsam_rotfit.core.rotation import skew
+from gtsam_rotfit.factors import whitening
 
 X = [gtsam.symbol("x", k) for k in range(5)]
 Lk = gtsam.symbol_shorthand.L
@@ -51,6 +56,15 @@ def _scene(rng, K=4, L=12, sigma=0.05, p_seen=0.7):
             pts.append(poses[k].transformTo(world[l]) + rng.multivariate_normal(np.zeros(3), C))
             covs.append(C)
     return poses, world, np.array(frame), np.array(landmark), np.array(pts), np.array(covs)
+
+
+@pytest.fixture(params=["numpy", "compiled"])
+def sums(request, monkeypatch):
+    """The compressed rows from the numpy terms or from the compiled pass."""
+    if request.param == "compiled" and not whitening.COMPILED:
+        pytest.skip("the compiled pass is not built (python setup.py build_ext --inplace)")
+    monkeypatch.setattr(whitening, "COMPILED", request.param == "compiled")
+    return request.param
 
 
 def _values(poses, rng, scale=0.01):
@@ -175,7 +189,7 @@ def _schur(ref, w, labels):
 
 
 @pytest.mark.parametrize("seed", [0, 4])
-def test_compressed_rows_are_the_landmark_graphs_schur_complement(seed):
+def test_compressed_rows_are_the_landmark_graphs_schur_complement(seed, sums):
     rng = np.random.default_rng(seed)
     poses, _, frame, landmark, pts, covs = _scene(rng)
     f = gr.PointTrackFactor(X[:4], frame, landmark, pts, covs, compressed=True)
@@ -203,7 +217,7 @@ def _optimize(graph, v):
     return gtsam.LevenbergMarquardtOptimizer(graph, v, p).optimize()
 
 
-def test_optimum_and_marginals_equal_the_landmark_graph():
+def test_optimum_and_marginals_equal_the_landmark_graph(sums):
     rng = np.random.default_rng(5)
     poses, _, frame, landmark, pts, covs = _scene(rng, K=4, L=20)
     prior = gtsam.PriorFactorPose3(X[0], poses[0], gtsam.noiseModel.Isotropic.Sigma(6, 1e-3))
@@ -225,7 +239,7 @@ def test_optimum_and_marginals_equal_the_landmark_graph():
     assert g1.error(e1) == pytest.approx(g2.error(e2), rel=1e-9)
 
 
-def test_full_and_compressed_reach_the_same_optimum():
+def test_full_and_compressed_reach_the_same_optimum(sums):
     rng = np.random.default_rng(6)
     poses, _, frame, landmark, pts, covs = _scene(rng, K=3, L=10)
     prior = gtsam.PriorFactorPose3(X[0], poses[0], gtsam.noiseModel.Isotropic.Sigma(6, 1e-3))
@@ -288,6 +302,7 @@ def test_dense_and_pair_sums_of_the_schur_complement_agree(monkeypatch):
     by the pairs' 6x6 blocks: the same H to round-off (1e-12 relative)."""
     from gtsam_rotfit.factors import track
 
+    monkeypatch.setattr(whitening, "COMPILED", False)
     rng = np.random.default_rng(8)
     poses, _, frame, landmark, pts, covs = _scene(rng, K=5, L=15)
     v = _values(poses, rng)
@@ -299,3 +314,37 @@ def test_dense_and_pair_sums_of_the_schur_complement_agree(monkeypatch):
         out.append((A.T @ A, A.T @ b))
     np.testing.assert_allclose(out[1][0], out[0][0], rtol=0, atol=1e-12 * np.abs(out[0][0]).max())
     np.testing.assert_allclose(out[1][1], out[0][1], rtol=0, atol=1e-12 * np.abs(out[0][1]).max())
+
+
+@pytest.mark.skipif(not whitening.COMPILED, reason="the compiled pass is not built (python setup.py build_ext --inplace)")
+@pytest.mark.parametrize("twice", [False, True])
+def test_compiled_sums_equal_the_numpy_terms(monkeypatch, twice):
+    """The compiled pass against the numpy terms: the same error, H and
+    gradient to round-off, also with a landmark seen twice from one frame;
+    where it declines (a landmark near the singularity test: here every one,
+    by a huge margin) the numpy terms give the rows."""
+    from gtsam_rotfit.factors import track
+
+    rng = np.random.default_rng(9)
+    poses, _, frame, landmark, pts, covs = _scene(rng, K=5, L=15)
+    if twice:  # a second observation of landmark landmark[0] from frame[0]
+        frame, landmark = np.r_[frame, frame[0]], np.r_[landmark, landmark[0]]
+        pts, covs = np.r_[pts, pts[:1] + 0.01], np.r_[covs, covs[:1]]
+    v = _values(poses, rng)
+    out = {}
+    for name, compiled, margin in (("numpy", False, 4.0), ("compiled", True, 4.0), ("declined", True, 1e13)):
+        monkeypatch.setattr(whitening, "COMPILED", compiled)
+        monkeypatch.setattr(track, "_SINGULAR_MARGIN", margin)
+        f = gr.PointTrackFactor(X[:5], frame, landmark, pts, covs, compressed=True)
+        if name == "compiled":
+            assert f._model.compiled_sums(*f._poses(v), True) is not None
+        if name == "declined":
+            assert f._model.compiled_sums(*f._poses(v), True) is None
+        A, b = f.linearize(v).jacobian()
+        out[name] = (f.error(v), A.T @ A, A.T @ b)
+    e0, H0, g0 = out["numpy"]
+    for name in ("compiled", "declined"):
+        e, H, g = out[name]
+        assert e == pytest.approx(e0, rel=1e-13)
+        np.testing.assert_allclose(H, H0, rtol=0, atol=1e-12 * np.abs(H0).max())
+        np.testing.assert_allclose(g, g0, rtol=0, atol=1e-12 * np.abs(g0).max())
