@@ -32,7 +32,7 @@ PUBLIC = {
         "svd_rotation", "renormalization", "fns", "pose_ml", "kcr_bound", "KCRBound", "RotationEstimate", "RotfitError",
         "DegenerateGeometryError", "ConvergenceWarning", "stereo", "PointPairFactor", "PointSetFactor",
         "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor",
-        "PointTrackFactor", "fit_rotation", "fit_pose", "PoseEstimate", "GncTlsParams",
+        "PointTrackFactor", "stereo_between_factor", "fit_rotation", "fit_pose", "PoseEstimate", "GncTlsParams",
         "umeyama_similarity", "similarity_ml", "similarity_kcr_bound", "SimilarityBound", "SimilarityEstimate",
         "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
         "SimilarityPointPairBetweenFactor", "fit_similarity",
@@ -40,6 +40,7 @@ PUBLIC = {
     "gtsam_rotfit.stereo": [
         "Camera", "StereoRig", "StereoPoints", "Correction", "TriangulationError", "correct_matches",
         "triangulate", "paper_scene", "PaperScene",
+        "triangulate_rectified", "triangulation_bias", "covariances_at", "link_covariances", "LinkCovariances",
         "CalibrationError", "read_calibration", "read_kitti_calib", "read_opencv_calib",
         "NoiseLevel", "estimate_noise_level", "estimate_noise_level_rectified", "QUANTIZATION_VARIANCE",
     ],
@@ -53,7 +54,7 @@ PUBLIC = {
     "gtsam_rotfit.testing": ["Efficiency", "efficiency", "assert_efficient", "SCENES", "get_scene"],
     "gtsam_rotfit.factors": [
         "PointPairFactor", "PointSetFactor", "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor",
-        "PointSetBetweenFactor", "PointTrackFactor", "fit_rotation", "fit_pose", "GncTlsParams",
+        "PointSetBetweenFactor", "PointTrackFactor", "stereo_between_factor", "fit_rotation", "fit_pose", "GncTlsParams",
         "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
         "SimilarityPointPairBetweenFactor", "fit_similarity",
     ],

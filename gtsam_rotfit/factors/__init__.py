@@ -33,6 +33,7 @@ from .pose import PointPairBetweenFactor, PointSetBetweenFactor, PosePointPairFa
 from .robust import GncTlsParams
 from .rotation import PointPairFactor, PointSetFactor
 from .track import PointTrackFactor
+from .stereo import stereo_between_factor
 from .similarity import (
     SimilarityPointPairBetweenFactor,
     SimilarityPointPairFactor,
@@ -48,6 +49,7 @@ __all__ = [
     "PointPairBetweenFactor",
     "PointSetBetweenFactor",
     "PointTrackFactor",
+    "stereo_between_factor",
     "fit_rotation",
     "fit_pose",
     "GncTlsParams",
