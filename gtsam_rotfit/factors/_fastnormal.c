@@ -233,7 +233,7 @@ done:
 }
 
 
-/* track_sums(Rs, ts, frame, order, starts, points, Ci, jacobian, H, g, F, rel_rtol)
+/* track_sums(Rs, ts, frame, order, starts, points, Ci, jacobian, H, g, F, rel_rtol, X)
  *   Rs, ts     (K, 3, 3), (K, 3) float64, C order: the poses (camera to world)
  *   frame      (M,) int64: each observation's pose
  *   order      (M,) int64: the observations grouped by landmark, landmark l's
@@ -241,6 +241,8 @@ done:
  *   points     (M, 3) float64; Ci (M, 3, 3) float64: C_m^-1 (camera frame)
  *   jacobian   1: also H (the Schur complement, 6K x 6K) and g (6K,)
  *   F          scratch of at least 18 n float64, n the largest track (jacobian)
+ *   X          (L, 3) float64: the eliminated landmarks, written (or an
+ *              empty buffer)
  *   returns    (|z|^2, index): index -1, or the first landmark whose summed
  *              information A_l fails the condition test (linalg's
  *              relative_min_eigenvalue <= rel_rtol; nothing else is
@@ -253,17 +255,18 @@ done:
  * per pair (a, b) of one landmark H_{k_a k_b} -= F_a^T F_b. Equal to the numpy
  * sums to round-off, not bit for bit (another order of operations). */
 static PyObject *track_sums(PyObject *self, PyObject *args) {
-    Py_buffer Rb, tb, fb, ob, sb, pb, cb, Hb, gb, Fb;
+    Py_buffer Rb, tb, fb, ob, sb, pb, cb, Hb, gb, Fb, Xb;
     int jacobian;
     double rel_rtol;
-    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*pw*w*w*d", &Rb, &tb, &fb, &ob, &sb, &pb, &cb, &jacobian, &Hb, &gb,
-                          &Fb, &rel_rtol))
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*pw*w*w*dw*", &Rb, &tb, &fb, &ob, &sb, &pb, &cb, &jacobian, &Hb, &gb,
+                          &Fb, &rel_rtol, &Xb))
         return NULL;
     PyObject *result = NULL;
     const Py_ssize_t d = (Py_ssize_t)sizeof(double), q = (Py_ssize_t)sizeof(int64_t);
     const Py_ssize_t K = Rb.len / (9 * d), M = fb.len / q, L = sb.len / q - 1, P = 6 * K;
     if (Rb.len != 9 * K * d || tb.len != 3 * K * d || fb.len != M * q || ob.len != M * q || L < 0
-        || pb.len != 3 * M * d || cb.len != 9 * M * d || (jacobian && (Hb.len != P * P * d || gb.len != P * d))) {
+        || pb.len != 3 * M * d || cb.len != 9 * M * d || (jacobian && (Hb.len != P * P * d || gb.len != P * d))
+        || (Xb.len != 0 && Xb.len != 3 * L * d)) {
         PyErr_Format(PyExc_ValueError,
                      "Expected buffers of 9K, 3K float64, M, M, L + 1 int64, 3M, 9M float64 (and 36K^2, 6K) "
                      "values, got %zd, %zd, %zd, %zd, %zd, %zd, %zd, %zd and %zd bytes",
@@ -272,7 +275,7 @@ static PyObject *track_sums(PyObject *self, PyObject *args) {
     }
     const double *Rs = Rb.buf, *ts = tb.buf, *pts = pb.buf, *Cis = cb.buf;
     const int64_t *frame = fb.buf, *order = ob.buf, *starts = sb.buf;
-    double *H = Hb.buf, *g = gb.buf, *F = Fb.buf;
+    double *H = Hb.buf, *g = gb.buf, *F = Fb.buf, *Xout = Xb.len ? Xb.buf : NULL;
     const Py_ssize_t Fcap = Fb.len / (18 * d);
     double zz = 0.0;
     Py_ssize_t bad = -1;
@@ -336,6 +339,9 @@ static PyObject *track_sums(PyObject *self, PyObject *args) {
         X[2] = w2 / c22;
         X[1] = (w1 - c21 * X[2]) / c11;
         X[0] = (w0 - c10 * X[1] - c20 * X[2]) / c00;
+        if (Xout)
+            for (int i = 0; i < 3; i++)
+                Xout[3 * l + i] = X[i];
         double i00 = 1.0 / c00, i11 = 1.0 / c11, i22 = 1.0 / c22;
         double i10 = -c10 / (c00 * c11), i21 = -c21 / (c11 * c22), i20 = (c10 * c21 - c11 * c20) / (c00 * c11 * c22);
         for (Py_ssize_t j = s0; j < s1; j++) {
@@ -416,6 +422,7 @@ done:
     PyBuffer_Release(&Hb);
     PyBuffer_Release(&gb);
     PyBuffer_Release(&Fb);
+    PyBuffer_Release(&Xb);
     return result;
 }
 
@@ -423,7 +430,7 @@ static PyMethodDef methods[] = {
     {"normal_sums", normal_sums, METH_VARARGS,
      "normal_sums(r, rp, V, Vp, R, t, sqrt_w, pose, jacobian, H, g, pivot_rtol) -> (|z|^2, bad index or -1)"},
     {"track_sums", track_sums, METH_VARARGS,
-     "track_sums(Rs, ts, frame, order, starts, points, Ci, jacobian, H, g, F, rel_rtol) -> (|z|^2, bad landmark or -1)"},
+     "track_sums(Rs, ts, frame, order, starts, points, Ci, jacobian, H, g, F, rel_rtol, X) -> (|z|^2, bad landmark or -1)"},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_fastnormal",

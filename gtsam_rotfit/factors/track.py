@@ -165,10 +165,7 @@ class TrackData:
         self.Li = covariances if inverse_factors else inverse_cholesky_factors(covariances, m)  # L_m^-1
         self.Ci = np.swapaxes(self.Li, 1, 2) @ self.Li  # C_m^-1
         self.n_keys, self.n, self.n_landmarks = n_keys, m, self.labels.size
-        ones = np.ones(m)
-        # group sums as sparse products: (K, M) and (L, M) indicators
-        self.by_frame = sp.csr_matrix((ones, (self.frame, np.arange(m))), shape=(n_keys, m))
-        self.by_landmark = sp.csr_matrix((ones, (self.landmark, np.arange(m))), shape=(self.n_landmarks, m))
+        self._by = None
         # at most one observation of a landmark per frame: the blocks of
         # eq. (T4) are then filled by assignment (else summed)
         cell = self.landmark * n_keys + self.frame
@@ -180,6 +177,23 @@ class TrackData:
         self.starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self.longest = int(counts.max())
         self.Ci_c = np.ascontiguousarray(self.Ci)
+
+    @property
+    def by_frame(self):
+        """(K, M) indicator of the observations' poses: group sums as sparse products."""
+        return self._indicators()[0]
+
+    @property
+    def by_landmark(self):
+        """(L, M) indicator of the observations' landmarks."""
+        return self._indicators()[1]
+
+    def _indicators(self):
+        if self._by is None:  # (built on first use: the compiled pass does not need them)
+            m, ones = self.n, np.ones(self.n)
+            self._by = (sp.csr_matrix((ones, (self.frame, np.arange(m))), shape=(self.n_keys, m)),
+                        sp.csr_matrix((ones, (self.landmark, np.arange(m))), shape=(self.n_landmarks, m)))
+        return self._by
 
     def pairs(self):
         """(a, b): every ordered pair of observations of one landmark (a
@@ -232,7 +246,13 @@ class TrackModel:
         return Rf, A, u, z
 
     # ------------------------------------------------------------ the rows
-    def compiled_sums(self, Rs, ts, jacobian):
+    def compiled_landmarks(self, Rs, ts):
+        """X (L, 3), the eliminated landmarks, from the compiled pass (None
+        where :meth:`compiled_sums` would give None)."""
+        X = np.empty((self.data.n_landmarks, 3))
+        return None if self.compiled_sums(Rs, ts, False, X) is None else X
+
+    def compiled_sums(self, Rs, ts, jacobian, X=None):
         """(|z|^2, H, g) of the compressed rows in one compiled pass
         (factors/_fastnormal.c track_sums: the terms of
         :meth:`normal_equations`, summed per landmark); H, g None without
@@ -248,7 +268,8 @@ class TrackModel:
         F = np.empty(18 * d.longest if jacobian else 0)
         zz, bad = whitening._fastnormal.track_sums(
             np.ascontiguousarray(Rs, dtype=np.float64), np.ascontiguousarray(ts, dtype=np.float64), d.frame, d.order,
-            d.starts, d.points, d.Ci_c, jacobian, H, g, F, _SINGULAR_MARGIN * _SINGULAR_RTOL)
+            d.starts, d.points, d.Ci_c, jacobian, H, g, F, _SINGULAR_MARGIN * _SINGULAR_RTOL,
+            np.empty(0) if X is None else X)
         if bad >= 0:
             return None
         return (zz, H, g) if jacobian else (zz, None, None)
@@ -427,7 +448,27 @@ class PointTrackFactor(GuardedFactor):
         """The eliminated landmarks at the poses of ``values``: (labels (L,),
         world points X (L, 3)), X_l the information-weighted mean."""
         Rs, ts = self._poses(values)
-        return self._model.data.labels.copy(), self._model.landmarks(Rs, ts)[3]
+        X = self._model.compiled_landmarks(Rs, ts) if self._model.compressed else None
+        return self._model.data.labels.copy(), (self._model.landmarks(Rs, ts)[3] if X is None else X)
+
+    def with_covariances(self, covariances) -> "PointTrackFactor":
+        """The factor of the same keys and observations with other
+        ``covariances`` ((M, 3, 3) or (3, 3), validated as by the
+        constructor; the observations' grouping is reused)."""
+        new = type(self).__new__(type(self))
+        old = self._model.data
+        data = object.__new__(TrackData)
+        data.__dict__.update(old.__dict__)
+        data.Li = inverse_cholesky_factors(covariances, old.n)
+        data.Ci = np.swapaxes(data.Li, 1, 2) @ data.Li
+        data.Ci_c = np.ascontiguousarray(data.Ci)
+        data._pairs, data._by = old._pairs, old._by
+        model = TrackModel(data, self._model.compressed)
+        keys = list(self._keys)
+        GuardedFactor.__init__(new, keys, [6] * len(keys), [pose3_at] * len(keys), model,
+                               unit_or_robust_noise(model.dim, None, "PointTrackFactor"), "PointTrackFactor")
+        new._keys = self._keys
+        return new
 
     def observation_errors(self, values) -> np.ndarray:
         """|z_m|^2 / 2 per observation at the poses of ``values``, shape (M,)."""

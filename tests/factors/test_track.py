@@ -348,3 +348,30 @@ def test_compiled_sums_equal_the_numpy_terms(monkeypatch, twice):
         assert e == pytest.approx(e0, rel=1e-13)
         np.testing.assert_allclose(H, H0, rtol=0, atol=1e-12 * np.abs(H0).max())
         np.testing.assert_allclose(g, g0, rtol=0, atol=1e-12 * np.abs(g0).max())
+
+
+def test_with_covariances_is_the_factor_built_afresh_and_pickles(sums):
+    """with_covariances reuses the observations' grouping: the same error and
+    rows, bit for bit, as the constructor on the new covariances; a pickle
+    round trip keeps them; and its landmarks (compiled or numpy) are the
+    numpy terms' to round-off."""
+    import pickle
+
+    rng = np.random.default_rng(10)
+    poses, _, frame, landmark, pts, covs = _scene(rng, K=4, L=12)
+    v = _values(poses, rng)
+    f = gr.PointTrackFactor(X[:4], frame, landmark, pts, covs)
+    other = covs * np.exp(rng.uniform(-0.5, 0.5, size=frame.size))[:, None, None]
+    g, h = f.with_covariances(other), gr.PointTrackFactor(X[:4], frame, landmark, pts, other)
+    back = pickle.loads(pickle.dumps(g))
+    for k in (g, back):
+        assert k.error(v) == h.error(v)
+        A, b = k.linearize(v).jacobian()
+        A0, b0 = h.linearize(v).jacobian()
+        np.testing.assert_array_equal(A, A0)
+        np.testing.assert_array_equal(b, b0)
+    labels, Xl = g.landmarks(v)
+    Rs, ts = g._poses(v)
+    np.testing.assert_allclose(Xl, g._model.landmarks(Rs, ts)[3], rtol=0, atol=1e-12 * np.abs(Xl).max())
+    with pytest.raises(ValueError, match="positive definite `covariances`"):
+        f.with_covariances(np.zeros((frame.size, 3, 3)))
