@@ -7,6 +7,7 @@ Reproduce (from the repository root):
     python benchmarks/bench_stereo_ba.py --no-kitti --sigmas 0.1 0.25 0.5
     python benchmarks/bench_stereo_ba.py --perturbed-seeds 3   # BA from a perturbed start on more seeds
     python benchmarks/bench_stereo_ba.py --all-settings  # the five stereo settings (which part of the bias each removes)
+    python benchmarks/bench_stereo_ba.py --no-tracks --no-isam2   # without the landmark-track part
 
 Synthetic (``kitti_like_tracks``: KITTI's rig, 30 frames 1 m apart with
 gentle yaw, 3200 landmarks at 4-60 m each seen in 15 consecutive frames,
@@ -56,13 +57,24 @@ freedom, "sd units": RMS over the poses, median and worst pose) and in
 metres / degrees, and the mean difference of the step lengths from the BA's
 (the scale bias).
 
-The machine may be shared: times are wall-clock in one run; the load is printed.
+Landmark tracks (``benchmarks/bench_tracks.py``, after the tables above):
+the track-factor graph (every landmark eliminated, covariances at the fused
+landmarks) against BA from the same start on the synthetic sequence
+(``--track-seeds``) and on KITTI-00, and ISAM2 on landmark tracks frame by
+frame (``--relinearize``).
+
+The machine may be shared: times are wall-clock in one run; the load is
+printed. OpenBLAS runs single-threaded (``OPENBLAS_NUM_THREADS=1`` unless set:
+the numpy side's matrices are small).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # noqa: E402 -- before numpy
+
 import time
 import warnings
 
@@ -202,6 +214,9 @@ def perturbed(truth, rng, pos=0.05, rot_deg=0.1):
 
 # ------------------------------------------------------------------ synthetic
 def synthetic(args):
+    """The tables above; returns {seed: (iterations, seconds, ATE)} of the
+    BA runs from the perturbed start (for the landmark-track part)."""
+    perturbed_runs = {}
     settings = _settings(args)
     methods = [(s, "chain", (1,)) for s in settings] + [(s, "graph", (1, 2)) for s in settings]
     for sigma in args.sigmas:
@@ -253,6 +268,9 @@ def synthetic(args):
         for seed, its, dtp, rtp, atep in pert:
             print(f"BA from truth perturbed by 5 cm / 0.1 deg (seed {seed}): {its} iterations, {dtp:.1f} s, "
                   f"RPE trans {rtp * 1e3:.2f} mm, ATE {atep * 100:.2f} cm")
+            if sigma == (0.5 if 0.5 in args.sigmas else max(args.sigmas)):  # the track part's sigma
+                perturbed_runs[seed] = (its, dtp, atep)
+    return perturbed_runs
 
 
 # ------------------------------------------------------------------ KITTI-00
@@ -318,6 +336,7 @@ def kitti(args):
     print(f"| the files' VO poses (BA's start) | - | {np.sqrt(np.mean(d2) / 6):.2f} | {np.sqrt(np.median(d2) / 6):.2f} "
           f"| {np.sqrt(d2.max() / 6):.2f} | {np.sqrt(np.mean(dm**2)):.3f} | {np.sqrt(np.mean(dd**2)):.3f} | "
           f"{ds.mean():+.2f} +- {ds.std(ddof=1) / np.sqrt(ds.size):.2f} | - |")
+    return dict(tracks=tracks, poses=poses_ba, covs=covs, sigma=sigma, seconds=dt, iterations=its)
 
 
 def _settings(args):
@@ -338,13 +357,26 @@ def main():
     p.add_argument("--all-settings", action="store_true", help="all five stereo settings (default: first-order, default)")
     p.add_argument("--no-kitti", action="store_true")
     p.add_argument("--no-synthetic", action="store_true")
+    p.add_argument("--track-seeds", type=int, default=3, help="seeds of the landmark-track comparison")
+    p.add_argument("--relinearize", type=float, default=0.01, help="ISAM2's relinearization threshold")
+    p.add_argument("--no-tracks", action="store_true", help="without the landmark-track comparison")
+    p.add_argument("--no-isam2", action="store_true", help="without ISAM2 on landmark tracks")
     args = p.parse_args()
     print(f"load average at start: {os.getloadavg()}")
     warnings.simplefilter("ignore")
+    perturbed_runs, ba = {}, None
     if not args.no_synthetic:
-        synthetic(args)
+        perturbed_runs = synthetic(args)
     if not args.no_kitti:
-        kitti(args)
+        ba = kitti(args)
+    import bench_tracks  # the landmark-track part (it imports this module's BA and distances)
+
+    if not args.no_tracks and not args.no_synthetic:
+        bench_tracks.tracks_synthetic(args, perturbed_runs)
+    if not args.no_kitti and not args.no_tracks:
+        bench_tracks.tracks_kitti(args, ba)
+    if not args.no_kitti and not args.no_isam2:
+        bench_tracks.isam2_kitti(args, ba["tracks"], ba["sigma"])
     print(f"\nload average at end: {os.getloadavg()}")
 
 

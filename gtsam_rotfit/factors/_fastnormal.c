@@ -240,7 +240,7 @@ done:
  *              at order[starts[l]:starts[l + 1]]; starts (L + 1,) int64
  *   points     (M, 3) float64; Ci (M, 3, 3) float64: C_m^-1 (camera frame)
  *   jacobian   1: also H (the Schur complement, 6K x 6K) and g (6K,)
- *   F          scratch of at least 18 n float64, n the largest track (jacobian)
+ *   F          scratch of at least 12 n float64, n the largest track (jacobian)
  *   X          (L, 3) float64: the eliminated landmarks, written (or an
  *              empty buffer)
  *   returns    (|z|^2, index): index -1, or the first landmark whose summed
@@ -252,8 +252,10 @@ done:
  * sum R C^-1 R^T, X_l = A_l^-1 sum R C^-1 R^T y, y = R p + t; per observation
  * u = R^T (X_l - t), e = u - p, |z|^2 = e^T C^-1 e, Q = [[u]x, -I],
  * H_kk += Q^T C^-1 Q, g_k += Q^T C^-1 e, F = L_A^-1 R C^-1 Q (A_l = L_A L_A^T);
- * per pair (a, b) of one landmark H_{k_a k_b} -= F_a^T F_b. Equal to the numpy
- * sums to round-off, not bit for bit (another order of operations). */
+ * per pair (a, b) of one landmark H_{k_a k_b} -= F_a^T F_b, from F = [E [u]x, -E],
+ * E = L_A^-1 R C^-1: with M = E_a^T E_b, F_a^T F_b = [[-[u_a]x M [u_b]x, [u_a]x M],
+ * [-M [u_b]x, M]]. Equal to the numpy sums to round-off, not bit for bit
+ * (another order of operations). */
 static PyObject *track_sums(PyObject *self, PyObject *args) {
     Py_buffer Rb, tb, fb, ob, sb, pb, cb, Hb, gb, Fb, Xb;
     int jacobian;
@@ -276,7 +278,7 @@ static PyObject *track_sums(PyObject *self, PyObject *args) {
     const double *Rs = Rb.buf, *ts = tb.buf, *pts = pb.buf, *Cis = cb.buf;
     const int64_t *frame = fb.buf, *order = ob.buf, *starts = sb.buf;
     double *H = Hb.buf, *g = gb.buf, *F = Fb.buf, *Xout = Xb.len ? Xb.buf : NULL;
-    const Py_ssize_t Fcap = Fb.len / (18 * d);
+    const Py_ssize_t Fcap = Fb.len / (12 * d);
     double zz = 0.0;
     Py_ssize_t bad = -1;
     int err = 0;
@@ -361,7 +363,7 @@ static PyObject *track_sums(PyObject *self, PyObject *args) {
             double Q[3][6] = {{0.0, -u[2], u[1], -1.0, 0.0, 0.0},
                               {u[2], 0.0, -u[0], 0.0, -1.0, 0.0},
                               {-u[1], u[0], 0.0, 0.0, 0.0, -1.0}};
-            double CQ[3][6], G[3][6];
+            double CQ[3][6], G[3][3];
             for (int i = 0; i < 3; i++)
                 for (int c = 0; c < 6; c++)
                     CQ[i][c] = C[3 * i] * Q[0][c] + C[3 * i + 1] * Q[1][c] + C[3 * i + 2] * Q[2][c];
@@ -371,31 +373,55 @@ static PyObject *track_sums(PyObject *self, PyObject *args) {
                 for (int c = 0; c < 6; c++)
                     Hk[a * P + c] += Q[0][a] * CQ[0][c] + Q[1][a] * CQ[1][c] + Q[2][a] * CQ[2][c];
             }
+            /* G = R C^-1 (3x3, the last three columns of R CQ with the sign
+             * flipped), E = L_A^-1 G, stored with u */
             for (int i = 0; i < 3; i++)
-                for (int c = 0; c < 6; c++)
-                    G[i][c] = R[3 * i] * CQ[0][c] + R[3 * i + 1] * CQ[1][c] + R[3 * i + 2] * CQ[2][c];
-            double *Fm = F + 18 * (j - s0);
-            for (int c = 0; c < 6; c++) {
+                for (int c = 0; c < 3; c++)
+                    G[i][c] = R[3 * i] * C[c] + R[3 * i + 1] * C[3 + c] + R[3 * i + 2] * C[6 + c];
+            double *Fm = F + 12 * (j - s0);
+            for (int c = 0; c < 3; c++) {
                 Fm[c] = i00 * G[0][c];
-                Fm[6 + c] = i10 * G[0][c] + i11 * G[1][c];
-                Fm[12 + c] = i20 * G[0][c] + i21 * G[1][c] + i22 * G[2][c];
+                Fm[3 + c] = i10 * G[0][c] + i11 * G[1][c];
+                Fm[6 + c] = i20 * G[0][c] + i21 * G[1][c] + i22 * G[2][c];
+                Fm[9 + c] = u[c];
             }
         }
         if (!jacobian)
             continue;
         for (Py_ssize_t a = 0; a < n; a++) {
             const int64_t ka = frame[order[s0 + a]];
-            const double *Fa = F + 18 * a;
+            const double *Ea = F + 12 * a, *ua = Ea + 9;
             for (Py_ssize_t c = a; c < n; c++) {
                 const int64_t kc = frame[order[s0 + c]];
-                const double *Fc = F + 18 * c;
+                const double *Ec = F + 12 * c, *uc = Ec + 9;
+                double M[3][3], N[3][3], B[6][6];
+                for (int r = 0; r < 3; r++)
+                    for (int q2 = 0; q2 < 3; q2++)
+                        M[r][q2] = Ea[r] * Ec[q2] + Ea[3 + r] * Ec[3 + q2] + Ea[6 + r] * Ec[6 + q2];
+                for (int r = 0; r < 3; r++) { /* N = M [u_c]x */
+                    N[r][0] = M[r][1] * uc[2] - M[r][2] * uc[1];
+                    N[r][1] = M[r][2] * uc[0] - M[r][0] * uc[2];
+                    N[r][2] = M[r][0] * uc[1] - M[r][1] * uc[0];
+                }
+                for (int q2 = 0; q2 < 3; q2++) { /* [u_a]x M and -[u_a]x N */
+                    B[0][3 + q2] = ua[1] * M[2][q2] - ua[2] * M[1][q2];
+                    B[1][3 + q2] = ua[2] * M[0][q2] - ua[0] * M[2][q2];
+                    B[2][3 + q2] = ua[0] * M[1][q2] - ua[1] * M[0][q2];
+                    B[0][q2] = -(ua[1] * N[2][q2] - ua[2] * N[1][q2]);
+                    B[1][q2] = -(ua[2] * N[0][q2] - ua[0] * N[2][q2]);
+                    B[2][q2] = -(ua[0] * N[1][q2] - ua[1] * N[0][q2]);
+                }
+                for (int r = 0; r < 3; r++)
+                    for (int q2 = 0; q2 < 3; q2++) {
+                        B[3 + r][q2] = -N[r][q2];
+                        B[3 + r][3 + q2] = M[r][q2];
+                    }
                 double *Hac = H + 6 * ka * P + 6 * kc, *Hca = H + 6 * kc * P + 6 * ka;
                 for (int r = 0; r < 6; r++)
-                    for (int s = 0; s < 6; s++) {
-                        double v = Fa[r] * Fc[s] + Fa[6 + r] * Fc[6 + s] + Fa[12 + r] * Fc[12 + s];
-                        Hac[r * P + s] -= v;
+                    for (int q2 = 0; q2 < 6; q2++) {
+                        Hac[r * P + q2] -= B[r][q2];
                         if (c != a)
-                            Hca[s * P + r] -= v;
+                            Hca[q2 * P + r] -= B[r][q2];
                     }
             }
         }
@@ -403,7 +429,7 @@ static PyObject *track_sums(PyObject *self, PyObject *args) {
     Py_END_ALLOW_THREADS
     if (err) {
         PyErr_SetString(PyExc_ValueError, "Expected starts (L + 1,) from 0 to M, non-decreasing, orders in [0, M), "
-                                          "frames in [0, K) and a scratch of 18 n values for the largest track n");
+                                          "frames in [0, K) and a scratch of 12 n values for the largest track n");
         goto done;
     }
     if (jacobian && bad < 0)

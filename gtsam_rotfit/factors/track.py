@@ -133,13 +133,29 @@ def inverse_cholesky_factors(covariances, m: int) -> np.ndarray:
         Wrong shape, not symmetric, not finite, or singular (condition
         number beyond ~1e13).
     """
-    V = as_covariances(covariances, "covariances", m)  # (6, M) or (6, 1) shared
+    return _inverse_factors_of(_checked_sym6(covariances, m), m)
+
+
+def _checked_sym6(covariances, m: int) -> np.ndarray:
+    """The validated covariances as (6, M) or (6, 1) (shared) sym6 rows."""
+    V = as_covariances(covariances, "covariances", m)
     rel = la.relative_min_eigenvalue(V)
     if not (rel > _SINGULAR_RTOL).all():
         i = int(np.argmax(~(rel > _SINGULAR_RTOL)))
         raise ValueError(f"Expected positive definite `covariances`, got a singular one at index {i}")
+    return V
+
+
+def _inverse_factors_of(V: np.ndarray, m: int) -> np.ndarray:
     C = np.broadcast_to(la.from_sym6(V), (m, 3, 3))
     return _lower_inverse(np.linalg.cholesky(C))
+
+
+def _informations_of(V: np.ndarray, m: int) -> np.ndarray:
+    """C_m^-1 (M, 3, 3) of validated sym6 covariances (linalg.inv: from
+    their LDL^T factors, accurate to ~eps cond)."""
+    W, _ = la.inv(V)
+    return np.ascontiguousarray(np.broadcast_to(la.from_sym6(W), (m, 3, 3)))
 
 
 class TrackData:
@@ -162,8 +178,7 @@ class TrackData:
         self.labels, self.landmark = np.unique(labels, return_inverse=True)
         self.landmark = self.landmark.reshape(-1)
         self.points = pts.copy()
-        self.Li = covariances if inverse_factors else inverse_cholesky_factors(covariances, m)  # L_m^-1
-        self.Ci = np.swapaxes(self.Li, 1, 2) @ self.Li  # C_m^-1
+        self._set_covariances(covariances, inverse_factors, m)
         self.n_keys, self.n, self.n_landmarks = n_keys, m, self.labels.size
         self._by = None
         # at most one observation of a landmark per frame: the blocks of
@@ -176,8 +191,23 @@ class TrackData:
         counts = np.bincount(self.landmark, minlength=self.n_landmarks)
         self.starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self.longest = int(counts.max())
-        self.Ci_c = np.ascontiguousarray(self.Ci)
 
+    def _set_covariances(self, covariances, inverse_factors: bool, m: int):
+        """Ci = C_m^-1 (C order: the compiled pass's input) and L_m^-1 (the
+        numpy terms', made on first use from the validated sym6 rows)."""
+        if inverse_factors:
+            self._Li, self._V = covariances, None
+            self.Ci = np.ascontiguousarray(np.swapaxes(covariances, 1, 2) @ covariances)
+        else:
+            self._Li, self._V = None, _checked_sym6(covariances, m)
+            self.Ci = _informations_of(self._V, m)
+
+    @property
+    def Li(self) -> np.ndarray:
+        """L_m^-1 (M, 3, 3), C_m = L_m L_m^T."""
+        if self._Li is None:
+            self._Li = _inverse_factors_of(self._V, self.n)
+        return self._Li
     @property
     def by_frame(self):
         """(K, M) indicator of the observations' poses: group sums as sparse products."""
@@ -265,10 +295,10 @@ class TrackModel:
         d = self.data
         P = 6 * d.n_keys
         H, g = (np.empty((P, P)), np.empty(P)) if jacobian else (np.empty(0), np.empty(0))
-        F = np.empty(18 * d.longest if jacobian else 0)
+        F = np.empty(12 * d.longest if jacobian else 0)
         zz, bad = whitening._fastnormal.track_sums(
             np.ascontiguousarray(Rs, dtype=np.float64), np.ascontiguousarray(ts, dtype=np.float64), d.frame, d.order,
-            d.starts, d.points, d.Ci_c, jacobian, H, g, F, _SINGULAR_MARGIN * _SINGULAR_RTOL,
+            d.starts, d.points, d.Ci, jacobian, H, g, F, _SINGULAR_MARGIN * _SINGULAR_RTOL,
             np.empty(0) if X is None else X)
         if bad >= 0:
             return None
@@ -459,10 +489,7 @@ class PointTrackFactor(GuardedFactor):
         old = self._model.data
         data = object.__new__(TrackData)
         data.__dict__.update(old.__dict__)
-        data.Li = inverse_cholesky_factors(covariances, old.n)
-        data.Ci = np.swapaxes(data.Li, 1, 2) @ data.Li
-        data.Ci_c = np.ascontiguousarray(data.Ci)
-        data._pairs, data._by = old._pairs, old._by
+        data._set_covariances(covariances, False, old.n)
         model = TrackModel(data, self._model.compressed)
         keys = list(self._keys)
         GuardedFactor.__init__(new, keys, [6] * len(keys), [pose3_at] * len(keys), model,

@@ -4,7 +4,7 @@ eliminated (:class:`~gtsam_rotfit.PointTrackFactor`).
 Frame by frame, each frame's observations (landmark ids, 3-D points in its
 camera frame and their covariances) extend the landmarks' tracks. A track
 is *open* while its landmark was seen in one of the last ``max_gap`` + 1
-frames (a gap: observations dropped by a depth cut, a missed match) and
+frames (a gap: observations dropped by a disparity cut, a missed match) and
 *closed* after that (a landmark id seen again later starts a new track). At
 every frame:
 

@@ -166,8 +166,16 @@ def covariances_at(rig, points, sigma, *, model: str = "two-view", metric=None) 
     s2 = np.broadcast_to(np.square(np.asarray(sigma, dtype=np.float64)), (n,))
     if model == "rectified":
         fx, fy, _, _, b = rectified_parameters(rig)
-        J = rig.camera1.R @ rectified_jacobian(_to_camera(rig, points), fx, fy, b)
-        return s2[:, None, None] * (J @ np.swapaxes(J, 1, 2))
+        J = rectified_jacobian(_to_camera(rig, points), fx, fy, b)
+        C = np.empty((n, 3, 3))
+        for i in range(3):  # J J^T entry by entry (no stack of 3x3 products)
+            for j in range(i, 3):
+                C[:, i, j] = J[:, i, 0] * J[:, j, 0] + J[:, i, 1] * J[:, j, 1] + J[:, i, 2] * J[:, j, 2]
+                C[:, j, i] = C[:, i, j]
+        R = rig.camera1.R
+        if not np.array_equal(R, np.eye(3)):  # into the world frame
+            C = R @ C @ R.T
+        return s2[:, None, None] * C
     if model != "two-view":
         raise ValueError(f"Expected `model` in {MODELS}, got {model!r}")
     J, _ = _projections(rig, points)
