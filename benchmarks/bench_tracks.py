@@ -145,18 +145,23 @@ def isam2_kitti(args, tracks, sigma):
           f"process CPU median {np.median(cpu):.1f} ms, 90% {np.percentile(cpu, 90):.1f} ms; {len(ms)} frames "
           f"({load0} before, {load1} after); final distance to the batch optimum of the same factors: worst "
           f"{np.sqrt(d2.max()):.3g}, median {np.sqrt(np.median(d2)):.3g} (6-dof Mahalanobis)")
-    ms, cpu = _isam2_ba(tracks, sigma, args.relinearize)
-    print(f"baseline, GTSAM's ISAM2 on the stereo BA factors fed the same way: wall median {np.median(ms):.1f} ms, "
-          f"90% {np.percentile(ms, 90):.1f} ms; process CPU median {np.median(cpu):.1f} ms ({_load()})")
+    out = _isam2_ba(tracks, sigma, args.relinearize)
+    if out is not None:
+        ms, cpu = out
+        print(f"baseline, GTSAM's ISAM2 on the stereo BA factors fed the same way: wall median {np.median(ms):.1f} "
+              f"ms, 90% {np.percentile(ms, 90):.1f} ms; process CPU median {np.median(cpu):.1f} ms ({_load()})")
 
 
 def _isam2_ba(tracks, sigma, relinearize_threshold):
     """GTSAM's ISAM2 on the stereo BA factors frame by frame: a landmark
     enters at its first observation (its triangulation from the frame's start
-    pose), the same weak link to the previous frame as Isam2Tracks'."""
+    pose) with a weak prior there (100 m: far points seen once are nearly
+    indeterminate, which ISAM2's Cholesky refuses), the same weak link to the
+    previous frame as Isam2Tracks'. None if ISAM2 still fails."""
     K = gtsam.Cal3_S2Stereo(tracks.fx, tracks.fy, 0.0, tracks.cx, tracks.cy, tracks.baseline)
     noise = gtsam.noiseModel.Isotropic.Sigma(3, float(sigma))
     link = gtsam.noiseModel.Diagonal.Sigmas(np.array([1.0, 1.0, 1.0, 10.0, 10.0, 10.0]))
+    weak = gtsam.noiseModel.Isotropic.Sigma(3, 100.0)
     p = gtsam.ISAM2Params()
     p.setRelinearizeThreshold(relinearize_threshold)
     p.relinearizeSkip = 1
@@ -182,8 +187,14 @@ def _isam2_ba(tracks, sigma, relinearize_threshold):
             g.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(uL, uR, vv), noise, X(k), L(j), K))
             if not seen[j]:
                 seen[j] = True
-                v.insert(L(j), gtsam.Point3(T[:3, :3] @ P[m] + T[:3, 3]))
-        isam.update(g, v)
+                x = gtsam.Point3(T[:3, :3] @ P[m] + T[:3, 3])
+                v.insert(L(j), x)
+                g.add(gtsam.PriorFactorPoint3(L(j), x, weak))
+        try:
+            isam.update(g, v)
+        except RuntimeError as exc:
+            print(f"(GTSAM's ISAM2 on the BA factors failed at frame {k}: {str(exc).strip().splitlines()[0]})")
+            return None
         ms.append(1e3 * (time.perf_counter() - t0))
         cpu.append(1e3 * (time.process_time() - c0))
     return np.array(ms), np.array(cpu)

@@ -37,11 +37,12 @@ def _values(rng):
     return v
 
 
-def _track(rng):
+def _track(rng, compressed=None):
     frame = np.array([0, 1, 2, 0, 1, 0, 2, 1, 2])
     landmark = np.array([0, 0, 0, 1, 1, 2, 2, 3, 3])
     pts = rng.normal(size=(frame.size, 3)) + [0.0, 0.0, 5.0]
-    return gr.PointTrackFactor(X, frame, landmark, pts, stereo_covariances(rng, frame.size, 0.05))
+    return gr.PointTrackFactor(X, frame, landmark, pts, stereo_covariances(rng, frame.size, 0.05),
+                               compressed=compressed)
 
 
 def all_factors(rng):
@@ -66,6 +67,8 @@ def all_factors(rng):
         gr.SimilarityPointPairBetweenFactor(S[0], S[1], r[0], rp[0], V[0], Vp[0]),
         gr.SimilarityPointSetBetweenFactor(S[0], S[1], r, rp, V, Vp),
         _track(rng),
+        _track(rng, compressed=False),
+        _track(rng).with_covariances(stereo_covariances(rng, 9, 0.03)),
     ]
 
 
@@ -88,7 +91,7 @@ def assert_same_linearization(a, b, values):
     assert np.array_equal(Aa, Ab) and np.array_equal(ba, bb)
 
 
-@pytest.mark.parametrize("index", range(16))
+@pytest.mark.parametrize("index", range(18))
 def test_factor_round_trip_is_bitwise(index):
     rng = np.random.default_rng(index)
     f = all_factors(rng)[index]
@@ -177,7 +180,7 @@ def test_registry_forgets_dead_factors():
         g.add(f)
     del f
     gc.collect()
-    assert len(pickling._LIVE) == before + 16  # held by the graph
+    assert len(pickling._LIVE) == before + g.size()  # held by the graph
     del g
     gc.collect()
     assert len(pickling._LIVE) == before
