@@ -20,6 +20,7 @@
                             one-pair versions) on Similarity3 keys
 :mod:`.track`               :class:`PointTrackFactor`: landmarks seen from
                             many Pose3 keys, eliminated (exact 3-D ML)
+:mod:`.track_data`          its observations, validated and grouped
 :mod:`.pickling`            pickling of the factors and of the graphs and
                             Values holding them
 :mod:`.whitening`           whitened residuals and their exact Jacobians
