@@ -83,10 +83,9 @@ def rot3_at(values, key: int, owner: str) -> np.ndarray:
 
 def pose3_at(values, key: int, owner: str):
     """(R, t) of the gtsam.Pose3 at ``key``."""
-    T = _fetch(values, key, "Pose3", "atPose3", owner)
-    R = T.rotation().matrix()
-    t = np.asarray(T.translation(), dtype=float)
-    if not (np.isfinite(R).all() and np.isfinite(t).all()):
+    M = _fetch(values, key, "Pose3", "atPose3", owner).matrix()  # (one call: R and t as stored)
+    R, t = M[:3, :3], M[:3, 3]
+    if not np.isfinite(M).all():
         raise ValueError(f"Expected a finite Pose3 at key {key_name(key)} for {owner}, got R={R.tolist()}, t={t.tolist()}")
     return R, t
 

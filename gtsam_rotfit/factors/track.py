@@ -305,16 +305,20 @@ class PointTrackFactor(GuardedFactor):
         self._keys = tuple(keys)
 
     @classmethod
-    def from_inverse_factors(cls, keys, frame, landmark, points, inverse_factors, *,
+    def from_inverse_factors(cls, keys, frame, landmark, points, inverse_factors, *, informations=None,
                              compressed: bool | None = None) -> "PointTrackFactor":
         """As the constructor, with ``inverse_factors`` (M, 3, 3) = L_m^-1 of
         covariances already validated by :func:`inverse_cholesky_factors`
         (for back-ends that rebuild factors of the same observations: no
-        second validation and factorization)."""
+        second validation and factorization), and optionally their
+        ``informations`` L_m^-T L_m^-1 (M, 3, 3), else computed."""
+        m = np.shape(points)[0]
         Li = np.asarray(inverse_factors, dtype=np.float64)
-        if Li.shape != (np.shape(points)[0], 3, 3):
-            raise ValueError(f"Expected `inverse_factors` of shape ({np.shape(points)[0]}, 3, 3), got {Li.shape}")
-        return cls(keys, frame, landmark, points, Li, compressed=compressed, _inverse_factors=True)
+        if Li.shape != (m, 3, 3):
+            raise ValueError(f"Expected `inverse_factors` of shape ({m}, 3, 3), got {Li.shape}")
+        if informations is not None and np.shape(informations) != (m, 3, 3):
+            raise ValueError(f"Expected `informations` of shape ({m}, 3, 3), got {np.shape(informations)}")
+        return cls(keys, frame, landmark, points, (Li, informations), compressed=compressed, _inverse_factors=True)
 
     @property
     def n(self) -> int:

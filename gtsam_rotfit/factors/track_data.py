@@ -119,9 +119,10 @@ class TrackData:
     def _set_covariances(self, covariances, inverse_factors: bool, m: int):
         """Ci = C_m^-1 (C order: the compiled pass's input) and L_m^-1 (the
         numpy terms', made on first use from the validated sym6 rows)."""
-        if inverse_factors:
-            self._Li, self._V = covariances, None
-            self.Ci = np.ascontiguousarray(np.swapaxes(covariances, 1, 2) @ covariances)
+        if inverse_factors:  # (L^-1, C^-1 or None)
+            Li, Ci = covariances
+            self._Li, self._V = Li, None
+            self.Ci = np.ascontiguousarray(np.swapaxes(Li, 1, 2) @ Li if Ci is None else Ci, dtype=np.float64)
         else:
             self._Li, self._V = None, _checked_sym6(covariances, m)
             self.Ci = _informations_of(self._V, m)

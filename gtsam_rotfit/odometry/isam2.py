@@ -92,7 +92,7 @@ class Isam2Tracks:
         self._isam = gtsam.ISAM2(p)
         self._frames = []          # frame indices, in order of arrival
         self._guess = {}           # frame -> the front-end's pose (for the relative motions)
-        self._open = None          # (frame, id, points, L^-1 of the covariances) of the open tracks
+        self._open = None          # (frame, id, points, L^-1 and C^-1 of the covariances) of the open tracks
         self._open_factor = None   # ISAM2 index of the open-track factor
         self._link = gtsam.noiseModel.Diagonal.Sigmas(_LINK_SIGMAS)
         self._hold_next = True     # hold the next frame (the first, or the first after a reset)
@@ -111,6 +111,7 @@ class Isam2Tracks:
         if ids.shape != (pts.shape[0],):
             raise ValueError(f"Expected `ids` of shape ({pts.shape[0]},), got {ids.shape}")
         covs = inverse_cholesky_factors(covariances, pts.shape[0])  # validated once, kept as L^-1
+        infos = np.swapaxes(covs, 1, 2) @ covs                       # and C^-1
         new = gtsam.NonlinearFactorGraph()
         theta = gtsam.Values()
         pose = np.asarray(pose, dtype=np.float64)
@@ -129,7 +130,8 @@ class Isam2Tracks:
         self._frames.append(index)
         # tracks: close those not seen in the last max_gap + 1 frames, extend the others
         if self._open is None:
-            self._open = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)))
+            self._open = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)),
+                          np.zeros((0, 3, 3)))
         o_frame, o_ids = self._open[0], self._open[1]
         labels, inv = np.unique(o_ids, return_inverse=True)
         last = np.full(labels.size, -1, np.int64)
@@ -138,7 +140,7 @@ class Isam2Tracks:
         closed = tuple(a[~still] for a in self._open)
         kept = tuple(a[still] for a in self._open)
         self._open = tuple(np.concatenate([a, b]) for a, b in
-                           zip(kept, (np.full(ids.size, index), ids, pts, covs)))
+                           zip(kept, (np.full(ids.size, index), ids, pts, covs, infos)))
         n_closed = 0
         f = _tracks_factor(PointTrackFactor, closed)
         if f is not None:
@@ -187,17 +189,18 @@ class Isam2Tracks:
 
 def _tracks_factor(cls, obs):
     """One PointTrackFactor of the observations ``obs`` = (frame, id, points,
-    L^-1 of their covariances), over the landmarks seen from >= 2 frames;
-    None if none."""
-    frame, ids, pts, covs = obs
+    L^-1 and C^-1 of their covariances), over the landmarks seen from >= 2
+    frames; None if none."""
+    frame, ids, pts, covs, infos = obs
     if frame.size == 0:
         return None
     labels, inv, counts = np.unique(ids, return_inverse=True, return_counts=True)
     use = counts[inv.reshape(-1)] >= 2
     if not use.any():
         return None
-    frame, ids, pts, covs = frame[use], ids[use], pts[use], covs[use]
+    frame, ids, pts, covs, infos = frame[use], ids[use], pts[use], covs[use], infos[use]
     frames = np.unique(frame)
     if frames.size < 2:
         return None
-    return cls.from_inverse_factors([_key(k) for k in frames], np.searchsorted(frames, frame), ids, pts, covs)
+    return cls.from_inverse_factors([_key(k) for k in frames], np.searchsorted(frames, frame), ids, pts, covs,
+                                    informations=infos)

@@ -343,16 +343,13 @@ def test_serialization_as_far_as_gtsam_allows():
     gg2.deserialize(gg.serialize())
     assert gg2.error(res) == gg.error(res)
     # a Python CustomFactor cannot go through boost serialization: an
-    # exception, not a crash; and the factor object itself does not pickle
+    # exception, not a crash; pickle takes the graph and the factor
+    # (factors/pickling.py: stock factors by GTSAM's serialization, ours by
+    # their recipe; tests/factors/test_pickling.py covers every factor)
     with pytest.raises(RuntimeError):
         g.serialize()
-    with pytest.raises(RuntimeError):
-        pickle.dumps(g)
-    with pytest.raises(TypeError, match="pickle"):
-        pickle.dumps(ours)
-    # what can be saved instead: the inputs, from which the factor is rebuilt exactly
-    again = gr.PointSetFactor(k1, *pickle.loads(pickle.dumps((r, rp, V, Vp))))
-    assert again.error(res) == ours.error(res)
+    assert pickle.loads(pickle.dumps(g)).error(res) == g.error(res)
+    assert pickle.loads(pickle.dumps(ours)).error(res) == ours.error(res)
 
 
 # -------------------------------------------------------------------- misuse
