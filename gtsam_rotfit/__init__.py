@@ -71,7 +71,8 @@ from importlib import metadata as _metadata
 
 from . import stereo
 from .core.exceptions import ConvergenceWarning, DegenerateGeometryError, RotfitError
-from .core.results import KCRBound, PoseEstimate, RotationEstimate
+from .core.results import KCRBound, PoseEstimate, RobustDiagnostics, RotationEstimate
+from .estimators.consensus import RansacParams
 from .estimators.fns import fns
 from .estimators.kcr import kcr_bound
 from .estimators.pose import pose_ml
@@ -146,6 +147,8 @@ __all__ = [
     "fit_pose",
     "PoseEstimate",
     "GncTlsParams",
+    "RansacParams",
+    "RobustDiagnostics",
     "umeyama_similarity",
     "similarity_ml",
     "similarity_kcr_bound",
