@@ -208,6 +208,9 @@ class TrackSolution:
         LM iterations, all passes.
     seconds : float
         Wall time, the triangulation included.
+    last_step : tuple of float
+        How far the last pass moved the poses: the largest rotation (rad) and
+        translation (m) change of a pose (first order: of the LM solve).
     """
 
     poses: np.ndarray
@@ -216,6 +219,7 @@ class TrackSolution:
     passes: int
     iterations: int
     seconds: float
+    last_step: tuple = (0.0, 0.0)
 
 
 def _graph(first_pose, factors):
@@ -227,6 +231,13 @@ def _graph(first_pose, factors):
 
 def _poses_of(values, n):
     return np.array([values.atPose3(_key(k)).matrix() for k in range(n)])
+
+
+def _step(before, after):
+    """(largest rotation change (rad), largest translation change (m)) of a pose."""
+    dR = np.einsum("kji,kjl->kil", before[:, :3, :3], after[:, :3, :3])
+    angle = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+    return float(angle.max()), float(np.linalg.norm(after[:, :3, 3] - before[:, :3, 3], axis=1).max())
 
 
 def solve_track_graph(tracks, *, initial_poses=None, sigma: float | None = None,
@@ -257,7 +268,8 @@ def solve_track_graph(tracks, *, initial_poses=None, sigma: float | None = None,
         g = _graph(poses[0], factors)
         opt = gtsam.LevenbergMarquardtOptimizer(g, v, gtsam.LevenbergMarquardtParams())
         v = opt.optimize()
-        return TrackSolution(_poses_of(v, n), g, v, 1, int(opt.iterations()), time.perf_counter() - t0)
+        P = _poses_of(v, n)
+        return TrackSolution(P, g, v, 1, int(opt.iterations()), time.perf_counter() - t0, _step(poses, P))
     total = 0
     for _ in range(int(passes)):
         u = np.empty_like(sp.points)  # the fused landmarks seen from each observation's camera
@@ -273,8 +285,8 @@ def solve_track_graph(tracks, *, initial_poses=None, sigma: float | None = None,
         opt = gtsam.LevenbergMarquardtOptimizer(g, v, prm)
         v = opt.optimize()
         total += int(opt.iterations())
-        poses = _poses_of(v, n)
-    return TrackSolution(poses, g, v, int(passes), total, time.perf_counter() - t0)
+        before, poses = poses, _poses_of(v, n)
+    return TrackSolution(poses, g, v, int(passes), total, time.perf_counter() - t0, _step(before, poses))
 
 
 def pairwise_graph(tracks, *, steps=(1, 2), initial_poses=None, sigma: float | None = None,

@@ -83,6 +83,10 @@ def test_second_order_solve_is_the_fixed_point_and_near_the_truth(tracks):
     for second_order in (True, False):
         s = tg.solve_track_graph(tracks, initial_poses=start, sigma=0.5, second_order=second_order)
         assert s.passes == (tg.PASSES if second_order else 1) and s.poses.shape == (tracks.n_frames, 4, 4)
+        if second_order:  # the last pass's change is small against the 5 cm / 0.1 deg start error
+            assert s.last_step[0] < 2e-4 and s.last_step[1] < 0.005, s.last_step
+        else:  # the LM solve's own change: of the start error's size
+            assert s.last_step[1] > 0.01, s.last_step
         p = gtsam.LevenbergMarquardtParams()
         p.setRelativeErrorTol(1e-12)
         opt = gtsam.LevenbergMarquardtOptimizer(s.graph, s.values, p).optimize()
