@@ -18,6 +18,8 @@ def _config(args):
     """The OdometryConfig of the command-line options (None: all defaults)."""
     kw = {name: getattr(args, name) for name in ("window", "sigma", "max_features", "seed")
           if getattr(args, name, None) is not None}
+    if getattr(args, "second_order", None) is not None:
+        kw["second_order"] = args.second_order
     if not kw:
         return None
     from ..odometry.pipeline import OdometryConfig

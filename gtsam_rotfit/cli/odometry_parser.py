@@ -63,6 +63,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     g.add_argument("--max-features", type=positive_int, default=None, metavar="N",
                    help="landmarks kept per frame (default 1500)")
     g.add_argument("--seed", type=int, default=None, help="seed of the RANSAC generator (default 0)")
+    g.add_argument("--first-order", dest="second_order", action="store_false", default=None,
+                   help="the first-order engine: motions from the ML points with covariances at the noisy "
+                        "points (steps shortened by O(sigma^2); default: second order, unbiased)")
     o.add_argument("--no-plot", action="store_true", help="do not draw trajectory.png")
     o.add_argument("--progress", dest="progress", action="store_true", default=None,
                    help="show a progress bar (default: when stderr is a terminal)")

@@ -76,6 +76,7 @@ class WindowFrame:
     ids: np.ndarray             # (M,) landmark ids, sorted
     points: np.ndarray          # (M, 3) in the frame
     covariances: np.ndarray     # (M, 3, 3)
+    stereo: object = None       # StereoPoints of the rows (second order), or None
 
 
 @dataclass(eq=False)
@@ -110,17 +111,62 @@ class SlidingWindow:
             self.final[f.index] = f.pose.copy()
         self.frames = []
 
-    def add(self, index, pose, ids, points, covariances):
+    def add(self, index, pose, ids, points, covariances, stereo=None):
         """Add a tracked frame (initial pose from the frame-to-frame chain) and
-        solve the window; a frame leaving the window is finalized."""
+        solve the window; a frame leaving the window is finalized.
+
+        ``stereo`` (second order): the rows as de-biased
+        :class:`~gtsam_rotfit.stereo.StereoPoints` (``points`` should be
+        theirs); before each solve, the covariances of the landmarks seen
+        more than once are then re-evaluated at the landmarks fused at the
+        current poses (:meth:`covariances_at_landmarks`)."""
         order = np.argsort(ids, kind="stable")
         self.frames.append(WindowFrame(int(index), np.array(pose, float), np.asarray(ids)[order],
-                                       np.asarray(points, float)[order], np.asarray(covariances, float)[order]))
+                                       np.asarray(points, float)[order], np.asarray(covariances, float)[order],
+                                       None if stereo is None else stereo[order]))
         while len(self.frames) > self.size:
             f = self.frames.pop(0)
             self.final[f.index] = f.pose.copy()
         if len(self.frames) >= 2:
+            self.covariances_at_landmarks()
             self._solve()
+
+    def covariances_at_landmarks(self):
+        """Re-evaluate the covariances of the frames with ``stereo`` at the
+        landmarks fused at the current poses.
+
+        The fused landmark is the information-weighted world mean of its
+        observations T_k p_m (weights (R_k C_m R_k^T)^-1); each observation's
+        covariance becomes its stereo model's covariance at the landmark seen
+        from its frame. A covariance at the noisy observation itself is
+        correlated with that observation's noise and biases the window's
+        poses by O(sigma^2); at the fused landmark the correlation is gone to
+        first order (``docs/derivations.md``, section "Second order")."""
+        fr = [f for f in self.frames if f.stereo is not None]
+        if not fr:
+            return
+        ids = np.concatenate([f.ids for f in fr])
+        uniq, inv, counts = np.unique(ids, return_inverse=True, return_counts=True)
+        inv = inv.reshape(-1)
+        Rs = [f.pose[:3, :3] for f in fr]
+        y = np.concatenate([f.points @ R.T + f.pose[:3, 3] for f, R in zip(fr, Rs)])
+        W = np.linalg.inv(np.concatenate([np.einsum("ij,mjk,lk->mil", R, f.covariances, R) for f, R in zip(fr, Rs)]))
+        A = np.zeros((uniq.size, 3, 3))
+        g = np.zeros((uniq.size, 3))
+        np.add.at(A, inv, W)
+        np.add.at(g, inv, np.einsum("mij,mj->mi", W, y))
+        shared = counts >= 2
+        X = np.zeros((uniq.size, 3))
+        X[shared] = np.linalg.solve(A[shared], g[shared][..., None])[..., 0]
+        start = 0
+        for f, R in zip(fr, Rs):
+            rows = inv[start:start + f.ids.size]
+            start += f.ids.size
+            use = shared[rows]
+            if use.any():
+                cov = f.covariances.copy()
+                cov[use] = f.stereo[np.flatnonzero(use)].covariances_at((X[rows[use]] - f.pose[:3, 3]) @ R)
+                f.covariances = cov
 
     def poses(self) -> dict:
         """Current estimate of every frame seen: final ones and the window's."""

@@ -23,12 +23,12 @@ Pipeline per frame
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
-from ..stereo import StereoRig, triangulate, triangulation_bias
+from ..stereo import StereoPoints, StereoRig, triangulate, triangulation_bias
 from ..stereo.noise_level import NoiseLevel, estimate_noise_level_rectified
 
 __all__ = [
@@ -219,6 +219,11 @@ class StereoMatches:
         given).
     sigma : float
         Pixel noise used for the covariances.
+    stereo : StereoPoints or None
+        The same matches as :class:`~gtsam_rotfit.stereo.StereoPoints` at
+        ``sigma``, de-biased to second order whatever ``points`` are (its
+        ``covariances_at`` evaluates the covariance at any point, for
+        :func:`~gtsam_rotfit.stereo.link_covariances`); None without matches.
     """
 
     x_left: np.ndarray
@@ -228,6 +233,7 @@ class StereoMatches:
     index: np.ndarray
     noise: NoiseLevel | None
     sigma: float
+    stereo: StereoPoints | None = None
 
     def __len__(self):
         return len(self.index)
@@ -260,8 +266,9 @@ def triangulate_matches(rig: StereoRig, x_left, x_right, *, sigma: float | None 
         Drop points farther than this along the optical axis.
     second_order : bool, default True
         Subtract each point's second-order bias at the noise level used
-        (:func:`~gtsam_rotfit.stereo.triangulation_bias`); False: the ML
-        points of the paper's first-order model.
+        (:func:`~gtsam_rotfit.stereo.triangulation_bias`) from ``points``;
+        False: the ML points of the paper's first-order model (``stereo``
+        holds the de-biased ones either way).
 
     Returns
     -------
@@ -306,9 +313,16 @@ def triangulate_matches(rig: StereoRig, x_left, x_right, *, sigma: float | None 
     keep &= np.isfinite(ev).all(axis=1) & (ev[:, 0] > 1e-12 * np.maximum(ev[:, 2], 1e-300))
     cov = np.asarray(sp.covariances)[keep] * s**2  # covariances scale with sigma^2 (eq. 47)
     points = np.asarray(sp.points)[keep]
-    if second_order:
-        points = points - triangulation_bias(rig, points, s)   # unbiased to O(sigma^2)
-    return StereoMatches(xl[idx[keep]], xr[idx[keep]], points, cov, idx[keep], noise, s)
+    bias = triangulation_bias(rig, points, s)
+    debiased = points - bias                       # unbiased to O(sigma^2)
+    sub = sp[np.flatnonzero(keep)]
+    views = [a.view() for a in (debiased, cov, bias, sub.pixel_covariances * s**2)]
+    for a in views:
+        a.setflags(write=False)
+    stereo = replace(sub, points=views[0], covariances=views[1], bias=views[2], pixel_covariances=views[3],
+                     sigma=s, second_order=True)
+    return StereoMatches(xl[idx[keep]], xr[idx[keep]], debiased if second_order else points, cov, idx[keep],
+                         noise, s, stereo)
 
 
 def _chi2_1(p):

@@ -240,7 +240,7 @@ def _stationary(R, t, r, rp, cov, covp) -> float:
 
 def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransac_iterations: int = 200,
                     rng=None, R0=None, t0=None, min_inliers: int = 10, robust: str = "ransac",
-                    max_rounds: int = 4) -> MotionEstimate:
+                    max_rounds: int = 4, stereo=None) -> MotionEstimate:
     """Robust ML motion r' = R r + t from stereo points with covariances.
 
     1. :func:`ransac_motion` (3-point hypotheses refined on their sample with
@@ -253,6 +253,21 @@ def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransa
        ``robust="gnc-tls"``: ``fit_pose(..., robust="gnc-tls")`` on all pairs
        from the RANSAC motion (its inliers are GNC's; about 10x slower, the
        same motions on KITTI).
+    3. ``stereo`` given (second order): on the settled inliers, the final
+       motion is the ML fit of the de-biased points with their covariances
+       evaluated at the fused points
+       (:func:`~gtsam_rotfit.stereo.link_covariances`), from the motion of
+       step 2; the inlier set is not re-classified. Without it (first
+       order) the motion of step 2 is final: its covariances, evaluated at
+       the noisy points, bias the motion by O(sigma^2) (``docs/derivations.md``,
+       section "Second order").
+
+    Parameters
+    ----------
+    stereo : (StereoPoints, StereoPoints) or None
+        The rows of ``r`` and of ``rp`` as de-biased
+        :class:`~gtsam_rotfit.stereo.StereoPoints` (e.g.
+        :attr:`~gtsam_rotfit.odometry.frontend.StereoMatches.stereo`), or None.
 
     Raises
     ------
@@ -266,6 +281,8 @@ def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransa
     r, rp = np.asarray(r, float), np.asarray(rp, float)
     cov, covp = np.asarray(cov, float), np.asarray(covp, float)
     n = len(r)
+    if stereo is not None:
+        stereo = _checked_stereo(stereo, n)
     if n < max(min_inliers, 3):
         raise DegenerateGeometryError(f"Expected at least {max(min_inliers, 3)} tracked stereo points, got {n}")
     c2 = float(chi2.ppf(inlier_probability, 3))
@@ -293,15 +310,51 @@ def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransa
         d2 = mahalanobis2(R, t, r, rp, cov, covp)
     if mask.sum() < min_inliers:
         raise DegenerateGeometryError(f"Expected at least {min_inliers} inliers of the ML fit, got {int(mask.sum())}")
+    fitted = (r[mask], rp[mask], cov[mask], covp[mask])   # the final fit's data
+    if stereo is not None:
+        est, fitted = _second_order_fit(stereo, mask, R, t)
+        R, t, converged = np.array(est.R), np.array(est.t), est.converged
+        notes.append("second order: de-biased points, covariances at the fused points")
     if not converged:
-        step = _stationary(R, t, r[mask], rp[mask], cov[mask], covp[mask])
+        step = _stationary(R, t, *fitted)
         if step <= MOTION_ACCEPT_TOL:
             converged = True
             notes.append(f"ML fit stationary to {step:.2g} standard deviations")
         else:
             notes.append("ML fit not converged: " + est.message)
-    cost = 0.5 * float(d2[mask].sum())
+    cost = 0.5 * float(mahalanobis2(R, t, *fitted).sum()) if stereo is not None else 0.5 * float(d2[mask].sum())
     return MotionEstimate(_pose(R, t), mask, bool(converged), cost, est.covariance, n_ransac, "; ".join(notes))
+
+
+def _checked_stereo(stereo, n):
+    from ..stereo import StereoPoints
+
+    try:
+        a, b = stereo
+    except (TypeError, ValueError):
+        raise ValueError(f"Expected `stereo` to be a pair of StereoPoints, got {type(stereo).__name__}") from None
+    if not (isinstance(a, StereoPoints) and isinstance(b, StereoPoints)):
+        raise ValueError(f"Expected `stereo` to be two StereoPoints, got {type(a).__name__} and {type(b).__name__}")
+    if not len(a) == len(b) == n:
+        raise ValueError(f"Expected `stereo` to hold the {n} rows of `r` and `rp`, got {len(a)} and {len(b)}")
+    return a, b
+
+
+def _second_order_fit(stereo, mask, R, t):
+    """The final fit on the inliers ``mask``: de-biased points, covariances at
+    the fused points (:func:`~gtsam_rotfit.stereo.link_covariances`), the
+    exact ML started at (R, t). Returns the estimate and its data (r, rp,
+    cov, covp)."""
+    from ..factors.fit import fit_pose
+    from ..stereo import link_covariances
+
+    sel = np.flatnonzero(mask)
+    a, b = stereo[0][sel], stereo[1][sel]
+    lc = link_covariances(a, b)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)  # reported through `converged`
+        est = fit_pose(a.points, b.points, lc.cov_i, lc.cov_j, initial=_pose(R, t))
+    return est, (np.asarray(a.points), np.asarray(b.points), lc.cov_i, lc.cov_j)
 
 
 def _expand(mask, sub):

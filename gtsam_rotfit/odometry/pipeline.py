@@ -74,7 +74,13 @@ class OdometryConfig:
         the RANSAC generator; ``robust`` ("ransac": RANSAC inliers then
         ML refits until the inlier set is stable; "gnc-tls": ``fit_pose(...,
         robust="gnc-tls")`` from the RANSAC motion), see
-        :func:`~gtsam_rotfit.odometry.motion.estimate_motion`.
+        :func:`~gtsam_rotfit.odometry.motion.estimate_motion`;
+        ``second_order`` (True: on the settled inliers, the final motion from
+        de-biased points with covariances at the fused points, and the same
+        for the back-end's landmarks, so that the trajectory is unbiased to
+        O(sigma^2); False: the first-order engine, whose covariances at the
+        noisy points shorten every step by O(sigma^2), see
+        ``docs/odometry_engine.md``).
     Back-end
         ``window`` (3 frames; 0 or 1 disables it: poses = frame-to-frame;
         longer windows cost more and gain nothing measurable, see
@@ -104,6 +110,7 @@ class OdometryConfig:
     ransac_iterations: int = 200
     min_inliers: int = 12
     robust: str = "ransac"
+    second_order: bool = True
     seed: int = 0
     window: int = 3
     backend_iterations: int = 30
@@ -143,6 +150,7 @@ class _Ref:
     points: np.ndarray   # (M, 3)
     cov: np.ndarray      # (M, 3, 3)
     sigma: float = float("nan")
+    stereo: object = None   # StereoPoints of the rows, de-biased (second order)
 
 
 class _Engine:
@@ -183,7 +191,7 @@ class _Engine:
         m, _ = self.stereo(left, right, x) if len(x) else (fe.triangulate_matches(self.rig, x, x, second_order=False), None)
         ids = np.arange(self.next_id, self.next_id + len(m))
         self.next_id += len(m)
-        return _Ref(index, left, m.x_left, ids, m.points, m.covariances, m.sigma), m.sigma
+        return _Ref(index, left, m.x_left, ids, m.points, m.covariances, m.sigma, m.stereo), m.sigma
 
     def project(self, points):
         p = points @ self.K.T
@@ -333,7 +341,7 @@ class _Run:
             if window is not None:
                 t0 = time.perf_counter()
                 window.reset()
-                window.add(i, pose, ref.ids, ref.points, ref.cov)
+                window.add(i, pose, ref.ids, *self.landmarks(ref))
                 self.tm["backend"] += time.perf_counter() - t0
         else:
             self.carried[i] = (i - 1, self.velocity) if i > 0 else None
@@ -367,12 +375,21 @@ class _Run:
             mot: MotionEstimate = estimate_motion(
                 m.points[is_tracked], ref.points[ref_rows], m.covariances[is_tracked], ref.cov[ref_rows],
                 inlier_probability=cfg.inlier_probability, ransac_iterations=cfg.ransac_iterations, rng=self.eng.rng,
-                R0=T_pred[:3, :3], t0=T_pred[:3, 3], min_inliers=cfg.min_inliers, robust=cfg.robust)
+                R0=T_pred[:3, :3], t0=T_pred[:3, 3], min_inliers=cfg.min_inliers, robust=cfg.robust,
+                stereo=(m.stereo[is_tracked], ref.stereo[ref_rows]) if cfg.second_order else None)
         except (DegenerateGeometryError, np.linalg.LinAlgError, ValueError) as exc:
             # (a ValueError: data the fit refuses, e.g. covariances not numerically
             # positive definite; reported with its message, the run goes on)
             return None, f"{type(exc).__name__}: {exc}"
         return mot, ""
+
+    def landmarks(self, ref):
+        """The reference's (points, covariances[, stereo]) for the back-end:
+        second order, the de-biased points (their covariances re-evaluated
+        there at the fused landmarks); first order, the ML points."""
+        if self.cfg.second_order:
+            return ref.stereo.points, ref.cov, ref.stereo
+        return ref.points, ref.cov
 
     def lost(self, i, gap, n_match, sigma, why):
         """Frame i lost: its pose carried by constant velocity; the reference kept."""
@@ -413,10 +430,11 @@ class _Run:
         ids[new] = np.arange(eng.next_id, eng.next_id + int(new.sum()))
         eng.next_id += int(new.sum())
         keep |= new
-        self.ref = ref = _Ref(i, left, m.x_left[keep], ids[keep], m.points[keep], m.covariances[keep], m.sigma)
+        self.ref = ref = _Ref(i, left, m.x_left[keep], ids[keep], m.points[keep], m.covariances[keep], m.sigma,
+                              m.stereo[keep])
         if window is not None:
             t0 = time.perf_counter()
-            window.add(i, pose, ref.ids, ref.points, ref.cov)
+            window.add(i, pose, ref.ids, *self.landmarks(ref))
             self.tm["backend"] += time.perf_counter() - t0
             if not window.last_converged:
                 r = self.reports[-1]
