@@ -276,6 +276,33 @@ def test_cli_not_converged_counts(rendered, tmp_path, capsys, monkeypatch):
     assert "odometry [" in err and "5/5" in err      # the progress bar
 
 
+def test_cli_first_order_switch(rendered, tmp_path, capsys, monkeypatch):
+    """--first-order passes OdometryConfig(second_order=False); without it the engine's
+    default (second order) is used (the engine stubbed)."""
+    _, root = rendered
+    import gtsam_rotfit.odometry.pipeline as pipeline
+
+    seen = []
+
+    def fake(frames, rig, config=None, *, progress=None):
+        seen.append(config)
+        n = len(frames)
+        F = [SimpleNamespace(index=i, converged=True, lost=False, inliers=40, matches=50, sigma=0.3,
+                             message="stub") for i in range(n)]
+        P = np.tile(np.eye(4), (n, 1, 1))
+        P[:, 2, 3] = 0.8 * np.arange(n)
+        return SimpleNamespace(poses=P, frame_to_frame=P, frames=tuple(F), sigma=0.3)
+
+    monkeypatch.setattr(pipeline, "run_odometry", fake)
+    for extra in (["--first-order"], [], ["--first-order", "--window", "0"]):
+        status, _, _ = run(["odometry", str(root), "-n", "3", "-o", str(tmp_path / "o"), "--no-plot",
+                            "--no-progress", *extra], capsys)
+        assert status == 0
+    assert seen[0] == OdometryConfig(second_order=False)
+    assert seen[1] is None and OdometryConfig().second_order is True
+    assert seen[2] == OdometryConfig(second_order=False, window=0)
+
+
 def _bad_cases():
     def missing_folder(root, tmp):
         return [str(tmp / "nope")], r"nope: expected a sequence folder .*got no such folder"

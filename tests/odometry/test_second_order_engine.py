@@ -144,7 +144,8 @@ def _engine_steps(seeds, n_frames, **config):
 def test_engine_step_lengths_unbiased_by_default():
     """The engine on a simulated KITTI-like sequence (0.5 px on x, y, x', y'; 14 steps of
     1 m): the mean step-length error within 3 standard errors of 0 by default, beyond 4
-    with second_order=False (measured there: about -8 mm per frame, 7 standard errors).
+    with second_order=False (measured there: -5.3 mm per frame, 9.5 standard errors;
+    by default +0.3 mm, 0.7 standard errors).
     The standard error is sd / sqrt(steps): adjacent steps share a frame's noise and are
     negatively correlated, so it over-states the error of the mean (conservative for
     the first bound; the slow test uses the spread of independent runs instead)."""
