@@ -132,6 +132,8 @@ class OdometryConfig:
             raise ValueError(f"Expected `trend_degree` to be an integer >= -1, got {self.trend_degree!r}")
         if self.robust not in ("ransac", "gnc-tls"):
             raise ValueError(f"Expected `robust` to be 'ransac' or 'gnc-tls', got {self.robust!r}")
+        if not isinstance(self.second_order, bool):
+            raise ValueError(f"Expected `second_order` to be True or False, got {self.second_order!r}")
         if self.sigma is not None and not (np.isfinite(self.sigma) and self.sigma > 0):
             raise ValueError(f"Expected `sigma` to be None or a positive number (px), got {self.sigma!r}")
         for name in ("flag_probability", "inlier_probability"):

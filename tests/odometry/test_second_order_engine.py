@@ -86,11 +86,19 @@ def test_estimate_motion_checks_stereo():
         estimate_motion(*args, stereo=(mn.points[jn], mr.stereo[ir]))
 
 
+def test_config_second_order_is_a_flag():
+    assert OdometryConfig().second_order is True
+    with pytest.raises(ValueError, match=r"Expected `second_order` to be True or False, got 'no'"):
+        OdometryConfig(second_order="no")
+
+
 def test_window_covariances_at_the_fused_landmarks():
     """SlidingWindow.covariances_at_landmarks, against a direct computation: each landmark
     seen twice or more is the information-weighted world mean of its observations, and
     each of its observations' covariances is the stereo model's at that mean seen from
-    its frame; a landmark seen once keeps its covariance."""
+    its frame; a landmark seen once keeps its covariance. Tolerance: the 3 x 3 solves
+    carry eps x cond (cond ~ (Z / b)^2 <= 3e3 at 30 m) relative error in the landmark,
+    times 4 in the covariance (~ Z^4): 3e-12; 1e-10 leaves a margin of 30."""
     rng = np.random.default_rng(5)
     rig = _rig()
     X = np.column_stack([rng.uniform(-10, 10, 40), rng.uniform(-2, 1, 40), rng.uniform(6, 30, 40)])
