@@ -32,7 +32,7 @@ PUBLIC = {
         "svd_rotation", "renormalization", "fns", "pose_ml", "kcr_bound", "KCRBound", "RotationEstimate", "RotfitError",
         "DegenerateGeometryError", "ConvergenceWarning", "stereo", "PointPairFactor", "PointSetFactor",
         "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor",
-        "stereo_between_factor", "fit_rotation", "fit_pose", "PoseEstimate", "GncTlsParams",
+        "stereo_between_factor", "fit_rotation", "fit_pose", "PoseEstimate", "GncTlsParams", "RansacParams", "RobustDiagnostics",
         "umeyama_similarity", "similarity_ml", "similarity_kcr_bound", "SimilarityBound", "SimilarityEstimate",
         "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
         "SimilarityPointPairBetweenFactor", "fit_similarity",
@@ -54,7 +54,7 @@ PUBLIC = {
     "gtsam_rotfit.testing": ["Efficiency", "efficiency", "assert_efficient", "SCENES", "get_scene"],
     "gtsam_rotfit.factors": [
         "PointPairFactor", "PointSetFactor", "PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor",
-        "PointSetBetweenFactor", "stereo_between_factor", "fit_rotation", "fit_pose", "GncTlsParams",
+        "PointSetBetweenFactor", "stereo_between_factor", "fit_rotation", "fit_pose", "GncTlsParams", "RansacParams",
         "SimilarityPointSetFactor", "SimilarityPointPairFactor", "SimilarityPointSetBetweenFactor",
         "SimilarityPointPairBetweenFactor", "fit_similarity",
     ],

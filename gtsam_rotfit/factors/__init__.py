@@ -15,6 +15,10 @@
                             (:class:`~.problem.FitProblem`)
 :mod:`.lm`                  GTSAM's LM, polish, stationarity and marginals
 :mod:`.robust`              GNC-TLS (:class:`GncTlsParams`)
+:mod:`.robust_fit`          the consensus options (``robust="ransac"``,
+                            :class:`RansacParams`; GNC-TLS from the
+                            consensus) and the tests behind their
+                            ``converged``
 :mod:`.similarity`          :class:`SimilarityPointSetFactor`,
                             :class:`SimilarityPointSetBetweenFactor` (and
                             one-pair versions) on Similarity3 keys
@@ -27,6 +31,7 @@ from .fit import fit_pose, fit_rotation
 from .fit_similarity import fit_similarity
 from .pose import PointPairBetweenFactor, PointSetBetweenFactor, PosePointPairFactor, PosePointSetFactor
 from .robust import GncTlsParams
+from .robust_fit import RansacParams
 from .rotation import PointPairFactor, PointSetFactor
 from .stereo import stereo_between_factor
 from .similarity import (
@@ -47,6 +52,7 @@ __all__ = [
     "fit_rotation",
     "fit_pose",
     "GncTlsParams",
+    "RansacParams",
     "SimilarityPointSetFactor",
     "SimilarityPointPairFactor",
     "SimilarityPointSetBetweenFactor",
