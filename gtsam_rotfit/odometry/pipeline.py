@@ -8,7 +8,9 @@ frame's own stereo residuals (:mod:`gtsam_rotfit.stereo.noise_level`), the
 frame-to-frame motion by RANSAC + the exact ML fit
 (:func:`gtsam_rotfit.odometry.motion.estimate_motion`), and the sliding-window
 back-end (:class:`gtsam_rotfit.odometry.backend.SlidingWindow`) on the
-inlier tracks.
+inlier tracks. By default (``OdometryConfig.second_order``) the final motion
+and the back-end use de-biased points with covariances at fused points, so
+that the steps are unbiased to O(sigma^2).
 
 Lost frames
 -----------
