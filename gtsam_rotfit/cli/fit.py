@@ -64,6 +64,14 @@ def _options(method: str, args) -> dict:
 
 def run(args) -> int:
     """Run ``gtsam-rotfit fit``; returns the exit status (raises CommandError on failure)."""
+    from pathlib import Path
+
+    files = args.file if isinstance(args.file, list) else [args.file]
+    if len(files) > 1 or Path(files[0]).is_dir():  # many files: one batched table
+        from .fit_many import fit_many_command
+
+        return fit_many_command(args)
+    args.file = files[0]
     if args.similarity:
         from .fit_similarity import run as run_similarity
 

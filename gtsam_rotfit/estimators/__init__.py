@@ -27,6 +27,10 @@
                             FNS and renormalization)
 :mod:`.cost`                J(R) in its rotation form, gradient, information
 :mod:`.quaternion_form`     eq. (13)-(19) in the frame of an anchor rotation
+:mod:`.batch`               many problems at once: the estimators above on
+                            stacks (B, N, 3), one RotationBatch
+:mod:`.batch_kernels`       their batched plain iterations and final checks
+:mod:`.pose_batch`          :func:`pose_ml` on stacks, one PoseBatch
 ==========================  ==================================================
 
 The modules are imported by name (``from gtsam_rotfit.estimators import fns``
