@@ -26,6 +26,8 @@ nothing listed below it, and nothing imports this root):
 :mod:`~.experiment`        the Monte Carlo experiment of section 7: config,
                            data source, runner, results files, plots
 :mod:`~.io`                point-pair files (CSV, NPZ) for ``gtsam-rotfit fit``
+:mod:`~.parallel`          many problems on any executor: :func:`fit_many`
+                           over files or arrays, one results table
 :mod:`~.cli`               the ``gtsam-rotfit`` command line
 =========================  ====================================================
 
@@ -106,6 +108,7 @@ _LAZY = {
     "SimilarityPointSetBetweenFactor": ".factors",
     "SimilarityPointPairBetweenFactor": ".factors",
     "fit_similarity": ".factors",
+    "fit_many": ".parallel",
 }
 
 
@@ -159,4 +162,5 @@ __all__ = [
     "SimilarityPointSetBetweenFactor",
     "SimilarityPointPairBetweenFactor",
     "fit_similarity",
+    "fit_many",
 ]

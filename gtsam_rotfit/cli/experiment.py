@@ -78,11 +78,14 @@ def run(args) -> int:
     names = list(config.methods) + [e.partition("=")[0] for e in config.estimators]
     print(
         f"experiment: scene {config.scene_name}, {len(config.sigmas)} noise levels x {config.trials} trials, "
-        f"methods {', '.join(names)}, seed {config.seed}, {args.jobs} job(s)",
+        f"methods {', '.join(names)}, seed {config.seed}, "
+        + (f"Dask scheduler {args.scheduler}" if args.scheduler else f"{args.jobs} job(s)"),
         file=sys.stderr,
     )
-    with expected_failures(import_error=BAD_INPUT):
-        results = run_experiment(config, jobs=args.jobs, progress=progress)
+    from .executors import executor_for
+
+    with expected_failures(import_error=BAD_INPUT), executor_for(args.scheduler) as ex:
+        results = run_experiment(config, jobs=args.jobs, progress=progress, executor=ex)
     paths = results.save(out)
     print_report(results)
     if plot:

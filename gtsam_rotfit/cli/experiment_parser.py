@@ -50,6 +50,9 @@ def add_parser(sub):
     g.add_argument("--distance", type=positive_float, default=None, help="distance of the cameras from the origin (default 20)")
     g.add_argument("--convergence", type=positive_float, default=None,
                    help="angle between the lines of sight, degrees (default 10; 40 for wide-baseline)")
+    e.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the work units on the Dask scheduler ADDRESS (e.g. tcp://host:8786) instead of "
+                   "--jobs local processes (pip install 'gtsam_rotfit[dask]')")
     e.add_argument("--no-plot", action="store_true", help="do not draw the figures")
     e.add_argument("--progress", dest="progress", action="store_true", default=None,
                    help="show a progress bar (default: when stderr is a terminal)")

@@ -45,7 +45,9 @@ def add_parser(sub):
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    f.add_argument("file", metavar="FILE", help="point pairs: .csv or .npz")
+    f.add_argument("file", metavar="FILE", nargs="+",
+                   help="point pairs: .csv or .npz; several files or a folder (its .csv/.npz files) give one "
+                   "results table, fitted batched (fns, renormalization, svd)")
     f.add_argument("--method", choices=FIT_METHODS, default=None,
                    help="estimator (default fns; with --pose only gtsam-lm)")
     f.add_argument("--pose", action="store_true",
@@ -62,4 +64,15 @@ def add_parser(sub):
                    f"the Newton safeguard, a second start) and of gtsam-lm's Levenberg-Marquardt "
                    f"(default {DEFAULT_MAX_ITER}); an error with svd. The report's iterations are summed "
                    "over the stages")
+    m = f.add_argument_group("many files (several FILEs or a folder)")
+    m.add_argument("--table", default=None, metavar="PATH",
+                   help="write the results table to PATH (.csv, or .json) instead of CSV on stdout")
+    m.add_argument("-j", "--jobs", type=positive_int, default=1,
+                   help="worker processes for the work units (default 1: in this process)")
+    m.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the work units on the Dask scheduler ADDRESS (e.g. tcp://host:8786; "
+                   "pip install 'gtsam_rotfit[dask]')")
+    m.add_argument("--progress", dest="progress", action="store_true", default=None,
+                   help="show a progress bar (default: when stderr is a terminal)")
+    m.add_argument("--no-progress", dest="progress", action="store_false")
     return f

@@ -98,10 +98,15 @@ class Isam2Tracks:
         self._hold_next = True     # hold the next frame (the first, or the first after a reset)
 
     # ------------------------------------------------------------------
-    def add(self, index, pose, ids, points, covariances):
+    def add(self, index, pose, ids, points, covariances, stereo=None):
         """Add frame ``index`` (``pose``: the front-end's camera-to-world
         estimate, 4x4) with its observations: ``ids`` (M,) landmark ids,
-        ``points`` (M, 3) in the camera frame, ``covariances`` (M, 3, 3)."""
+        ``points`` (M, 3) in the camera frame, ``covariances`` (M, 3, 3).
+
+        ``stereo``: the rows as StereoPoints (the sliding window's interface);
+        accepted and not used: ISAM2 takes ``covariances`` as given (the
+        re-evaluation at fused landmarks is the batch and window back-ends').
+        """
         from ..factors.track import PointTrackFactor, inverse_cholesky_factors
 
         t0, c0 = time.perf_counter(), time.process_time()

@@ -204,7 +204,7 @@ def _stationary(R, t, r, rp, cov, covp) -> float:
 
 def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransac_iterations: int = 2000,
                     rng=None, R0=None, t0=None, min_inliers: int = 10, robust: str = "ransac",
-                    max_rounds: int = 10) -> MotionEstimate:
+                    max_rounds: int = 10, stereo=None) -> MotionEstimate:
     """Robust ML motion r' = R r + t from stereo points with covariances:
     :func:`gtsam_rotfit.fit_pose` with ``robust="ransac"`` (default) or
     ``"gnc-tls"`` (GNC-TLS from the consensus), the prediction (R0, t0) as one
@@ -222,6 +222,21 @@ def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransa
     or a second disjoint consensus (another moving object) does make it
     False, with the reason in the message.
 
+    With ``stereo`` (second order), on the settled inliers the final motion
+    is the exact ML fit of the de-biased points with their covariances
+    evaluated at the fused points (:func:`~gtsam_rotfit.stereo.link_covariances`),
+    started at the robust motion; the inlier set is not re-classified.
+    Without it (first order) the robust motion is final: its covariances,
+    evaluated at the noisy points, bias it by O(sigma^2)
+    (``docs/derivations.md``, section "Second order").
+
+    Parameters
+    ----------
+    stereo : (StereoPoints, StereoPoints) or None
+        The rows of ``r`` and of ``rp`` as de-biased
+        :class:`~gtsam_rotfit.stereo.StereoPoints` (e.g.
+        :attr:`~gtsam_rotfit.odometry.frontend.StereoMatches.stereo`), or None.
+
     Raises
     ------
     DegenerateGeometryError
@@ -234,6 +249,8 @@ def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransa
     r, rp = np.asarray(r, float), np.asarray(rp, float)
     cov, covp = np.asarray(cov, float), np.asarray(covp, float)
     n = len(r)
+    if stereo is not None:
+        stereo = _checked_stereo(stereo, n)
     if n < max(min_inliers, 3):
         raise DegenerateGeometryError(f"Expected at least {max(min_inliers, 3)} tracked stereo points, got {n}")
     params = RansacParams(inlier_probability=inlier_probability, max_hypotheses=int(ransac_iterations),
@@ -257,17 +274,60 @@ def estimate_motion(r, rp, cov, covp, *, inlier_probability: float = 0.99, ransa
         raise DegenerateGeometryError(f"Expected at least {min_inliers} inliers of the ML fit, got {int(mask.sum())}")
     others = [k for k in diag.failed if k != "chi2"]
     notes = [f"{robust}: {diag.support} of {n} inliers ({diag.hypotheses} hypotheses, {diag.rounds} ML fits)"]
+    fitted, covariance, final = (r[mask], rp[mask], cov[mask], covp[mask]), est.covariance, None
+    if stereo is not None:
+        final, fitted = _second_order_fit(stereo, mask, R, t)
+        R, t, covariance = np.array(final.R), np.array(final.t), final.covariance
+        others = [k for k in others if k != "stationary"] + ([] if final.converged else ["stationary"])
+        notes.append("second order: de-biased points, covariances at the fused points")
     if others == ["stationary"]:
-        step = _stationary(R, t, r[mask], rp[mask], cov[mask], covp[mask])
+        step = _stationary(R, t, *fitted)
         if step <= MOTION_ACCEPT_TOL:
             others = []
             notes.append(f"ML fit stationary to {step:.2g} standard deviations")
-    notes.extend(why for k, why in zip(diag.failed, diag.reasons) if k in others)
+    if final is not None and "stationary" in others:
+        notes.append("second-order ML fit not converged: " + final.message)
+    notes.extend(why for k, why in zip(diag.failed, diag.reasons)
+                 if k in others and not (final is not None and k == "stationary"))
     converged = not others
-    d2 = mahalanobis2(R, t, r, rp, cov, covp)
-    cost = 0.5 * float(d2[mask].sum())
-    return MotionEstimate(_pose(R, t), mask, bool(converged), cost, est.covariance, diag.support,
+    if final is None:
+        d2 = mahalanobis2(R, t, r, rp, cov, covp)
+        cost = 0.5 * float(d2[mask].sum())
+    else:
+        cost = 0.5 * float(mahalanobis2(R, t, *fitted).sum())
+    return MotionEstimate(_pose(R, t), mask, bool(converged), cost, covariance, diag.support,
                           "; ".join(notes), diag)
+
+
+def _checked_stereo(stereo, n):
+    from ..stereo import StereoPoints
+
+    try:
+        a, b = stereo
+    except (TypeError, ValueError):
+        raise ValueError(f"Expected `stereo` to be a pair of StereoPoints, got {type(stereo).__name__}") from None
+    if not (isinstance(a, StereoPoints) and isinstance(b, StereoPoints)):
+        raise ValueError(f"Expected `stereo` to be two StereoPoints, got {type(a).__name__} and {type(b).__name__}")
+    if not len(a) == len(b) == n:
+        raise ValueError(f"Expected `stereo` to hold the {n} rows of `r` and `rp`, got {len(a)} and {len(b)}")
+    return a, b
+
+
+def _second_order_fit(stereo, mask, R, t):
+    """The final fit on the inliers ``mask``: de-biased points, covariances at
+    the fused points (:func:`~gtsam_rotfit.stereo.link_covariances`), the
+    exact ML started at (R, t). Returns the estimate and its data (r, rp,
+    cov, covp)."""
+    from ..factors.fit import fit_pose
+    from ..stereo import link_covariances
+
+    sel = np.flatnonzero(mask)
+    a, b = stereo[0][sel], stereo[1][sel]
+    lc = link_covariances(a, b)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)  # reported through `converged`
+        est = fit_pose(a.points, b.points, lc.cov_i, lc.cov_j, initial=_pose(R, t))
+    return est, (np.asarray(a.points), np.asarray(b.points), lc.cov_i, lc.cov_j)
 
 
 def _expand(mask, sub):
