@@ -229,7 +229,6 @@ def read_csv(path) -> PointPairs:
     header = None
     header_line = 0
     delimiter = ","
-    trailing = False  # the header ended with an empty column (a trailing delimiter)
     rows: list[list[float]] = []
     lines: list[int] = []
     raw_lines = text.splitlines()
@@ -241,7 +240,7 @@ def read_csv(path) -> PointPairs:
             delimiter = _sniff_delimiter(line)
             cells = next(csv.reader([line], delimiter=delimiter))
             if len(cells) > 1 and not cells[-1].strip():
-                cells, trailing = cells[:-1], True
+                cells = cells[:-1]  # a trailing delimiter on the header
             header = [c.strip().lower() for c in cells]
             header_line = lineno
             _check_header(path, header, lineno, line, delimiter)

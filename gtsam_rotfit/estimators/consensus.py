@@ -262,8 +262,6 @@ def consensus(r, rp, V, Vp, model: str, refit: Callable, params: RansacParams | 
     """
     params = RansacParams() if params is None else params
     rng = np.random.default_rng(0) if rng is None else rng
-    _, m = MODELS[model]
-    c2 = params.c2
     best, d2, hyps = search(r, rp, V, Vp, model, params, rng, pool=pool, extra=extra, min_ratio=min_ratio)
     if best is None:
         return None

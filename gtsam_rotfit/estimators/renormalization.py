@@ -24,8 +24,6 @@ reliability evaluation", IEICE Trans. Inf. & Syst. E81-D(11), 1998.
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 
 from ..core import linalg as la
