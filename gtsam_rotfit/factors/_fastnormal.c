@@ -1,6 +1,8 @@
 /* The normal equations of the compressed set factors (factors._guard.compress)
  * in one compiled pass over the pairs, and those of the compressed track factor
- * (factors.track, track_sums below) in one pass over the landmarks (optional:
+ * (factors.track, track_sums below) in one pass over the landmarks, and those
+ * of the compressed between factor (factors.pose, between_sums below) in one
+ * pass over the pairs (optional:
  * built when a C compiler is there, else the same sums come from the numpy
  * blocks of factors.whitening and factors.track).
  *
@@ -233,6 +235,237 @@ done:
 }
 
 
+/* between_sums(ri, rj, Vi, Vj, Ri, ti, Rj, tj, sqrt_w, jacobian, H, g, pivot_rtol)
+ *   ri, rj     (3, N) float64, C order: the landmarks in frames i and j
+ *              (PairData.r, .rp of PointSetBetweenFactor)
+ *   Vi, Vj     (6, N) float64, C order: their covariances, sym6 rows
+ *   Ri, ti, Rj, tj   (3, 3), (3,), (3, 3), (3,) float64: the two poses
+ *   sqrt_w     (N,) float64 pair weights' square roots, or an empty buffer
+ *   jacobian   1: also H = J^T J (12, 12) and g = J^T z (12,), tangent
+ *              (omega_i, v_i, omega_j, v_j)
+ *   returns    (|z|^2, index): index -1, or the first pair whose
+ *              Sigma = Ri Vi Ri^T + Rj Vj Rj^T fails the pivot test of
+ *              normal_sums (nothing else is meaningful then)
+ *
+ * Per pair, the terms of pose.py's BetweenPairsModel.whitened through
+ * whitening.whiten: e = (s_i + t_i) - (s_j + t_j), s = R r, z = M e with
+ * M = L^-1, Sigma = U_i + U_j = L L^T, U = R V R^T. With Q(U) the 3x3
+ * matrix of normal_sums (Phi(M S_k M^T) z = Q(U) R_k for S_k = [R_k]x U -
+ * U [R_k]x; here M, z of the summed Sigma, U of one side):
+ * dz/domega_i = A_i R_i, A_i = -M [s_i]x - Q(U_i); dz/dv_i = M R_i;
+ * dz/domega_j = A_j R_j, A_j = M [s_j]x - Q(U_j); dz/dv_j = -M R_j. So
+ * J = [A_i | M | A_j | -M] blockdiag(R_i, R_i, R_j, R_j): the pairs' sums
+ * of B^T B and B^T z for B = [A_i | M | A_j] (3 x 9) give J^T J and J^T z
+ * with the rotations applied once at the end. Blocked summation and
+ * round-off as normal_sums. */
+static void sym_from6(const double *p, Py_ssize_t n, Py_ssize_t j, double v[3][3]) {
+    v[0][0] = p[j];
+    v[1][1] = p[n + j];
+    v[2][2] = p[2 * n + j];
+    v[0][1] = v[1][0] = p[3 * n + j];
+    v[0][2] = v[2][0] = p[4 * n + j];
+    v[1][2] = v[2][1] = p[5 * n + j];
+}
+
+/* U = R V R^T (its two triangles averaged) */
+static void congruence(double R[3][3], double v[3][3], double U[3][3]) {
+    double RV[3][3];
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++)
+            RV[i][k] = R[i][0] * v[0][k] + R[i][1] * v[1][k] + R[i][2] * v[2][k];
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++)
+            U[i][k] = RV[i][0] * R[k][0] + RV[i][1] * R[k][1] + RV[i][2] * R[k][2];
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < i; k++)
+            U[i][k] = U[k][i] = 0.5 * (U[i][k] + U[k][i]);
+}
+
+/* Q with Phi(M S_k M^T) z = Q R_k, S_k = [R_k]x U - U [R_k]x (normal_sums) */
+static void phi_rows(double M[3][3], const double z[3], double U[3][3], double Q[3][3]) {
+    for (int i = 0; i < 3; i++) {
+        double vi[3], Um[3], Uv[3];
+        for (int m = 0; m < 3; m++) {
+            double acc = 0.5 * z[i] * M[i][m];
+            for (int l = 0; l < i; l++)
+                acc += z[l] * M[l][m];
+            vi[m] = acc;
+        }
+        for (int m = 0; m < 3; m++) {
+            Um[m] = U[m][0] * M[i][0] + U[m][1] * M[i][1] + U[m][2] * M[i][2];
+            Uv[m] = U[m][0] * vi[0] + U[m][1] * vi[1] + U[m][2] * vi[2];
+        }
+        const double *mi = M[i];
+        Q[i][0] = (Um[1] * vi[2] - Um[2] * vi[1]) - (mi[1] * Uv[2] - mi[2] * Uv[1]);
+        Q[i][1] = (Um[2] * vi[0] - Um[0] * vi[2]) - (mi[2] * Uv[0] - mi[0] * Uv[2]);
+        Q[i][2] = (Um[0] * vi[1] - Um[1] * vi[0]) - (mi[0] * Uv[1] - mi[1] * Uv[0]);
+    }
+}
+
+static PyObject *between_sums(PyObject *self, PyObject *args) {
+    Py_buffer ri, rj, Vi, Vj, Rib, tib, Rjb, tjb, wb, Hb, gb;
+    int jacobian;
+    double pivot_rtol;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*y*y*y*pw*w*d", &ri, &rj, &Vi, &Vj, &Rib, &tib, &Rjb, &tjb, &wb,
+                          &jacobian, &Hb, &gb, &pivot_rtol))
+        return NULL;
+    PyObject *result = NULL;
+    const Py_ssize_t d = (Py_ssize_t)sizeof(double);
+    const Py_ssize_t n = ri.len / (3 * d);
+    if (ri.len != 3 * n * d || rj.len != 3 * n * d || Vi.len != 6 * n * d || Vj.len != 6 * n * d
+        || Rib.len != 9 * d || tib.len != 3 * d || Rjb.len != 9 * d || tjb.len != 3 * d
+        || (wb.len != 0 && wb.len != n * d) || Hb.len != 144 * d || gb.len != 12 * d) {
+        PyErr_Format(PyExc_ValueError,
+                     "Expected float64 buffers of 3N, 3N, 6N, 6N, 9, 3, 9, 3, N or 0, 144 and 12 values (N = %zd), "
+                     "got %zd, %zd, %zd, %zd, %zd, %zd, %zd, %zd, %zd, %zd and %zd bytes",
+                     n, ri.len, rj.len, Vi.len, Vj.len, Rib.len, tib.len, Rjb.len, tjb.len, wb.len, Hb.len, gb.len);
+        goto done;
+    }
+    const double *pri = ri.buf, *prj = rj.buf, *pVi = Vi.buf, *pVj = Vj.buf, *pw = wb.len ? wb.buf : NULL;
+    double Ri[3][3], Rj[3][3], ti[3], tj[3];
+    for (int a = 0; a < 3; a++) {
+        ti[a] = ((const double *)tib.buf)[a];
+        tj[a] = ((const double *)tjb.buf)[a];
+        for (int k = 0; k < 3; k++) {
+            Ri[a][k] = ((const double *)Rib.buf)[3 * a + k];
+            Rj[a][k] = ((const double *)Rjb.buf)[3 * a + k];
+        }
+    }
+    /* sums of B^T B (upper triangle) and B^T z, per block of SUM_BLOCK pairs, then into the totals */
+    double SBB[9][9] = {{0}}, gB[9] = {0}, TBB[9][9] = {{0}}, tB[9] = {0};
+    double zztot = 0.0, zzpart = 0.0;
+    Py_ssize_t bad = -1;
+    int left = SUM_BLOCK;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t j = 0; j < n; j++) {
+        double xi[3] = {pri[j], pri[n + j], pri[2 * n + j]}, xj[3] = {prj[j], prj[n + j], prj[2 * n + j]};
+        double v[3][3], Ui[3][3], Uj[3][3], si[3], sj[3], e[3];
+        sym_from6(pVi, n, j, v);
+        congruence(Ri, v, Ui);
+        sym_from6(pVj, n, j, v);
+        congruence(Rj, v, Uj);
+        for (int a = 0; a < 3; a++) {
+            si[a] = Ri[a][0] * xi[0] + Ri[a][1] * xi[1] + Ri[a][2] * xi[2];
+            sj[a] = Rj[a][0] * xj[0] + Rj[a][1] * xj[1] + Rj[a][2] * xj[2];
+        }
+        for (int a = 0; a < 3; a++)
+            e[a] = (si[a] + ti[a]) - (sj[a] + tj[a]);
+        double S00 = Ui[0][0] + Uj[0][0], S11 = Ui[1][1] + Uj[1][1], S22 = Ui[2][2] + Uj[2][2];
+        double S01 = Ui[0][1] + Uj[0][1], S02 = Ui[0][2] + Uj[0][2], S12 = Ui[1][2] + Uj[1][2];
+        /* Cholesky, the pivot test and M = L^-1 (as normal_sums) */
+        double scale = (S00 + S11 + S22) * pivot_rtol / 3.0;
+        double l00 = sqrt(S00);
+        double l10 = S01 / l00, l20 = S02 / l00;
+        double p1 = S11 - l10 * l10;
+        double l11 = sqrt(p1);
+        double l21 = (S12 - l20 * l10) / l11;
+        double p2 = S22 - l20 * l20 - l21 * l21;
+        double l22 = sqrt(p2);
+        if (!(S00 > scale && p1 > scale && p2 > scale)) {
+            bad = j;
+            break;
+        }
+        double m00 = 1.0 / l00, m11 = 1.0 / l11, m22 = 1.0 / l22;
+        double m10 = -l10 * m00 * m11, m21 = -l21 * m11 * m22;
+        double m20 = -(m21 * l10 + m22 * l20) * m00;
+        double M[3][3] = {{m00, 0.0, 0.0}, {m10, m11, 0.0}, {m20, m21, m22}};
+        double sw = pw ? pw[j] : 1.0;
+        double z[3] = {m00 * e[0], m10 * e[0] + m11 * e[1], m20 * e[0] + m21 * e[1] + m22 * e[2]};
+        double zw[3] = {sw * z[0], sw * z[1], sw * z[2]};
+        zzpart += zw[0] * zw[0] + zw[1] * zw[1] + zw[2] * zw[2];
+        if (jacobian) {
+            double Qi[3][3], Qj[3][3], B[3][9];
+            phi_rows(M, z, Ui, Qi);
+            phi_rows(M, z, Uj, Qj);
+            for (int r = 0; r < 3; r++) {
+                const double *mr = M[r];
+                /* row r of M [s]x: (m_r x s)^T */
+                double msi[3] = {mr[1] * si[2] - mr[2] * si[1], mr[2] * si[0] - mr[0] * si[2],
+                                 mr[0] * si[1] - mr[1] * si[0]};
+                double msj[3] = {mr[1] * sj[2] - mr[2] * sj[1], mr[2] * sj[0] - mr[0] * sj[2],
+                                 mr[0] * sj[1] - mr[1] * sj[0]};
+                for (int m = 0; m < 3; m++) {
+                    B[r][m] = sw * (-msi[m] - Qi[r][m]);
+                    B[r][3 + m] = sw * mr[m];
+                    B[r][6 + m] = sw * (msj[m] - Qj[r][m]);
+                }
+            }
+            for (int a = 0; a < 9; a++) {
+                gB[a] += B[0][a] * zw[0] + B[1][a] * zw[1] + B[2][a] * zw[2];
+                for (int b = a; b < 9; b++)
+                    SBB[a][b] += B[0][a] * B[0][b] + B[1][a] * B[1][b] + B[2][a] * B[2][b];
+            }
+        }
+        if (--left == 0 || j + 1 == n) {
+            left = SUM_BLOCK;
+            zztot += zzpart;
+            zzpart = 0.0;
+            for (int a = 0; a < 9; a++) {
+                tB[a] += gB[a];
+                gB[a] = 0.0;
+                for (int b = a; b < 9; b++) {
+                    TBB[a][b] += SBB[a][b];
+                    SBB[a][b] = 0.0;
+                }
+            }
+        }
+    }
+    Py_END_ALLOW_THREADS
+    if (jacobian && bad < 0) {
+        /* J's blocks: (A_i, M, A_j, -M) times (R_i, R_i, R_j, R_j); H_ab = s_a s_b D_a^T C_{c_a c_b} D_b,
+         * g_a = s_a D_a^T c_{c_a}, with C, c the sums of B^T B, B^T z */
+        static const int col[4] = {0, 1, 2, 1};
+        static const double sgn[4] = {1.0, 1.0, 1.0, -1.0};
+        double (*D[4])[3] = {Ri, Ri, Rj, Rj};
+        for (int a = 0; a < 9; a++)
+            for (int b = 0; b < a; b++)
+                TBB[a][b] = TBB[b][a];
+        double *H = Hb.buf, *g = gb.buf;
+        for (int A = 0; A < 4; A++) {
+            const int ca = 3 * col[A];
+            for (int p = 0; p < 3; p++) {
+                double acc = 0.0;
+                for (int k = 0; k < 3; k++)
+                    acc += D[A][k][p] * tB[ca + k];
+                g[3 * A + p] = sgn[A] * acc;
+            }
+            for (int Bk = A; Bk < 4; Bk++) {
+                const int cb = 3 * col[Bk];
+                const double s = sgn[A] * sgn[Bk];
+                for (int p = 0; p < 3; p++)
+                    for (int q = 0; q < 3; q++) {
+                        double acc = 0.0;
+                        for (int k = 0; k < 3; k++)
+                            for (int l = 0; l < 3; l++)
+                                acc += D[A][k][p] * TBB[ca + k][cb + l] * D[Bk][l][q];
+                        H[(3 * A + p) * 12 + 3 * Bk + q] = s * acc;
+                    }
+            }
+        }
+        for (int a = 0; a < 12; a++)
+            for (int b = 0; b < a; b++) {
+                if (a / 3 == b / 3) /* the diagonal blocks: the mean of their two triangles */
+                    H[b * 12 + a] = 0.5 * (H[b * 12 + a] + H[a * 12 + b]);
+                H[a * 12 + b] = H[b * 12 + a];
+            }
+    }
+    result = Py_BuildValue("(dn)", zztot, bad);
+done:
+    PyBuffer_Release(&ri);
+    PyBuffer_Release(&rj);
+    PyBuffer_Release(&Vi);
+    PyBuffer_Release(&Vj);
+    PyBuffer_Release(&Rib);
+    PyBuffer_Release(&tib);
+    PyBuffer_Release(&Rjb);
+    PyBuffer_Release(&tjb);
+    PyBuffer_Release(&wb);
+    PyBuffer_Release(&Hb);
+    PyBuffer_Release(&gb);
+    return result;
+}
+
+
 /* track_sums(Rs, ts, frame, order, starts, points, Ci, jacobian, H, g, F, rel_rtol, X)
  *   Rs, ts     (K, 3, 3), (K, 3) float64, C order: the poses (camera to world)
  *   frame      (M,) int64: each observation's pose
@@ -455,6 +688,8 @@ done:
 static PyMethodDef methods[] = {
     {"normal_sums", normal_sums, METH_VARARGS,
      "normal_sums(r, rp, V, Vp, R, t, sqrt_w, pose, jacobian, H, g, pivot_rtol) -> (|z|^2, bad index or -1)"},
+    {"between_sums", between_sums, METH_VARARGS,
+     "between_sums(ri, rj, Vi, Vj, Ri, ti, Rj, tj, sqrt_w, jacobian, H, g, pivot_rtol) -> (|z|^2, bad index or -1)"},
     {"track_sums", track_sums, METH_VARARGS,
      "track_sums(Rs, ts, frame, order, starts, points, Ci, jacobian, H, g, F, rel_rtol, X) -> (|z|^2, bad landmark or -1)"},
     {NULL, NULL, 0, NULL}};

@@ -48,8 +48,8 @@ from ._guard import (
 from ..core.validation import PairData
 from ..core.rotation import skew
 from .whitening import (
-    commutator_right, commutator_right_dense, compiled_normal_sums, cross_columns_matrix, rotated_residuals, whiten,
-    whiten_dense,
+    commutator_right, commutator_right_dense, compiled_between_sums, compiled_normal_sums, cross_columns_matrix,
+    rotated_residuals, whiten, whiten_dense,
 )
 
 __all__ = ["PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor"]
@@ -104,6 +104,16 @@ class PosePairsModel:
         return 0.5 * np.einsum("in,in->n", z, z)
 
 
+def _translation_gauge(Ri, Rj) -> np.ndarray:
+    """The (12, 3) orthonormal directions (v_i, v_j) = (Ri^T c, Rj^T c) / sqrt 2
+    in (omega_i, v_i, omega_j, v_j): both poses moved by one world
+    translation c, which leaves every e_a and Sigma_a unchanged."""
+    N = np.zeros((12, 3))
+    N[3:6] = Ri.T / np.sqrt(2.0)
+    N[9:12] = Rj.T / np.sqrt(2.0)
+    return N
+
+
 class BetweenPairsModel:
     """N landmarks seen from two poses: T_i r_i,a = T_j r_j,a."""
 
@@ -141,8 +151,9 @@ class BetweenPairsModel:
     def evaluate(self, states, jacobian):
         (Ri, ti), (Rj, tj) = states
         if self.compressed:
+            sums = compiled_between_sums(self.data, Ri, ti, Rj, tj, self.sqrt_w, jacobian)
             zv, H = compress(lambda sl, jac, o: self.whitened(Ri, ti, Rj, tj, jac, sl, o), self.data.n, self.sqrt_w,
-                             12, jacobian)
+                             12, jacobian, sums, _translation_gauge(Ri, Rj))
         else:
             z, z_D_x = self.whitened(Ri, ti, Rj, tj, jacobian)
             zv, H = flatten(z, z_D_x, self.sqrt_w)

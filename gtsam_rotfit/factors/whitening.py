@@ -240,6 +240,31 @@ def compiled_normal_sums(data, R: np.ndarray, t: np.ndarray | None, sqrt_w: np.n
     return (zz, H, g) if jacobian else (zz, None, None)
 
 
+def compiled_between_sums(data, Ri: np.ndarray, ti: np.ndarray, Rj: np.ndarray, tj: np.ndarray,
+                          sqrt_w: np.ndarray | None, jacobian: bool):
+    """(|z|^2, J^T J, J^T z) of the between factor's whitened residuals
+    (PairData ``data``: the landmarks in frame i as r, in frame j as rp) at
+    the poses (Ri, ti), (Rj, tj), tangent (omega_i, v_i, omega_j, v_j), pair
+    weights sqrt_w^2, in one compiled pass (factors/_fastnormal.c
+    between_sums: the terms of pose.py's BetweenPairsModel.whitened, per
+    pair); H and g are None without ``jacobian``. None, for the numpy blocks
+    to compute, as :func:`compiled_normal_sums`: where the pass is not
+    installed or switched off (COMPILED), where Ri or Rj is not orthonormal
+    to _ORTHONORMAL_TOL (the compressed rows drop the translation gauge's
+    directions, null only for rotations), or where a pair's pivot is within
+    a factor _PIVOT_MARGIN of :func:`cholesky_inverse`'s threshold (the
+    numpy blocks then decide, and raise naming the pair)."""
+    if not COMPILED or max(np.abs(R.T @ R - np.eye(3)).max() for R in (Ri, Rj)) > _ORTHONORMAL_TOL:
+        return None
+    H, g = np.empty((12, 12)), np.empty(12)
+    arrays = [np.require(x, np.float64, ("C", "A")) for x in (data.r, data.rp, data.V, data.Vp, Ri, ti, Rj, tj)]
+    w = np.empty(0) if sqrt_w is None else np.require(sqrt_w, np.float64, ("C", "A"))
+    zz, bad = _fastnormal.between_sums(*arrays, w, jacobian, H, g, _PIVOT_MARGIN * PIVOT_RTOL)
+    if bad >= 0:
+        return None
+    return (zz, H, g) if jacobian else (zz, None, None)
+
+
 def rotated_residuals(data, R: np.ndarray, sl: slice, arena=la.FRESH):
     """The terms of one rotation shared by the one-key factors, for the
     pairs ``sl`` of ``data`` (PairData): (r, s, U, Sigma, e) with s = R r,
