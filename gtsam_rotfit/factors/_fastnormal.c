@@ -38,6 +38,52 @@
 
 #define SUM_BLOCK 256
 
+static void sym_from6(const double *p, Py_ssize_t n, Py_ssize_t j, double v[3][3]) {
+    v[0][0] = p[j];
+    v[1][1] = p[n + j];
+    v[2][2] = p[2 * n + j];
+    v[0][1] = v[1][0] = p[3 * n + j];
+    v[0][2] = v[2][0] = p[4 * n + j];
+    v[1][2] = v[2][1] = p[5 * n + j];
+}
+
+/* U = R V R^T (its two triangles averaged) */
+static void congruence(double R[3][3], double v[3][3], double U[3][3]) {
+    double RV[3][3];
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++)
+            RV[i][k] = R[i][0] * v[0][k] + R[i][1] * v[1][k] + R[i][2] * v[2][k];
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++)
+            U[i][k] = RV[i][0] * R[k][0] + RV[i][1] * R[k][1] + RV[i][2] * R[k][2];
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < i; k++)
+            U[i][k] = U[k][i] = 0.5 * (U[i][k] + U[k][i]);
+}
+
+/* Q with Phi(M S_k M^T) z = Q R_k for S_k = [R_k]x U - U [R_k]x: row i of Q
+ * is q_i = (U m_i) x v_i - m_i x (U v_i), m_i row i of M, v_i = sum_{l<i}
+ * z_l m_l + z_i m_i / 2 (v^T S_k m = R_k . ((U m) x v - m x (U v))) */
+static void phi_rows(double M[3][3], const double z[3], double U[3][3], double Q[3][3]) {
+    for (int i = 0; i < 3; i++) {
+        double vi[3], Um[3], Uv[3];
+        for (int m = 0; m < 3; m++) {
+            double acc = 0.5 * z[i] * M[i][m];
+            for (int l = 0; l < i; l++)
+                acc += z[l] * M[l][m];
+            vi[m] = acc;
+        }
+        for (int m = 0; m < 3; m++) {
+            Um[m] = U[m][0] * M[i][0] + U[m][1] * M[i][1] + U[m][2] * M[i][2];
+            Uv[m] = U[m][0] * vi[0] + U[m][1] * vi[1] + U[m][2] * vi[2];
+        }
+        const double *mi = M[i];
+        Q[i][0] = (Um[1] * vi[2] - Um[2] * vi[1]) - (mi[1] * Uv[2] - mi[2] * Uv[1]);
+        Q[i][1] = (Um[2] * vi[0] - Um[0] * vi[2]) - (mi[2] * Uv[0] - mi[0] * Uv[2]);
+        Q[i][2] = (Um[0] * vi[1] - Um[1] * vi[0]) - (mi[0] * Uv[1] - mi[1] * Uv[0]);
+    }
+}
+
 static PyObject *normal_sums(PyObject *self, PyObject *args) {
     Py_buffer r, rp, V, Vp, Rb, tb, wb, Hb, gb;
     int pose, jacobian;
@@ -75,26 +121,11 @@ static PyObject *normal_sums(PyObject *self, PyObject *args) {
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t j = 0; j < n; j++) {
         double x[3] = {pr[j], pr[n + j], pr[2 * n + j]};
-        double v[3][3], S[3][3], s[3], e[3], U[3][3], RV[3][3];
-        /* V0 as a full matrix */
-        v[0][0] = pV[j];
-        v[1][1] = pV[n + j];
-        v[2][2] = pV[2 * n + j];
-        v[0][1] = v[1][0] = pV[3 * n + j];
-        v[0][2] = v[2][0] = pV[4 * n + j];
-        v[1][2] = v[2][1] = pV[5 * n + j];
-        for (int i = 0; i < 3; i++) {
+        double v[3][3], S[3][3], s[3], e[3], U[3][3];
+        sym_from6(pV, n, j, v); /* V0 as a full matrix */
+        congruence(R, v, U);
+        for (int i = 0; i < 3; i++)
             s[i] = R[i][0] * x[0] + R[i][1] * x[1] + R[i][2] * x[2];
-            for (int k = 0; k < 3; k++)
-                RV[i][k] = R[i][0] * v[0][k] + R[i][1] * v[1][k] + R[i][2] * v[2][k];
-        }
-        for (int i = 0; i < 3; i++)
-            for (int k = 0; k < 3; k++)
-                U[i][k] = RV[i][0] * R[k][0] + RV[i][1] * R[k][1] + RV[i][2] * R[k][2];
-        /* U symmetric (its two triangles agree to round-off: take the mean) */
-        for (int i = 0; i < 3; i++)
-            for (int k = 0; k < i; k++)
-                U[i][k] = U[k][i] = 0.5 * (U[i][k] + U[k][i]);
         S[0][0] = pVp[j] + U[0][0];
         S[1][1] = pVp[n + j] + U[1][1];
         S[2][2] = pVp[2 * n + j] + U[2][2];
@@ -125,31 +156,16 @@ static PyObject *normal_sums(PyObject *self, PyObject *args) {
         double zw[3] = {sw * z[0], sw * z[1], sw * z[2]};
         zzpart += zw[0] * zw[0] + zw[1] * zw[1] + zw[2] * zw[2];
         if (jacobian) {
-            /* Phi(M S_k M^T) z = Q R_k, row i of Q: q_i = (U m_i) x v_i - m_i x (U v_i),
-             * m_i row i of M, v_i = sum_{l<i} z_l m_l + z_i m_i / 2 (S_k = [R_k]x U -
-             * U [R_k]x: v^T S_k m = R_k . ((U m) x v - m x (U v))); M (s x R_k) =
-             * M [s]x R_k: dz/domega = A R with A = M [s]x - Q, dz/dv = -M R */
-            double A[3][3];
+            /* Phi(M S_k M^T) z = Q R_k (phi_rows); M (s x R_k) = M [s]x R_k:
+             * dz/domega = A R with A = M [s]x - Q, dz/dv = -M R */
+            double A[3][3], Q[3][3];
+            phi_rows(M, z, U, Q);
             for (int i = 0; i < 3; i++) {
-                double vi[3], Um[3], Uv[3];
-                for (int m = 0; m < 3; m++) {
-                    double acc = 0.5 * z[i] * M[i][m];
-                    for (int l = 0; l < i; l++)
-                        acc += z[l] * M[l][m];
-                    vi[m] = acc;
-                }
-                for (int m = 0; m < 3; m++) {
-                    Um[m] = U[m][0] * M[i][0] + U[m][1] * M[i][1] + U[m][2] * M[i][2];
-                    Uv[m] = U[m][0] * vi[0] + U[m][1] * vi[1] + U[m][2] * vi[2];
-                }
                 const double *mi = M[i];
-                double q[3] = {(Um[1] * vi[2] - Um[2] * vi[1]) - (mi[1] * Uv[2] - mi[2] * Uv[1]),
-                               (Um[2] * vi[0] - Um[0] * vi[2]) - (mi[2] * Uv[0] - mi[0] * Uv[2]),
-                               (Um[0] * vi[1] - Um[1] * vi[0]) - (mi[0] * Uv[1] - mi[1] * Uv[0])};
                 /* row i of M [s]x: m_i^T [s]x = (m_i x s)^T */
                 double ms[3] = {mi[1] * s[2] - mi[2] * s[1], mi[2] * s[0] - mi[0] * s[2], mi[0] * s[1] - mi[1] * s[0]};
                 for (int m = 0; m < 3; m++)
-                    A[i][m] = sw * (ms[m] - q[m]);
+                    A[i][m] = sw * (ms[m] - Q[i][m]);
             }
             double Mw[3][3];
             for (int i = 0; i < 3; i++)
@@ -250,7 +266,7 @@ done:
  * Per pair, the terms of pose.py's BetweenPairsModel.whitened through
  * whitening.whiten: e = (s_i + t_i) - (s_j + t_j), s = R r, z = M e with
  * M = L^-1, Sigma = U_i + U_j = L L^T, U = R V R^T. With Q(U) the 3x3
- * matrix of normal_sums (Phi(M S_k M^T) z = Q(U) R_k for S_k = [R_k]x U -
+ * matrix of phi_rows (Phi(M S_k M^T) z = Q(U) R_k for S_k = [R_k]x U -
  * U [R_k]x; here M, z of the summed Sigma, U of one side):
  * dz/domega_i = A_i R_i, A_i = -M [s_i]x - Q(U_i); dz/dv_i = M R_i;
  * dz/domega_j = A_j R_j, A_j = M [s_j]x - Q(U_j); dz/dv_j = -M R_j. So
@@ -258,50 +274,6 @@ done:
  * of B^T B and B^T z for B = [A_i | M | A_j] (3 x 9) give J^T J and J^T z
  * with the rotations applied once at the end. Blocked summation and
  * round-off as normal_sums. */
-static void sym_from6(const double *p, Py_ssize_t n, Py_ssize_t j, double v[3][3]) {
-    v[0][0] = p[j];
-    v[1][1] = p[n + j];
-    v[2][2] = p[2 * n + j];
-    v[0][1] = v[1][0] = p[3 * n + j];
-    v[0][2] = v[2][0] = p[4 * n + j];
-    v[1][2] = v[2][1] = p[5 * n + j];
-}
-
-/* U = R V R^T (its two triangles averaged) */
-static void congruence(double R[3][3], double v[3][3], double U[3][3]) {
-    double RV[3][3];
-    for (int i = 0; i < 3; i++)
-        for (int k = 0; k < 3; k++)
-            RV[i][k] = R[i][0] * v[0][k] + R[i][1] * v[1][k] + R[i][2] * v[2][k];
-    for (int i = 0; i < 3; i++)
-        for (int k = 0; k < 3; k++)
-            U[i][k] = RV[i][0] * R[k][0] + RV[i][1] * R[k][1] + RV[i][2] * R[k][2];
-    for (int i = 0; i < 3; i++)
-        for (int k = 0; k < i; k++)
-            U[i][k] = U[k][i] = 0.5 * (U[i][k] + U[k][i]);
-}
-
-/* Q with Phi(M S_k M^T) z = Q R_k, S_k = [R_k]x U - U [R_k]x (normal_sums) */
-static void phi_rows(double M[3][3], const double z[3], double U[3][3], double Q[3][3]) {
-    for (int i = 0; i < 3; i++) {
-        double vi[3], Um[3], Uv[3];
-        for (int m = 0; m < 3; m++) {
-            double acc = 0.5 * z[i] * M[i][m];
-            for (int l = 0; l < i; l++)
-                acc += z[l] * M[l][m];
-            vi[m] = acc;
-        }
-        for (int m = 0; m < 3; m++) {
-            Um[m] = U[m][0] * M[i][0] + U[m][1] * M[i][1] + U[m][2] * M[i][2];
-            Uv[m] = U[m][0] * vi[0] + U[m][1] * vi[1] + U[m][2] * vi[2];
-        }
-        const double *mi = M[i];
-        Q[i][0] = (Um[1] * vi[2] - Um[2] * vi[1]) - (mi[1] * Uv[2] - mi[2] * Uv[1]);
-        Q[i][1] = (Um[2] * vi[0] - Um[0] * vi[2]) - (mi[2] * Uv[0] - mi[0] * Uv[2]);
-        Q[i][2] = (Um[0] * vi[1] - Um[1] * vi[0]) - (mi[0] * Uv[1] - mi[1] * Uv[0]);
-    }
-}
-
 static PyObject *between_sums(PyObject *self, PyObject *args) {
     Py_buffer ri, rj, Vi, Vj, Rib, tib, Rjb, tjb, wb, Hb, gb;
     int jacobian;
