@@ -207,15 +207,16 @@ _COMPRESS_CHOLESKY_RTOL = 1e-8
 COMPRESS_BLOCK = 4096
 
 
-# The rows of a Gauss-Newton matrix with known null directions N (the
-# translation gauge of a between factor) come from the Cholesky factor of
-# its restriction to their complement where |H N| is below this fraction of
-# |H| (their round-off is ~eps |H|; a rotation orthonormal to the 1e-10 that
-# the compiled sums admit leaks ~1e-10 |H|); else from the QR of [J z].
-_NULL_LEAK_RTOL = 1e-10
+# Where J's rows are known to lie in a subspace (P - k of the P tangent
+# directions: the complement of a gauge, such as the between factor's common
+# translation), the rows come from the Cholesky factor of H on that subspace
+# if that restriction holds H to this fraction of |H| (the gauge's round-off
+# leaves ~eps |H|; a rotation orthonormal to the 1e-10 that the compiled sums
+# admit, ~1e-10 |H|); else from the QR of [J z].
+_SPAN_LEAK_RTOL = 1e-10
 
 
-def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bool, sums=None, null=None):
+def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bool, sums=None, span=None):
     """The whitened residuals of N pairs, in blocks, -> the same Gauss-Newton
     model in P + 1 rows: (P + 1,) and (P + 1, P) (P = ``dim``).
 
@@ -229,11 +230,11 @@ def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bo
     while GTSAM copies and eliminates P + 1 rows instead of 3N, and the
     blocks' temporaries stay in cache. Without a Jacobian, the residual is
     (0, ..., 0, |z|) (the same error). ``sums``: (|z|^2, J^T J, J^T z)
-    computed already (whitening.compiled_normal_sums), or None. ``null``:
-    an orthonormal (P, k) basis of directions that J annihilates up to
-    round-off (a gauge), or None: the Cholesky rows are then those of H on
-    their complement (P - k of the P rows; J^T J is rank P - k there and
-    the full-rank test would always send it to the QR rows)."""
+    computed already (whitening.compiled_normal_sums), or None. ``span``:
+    an orthonormal (P, m) basis T of a subspace holding J's rows up to
+    round-off (J annihilates its complement, e.g. a gauge), or None: the
+    Cholesky rows are then those of T^T H T, m of the P rows (H has rank m
+    at most, and the full-rank test would send it to the QR rows)."""
     P = dim
     if sums is not None:
         zz, H, g = sums
@@ -253,14 +254,12 @@ def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bo
         r[P] = np.sqrt(zz)
         return r, None
     A = np.zeros((P + 1, P))
-    Hr, gr, T = H, g, None
-    if null is not None and np.isfinite(H).all():
-        if np.abs(H @ null).max() <= _NULL_LEAK_RTOL * np.abs(H).max():
-            T = np.linalg.qr(null, mode="complete")[0][:, null.shape[1]:]  # (P, P - k) orthonormal complement
-            Hr, gr = T.T @ H @ T, T.T @ g
-            Hr = 0.5 * (Hr + Hr.T)
-        else:
-            Hr = np.full_like(H, np.nan)  # (to the QR rows)
+    Hr, gr, T = H, g, span
+    if T is not None and np.isfinite(H).all():
+        Hr, gr = T.T @ H @ T, T.T @ g
+        Hr = 0.5 * (Hr + Hr.T)
+        if not np.abs(T @ Hr @ T.T - H).max() <= _SPAN_LEAK_RTOL * np.abs(H).max():
+            Hr = np.full_like(Hr, np.nan)  # (to the QR rows)
     w = np.linalg.eigvalsh(Hr) if np.isfinite(Hr).all() else np.array([0.0, 1.0])
     if w[0] > _COMPRESS_CHOLESKY_RTOL * w[-1]:
         L = np.linalg.cholesky(Hr)

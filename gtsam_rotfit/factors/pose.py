@@ -104,14 +104,20 @@ class PosePairsModel:
         return 0.5 * np.einsum("in,in->n", z, z)
 
 
-def _translation_gauge(Ri, Rj) -> np.ndarray:
-    """The (12, 3) orthonormal directions (v_i, v_j) = (Ri^T c, Rj^T c) / sqrt 2
-    in (omega_i, v_i, omega_j, v_j): both poses moved by one world
-    translation c, which leaves every e_a and Sigma_a unchanged."""
-    N = np.zeros((12, 3))
-    N[3:6] = Ri.T / np.sqrt(2.0)
-    N[9:12] = Rj.T / np.sqrt(2.0)
-    return N
+_SQRT_HALF = np.sqrt(0.5)
+
+
+def _between_span(Ri, Rj) -> np.ndarray:
+    """An orthonormal (12, 9) basis of the directions in (omega_i, v_i,
+    omega_j, v_j) that move the residuals: the rotations, and the relative
+    translation (v_i, v_j) = (Ri^T c, -Rj^T c) / sqrt 2. Its complement,
+    both poses moved by one world translation (Ri^T c, Rj^T c), leaves
+    every e_a and Sigma_a unchanged (the translation gauge)."""
+    T = np.zeros((12, 9))
+    T[0:3, 0:3] = T[6:9, 3:6] = np.eye(3)
+    T[3:6, 6:9] = _SQRT_HALF * Ri.T
+    T[9:12, 6:9] = -_SQRT_HALF * Rj.T
+    return T
 
 
 class BetweenPairsModel:
@@ -153,7 +159,7 @@ class BetweenPairsModel:
         if self.compressed:
             sums = compiled_between_sums(self.data, Ri, ti, Rj, tj, self.sqrt_w, jacobian)
             zv, H = compress(lambda sl, jac, o: self.whitened(Ri, ti, Rj, tj, jac, sl, o), self.data.n, self.sqrt_w,
-                             12, jacobian, sums, _translation_gauge(Ri, Rj))
+                             12, jacobian, sums, _between_span(Ri, Rj))
         else:
             z, z_D_x = self.whitened(Ri, ti, Rj, tj, jacobian)
             zv, H = flatten(z, z_D_x, self.sqrt_w)

@@ -248,21 +248,25 @@ def test_fallbacks_to_the_numpy_blocks(monkeypatch):
     assert whitening.compiled_between_sums(m.data, Ri, ti, R_defect, tj, None, True) is None
 
 
-def test_gauge_leak_beyond_round_off_takes_the_qr_rows(monkeypatch):
-    """Where H does not annihilate the given gauge directions (here: a
-    direction J does not annihilate), compress takes the QR rows of [J z],
-    which keep the full rows' model."""
+def test_span_leaving_out_rows_of_j_takes_the_qr_rows():
+    """Where the given subspace does not hold J's rows (here: the first nine
+    coordinates, without v_j), compress takes the QR rows of [J z], which
+    keep the full rows' model; with the between factor's own subspace, the
+    Cholesky rows on it (9 rows) keep it too."""
     args, v = _problem(80, seed=6)
     m = PointSetBetweenFactor(KI, KJ, *args, compressed=True)._model
     Ri, ti, Rj, tj = _poses(v)
-    wrong = np.zeros((12, 3))
-    wrong[:3] = np.eye(3)  # omega_i: not a gauge
+    wrong = np.eye(12)[:, :9]
     whitened = lambda sl, jac, o: m.whitened(Ri, ti, Rj, tj, jac, sl, o)  # noqa: E731
     r1, A1 = _guard.compress(whitened, m.data.n, None, 12, True, None, wrong)
     r2, A2 = _guard.compress(whitened, m.data.n, None, 12, True, None, None)  # (rank 9: the QR rows too)
+    r3, A3 = _guard.compress(whitened, m.data.n, None, 12, True, None, pose._between_span(Ri, Rj))
+    np.testing.assert_array_equal(A1, A2)
+    assert not A3[9:].any() and A3[:9].any()
     z, J = m.whitened(Ri, ti, Rj, tj, True)
     Jr = J.reshape(12, -1)
-    H = Jr @ Jr.T
-    for A in (A1, A2):
+    H, g = Jr @ Jr.T, Jr @ z.ravel()
+    for r, A in ((r1, A1), (r3, A3)):
         np.testing.assert_allclose(A.T @ A, H, rtol=0, atol=100 * 12 * EPS * np.abs(H).max())
-    np.testing.assert_array_equal(A1, A2)
+        np.testing.assert_allclose(A.T @ r, g, rtol=0, atol=100 * 12 * EPS * np.sqrt(np.abs(H).max() * (z**2).sum()))
+        assert abs(r @ r - (z**2).sum()) <= 100 * 12 * EPS * (z**2).sum()
