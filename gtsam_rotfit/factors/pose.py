@@ -48,8 +48,8 @@ from ._guard import (
 from ..core.validation import PairData
 from ..core.rotation import skew
 from .whitening import (
-    commutator_right, commutator_right_dense, compiled_normal_sums, cross_columns_matrix, rotated_residuals, whiten,
-    whiten_dense,
+    commutator_right, commutator_right_dense, compiled_between_sums, compiled_normal_sums, cross_columns_matrix,
+    rotated_residuals, whiten, whiten_dense,
 )
 
 __all__ = ["PosePointPairFactor", "PosePointSetFactor", "PointPairBetweenFactor", "PointSetBetweenFactor"]
@@ -104,6 +104,22 @@ class PosePairsModel:
         return 0.5 * np.einsum("in,in->n", z, z)
 
 
+_SQRT_HALF = np.sqrt(0.5)
+
+
+def _between_span(Ri, Rj) -> np.ndarray:
+    """An orthonormal (12, 9) basis of the directions in (omega_i, v_i,
+    omega_j, v_j) that move the residuals: the rotations, and the relative
+    translation (v_i, v_j) = (Ri^T c, -Rj^T c) / sqrt 2. Its complement,
+    both poses moved by one world translation (Ri^T c, Rj^T c), leaves
+    every e_a and Sigma_a unchanged (the translation gauge)."""
+    T = np.zeros((12, 9))
+    T[0:3, 0:3] = T[6:9, 3:6] = np.eye(3)
+    T[3:6, 6:9] = _SQRT_HALF * Ri.T
+    T[9:12, 6:9] = -_SQRT_HALF * Rj.T
+    return T
+
+
 class BetweenPairsModel:
     """N landmarks seen from two poses: T_i r_i,a = T_j r_j,a."""
 
@@ -141,8 +157,9 @@ class BetweenPairsModel:
     def evaluate(self, states, jacobian):
         (Ri, ti), (Rj, tj) = states
         if self.compressed:
+            sums = compiled_between_sums(self.data, Ri, ti, Rj, tj, self.sqrt_w, jacobian)
             zv, H = compress(lambda sl, jac, o: self.whitened(Ri, ti, Rj, tj, jac, sl, o), self.data.n, self.sqrt_w,
-                             12, jacobian)
+                             12, jacobian, sums, _between_span(Ri, Rj))
         else:
             z, z_D_x = self.whitened(Ri, ti, Rj, tj, jacobian)
             zv, H = flatten(z, z_D_x, self.sqrt_w)
