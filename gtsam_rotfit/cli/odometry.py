@@ -16,8 +16,10 @@ __all__ = ["run"]
 
 def _config(args):
     """The OdometryConfig of the command-line options (None: all defaults)."""
-    kw = {name: getattr(args, name) for name in ("window", "sigma", "max_features", "seed")
+    kw = {name: getattr(args, name) for name in ("window", "backend", "sigma", "max_features", "seed")
           if getattr(args, name, None) is not None}
+    if getattr(args, "second_order", None) is not None:
+        kw["second_order"] = args.second_order
     if not kw:
         return None
     from ..odometry.pipeline import OdometryConfig
@@ -89,6 +91,13 @@ def run(args) -> int:
         json.dump(report, fh, indent=2)
     paths["metrics"] = out / "metrics.json"
     print(_text(report))
+    backend_times = getattr(result, "backend_times", ())
+    if backend_times:
+        import numpy as np
+
+        bt = 1e3 * np.asarray(backend_times)
+        print(f"back-end ({getattr(args, 'backend', None) or 'window'}): per frame median {np.median(bt):.1f} ms, "
+              f"90% {np.percentile(bt, 90):.1f} ms, max {bt.max():.1f} ms over {bt.size} frames")
     if not args.no_plot:
         from importlib.util import find_spec
 

@@ -57,12 +57,17 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="use only the first N frames")
     g = o.add_argument_group("engine (gtsam_rotfit.odometry.OdometryConfig)")
     g.add_argument("--window", type=non_negative_int, default=None, metavar="K",
-                   help="frames in the sliding-window back-end (0 or 1: frame-to-frame only; default 5)")
+                   help="frames in the sliding-window back-end (0 or 1: frame-to-frame only; default 3)")
+    g.add_argument("--backend", choices=("window", "isam2"), default=None,
+                   help="back-end: the sliding window (default) or ISAM2 over all frames on landmark tracks")
     g.add_argument("--sigma", type=positive_float, default=None, metavar="PX",
                    help="pixel noise of the features (default: estimated per frame from the stereo residuals)")
     g.add_argument("--max-features", type=positive_int, default=None, metavar="N",
                    help="landmarks kept per frame (default 1500)")
     g.add_argument("--seed", type=int, default=None, help="seed of the RANSAC generator (default 0)")
+    g.add_argument("--first-order", dest="second_order", action="store_false", default=None,
+                   help="the first-order engine: motions from the ML points with covariances at the noisy "
+                        "points (steps shortened by O(sigma^2); default: second order, unbiased)")
     o.add_argument("--no-plot", action="store_true", help="do not draw trajectory.png")
     o.add_argument("--progress", dest="progress", action="store_true", default=None,
                    help="show a progress bar (default: when stderr is a terminal)")

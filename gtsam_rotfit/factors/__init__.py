@@ -22,6 +22,11 @@
 :mod:`.similarity`          :class:`SimilarityPointSetFactor`,
                             :class:`SimilarityPointSetBetweenFactor` (and
                             one-pair versions) on Similarity3 keys
+:mod:`.track`               :class:`PointTrackFactor`: landmarks seen from
+                            many Pose3 keys, eliminated (exact 3-D ML)
+:mod:`.track_data`          its observations, validated and grouped
+:mod:`.pickling`            pickling of the factors and of the graphs and
+                            Values holding them
 :mod:`.whitening`           whitened residuals and their exact Jacobians
 ``_guard``                  the guarded bridge to ``gtsam.CustomFactor``
 ==========================  ==================================================
@@ -33,6 +38,7 @@ from .pose import PointPairBetweenFactor, PointSetBetweenFactor, PosePointPairFa
 from .robust import GncTlsParams
 from .robust_fit import RansacParams
 from .rotation import PointPairFactor, PointSetFactor
+from .track import PointTrackFactor
 from .stereo import stereo_between_factor
 from .similarity import (
     SimilarityPointPairBetweenFactor,
@@ -48,6 +54,7 @@ __all__ = [
     "PosePointSetFactor",
     "PointPairBetweenFactor",
     "PointSetBetweenFactor",
+    "PointTrackFactor",
     "stereo_between_factor",
     "fit_rotation",
     "fit_pose",

@@ -31,6 +31,7 @@ import numpy as np
 
 from ..core import linalg as la
 from ..core.validation import PairData, validate_pairs
+from . import pickling
 
 _KEY_MAX = 2**64
 
@@ -82,10 +83,9 @@ def rot3_at(values, key: int, owner: str) -> np.ndarray:
 
 def pose3_at(values, key: int, owner: str):
     """(R, t) of the gtsam.Pose3 at ``key``."""
-    T = _fetch(values, key, "Pose3", "atPose3", owner)
-    R = T.rotation().matrix()
-    t = np.asarray(T.translation(), dtype=float)
-    if not (np.isfinite(R).all() and np.isfinite(t).all()):
+    M = _fetch(values, key, "Pose3", "atPose3", owner).matrix()  # (one call: R and t as stored)
+    R, t = M[:3, :3], M[:3, 3]
+    if not np.isfinite(M).all():
         raise ValueError(f"Expected a finite Pose3 at key {key_name(key)} for {owner}, got R={R.tolist()}, t={t.tolist()}")
     return R, t
 
@@ -133,7 +133,8 @@ def unit_or_robust_noise(dim: int, loss, owner: str):
                 f"(its residual is already whitened), got dimension {loss.dim()} around "
                 f"{type(loss.noise()).__name__}"
             )
-        return loss
+        # a copy: every factor has its own noise-model object (pickling finds the factor by it)
+        return gtsam.noiseModel.Robust.Create(loss.robust(), loss.noise())
     raise TypeError(
         "Expected `loss` to be None, a gtsam.noiseModel.mEstimator kernel (e.g. "
         f"gtsam.noiseModel.mEstimator.Cauchy.Create(1.0)) or a gtsam.noiseModel.Robust, got {type(loss).__name__}"
@@ -206,7 +207,16 @@ _COMPRESS_CHOLESKY_RTOL = 1e-8
 COMPRESS_BLOCK = 4096
 
 
-def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bool, sums=None):
+# Where J's rows are known to lie in a subspace (P - k of the P tangent
+# directions: the complement of a gauge, such as the between factor's common
+# translation), the rows come from the Cholesky factor of H on that subspace
+# if that restriction holds H to this fraction of |H| (the gauge's round-off
+# leaves ~eps |H|; a rotation orthonormal to the 1e-10 that the compiled sums
+# admit, ~1e-10 |H|); else from the QR of [J z].
+_SPAN_LEAK_RTOL = 1e-10
+
+
+def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bool, sums=None, span=None):
     """The whitened residuals of N pairs, in blocks, -> the same Gauss-Newton
     model in P + 1 rows: (P + 1,) and (P + 1, P) (P = ``dim``).
 
@@ -220,7 +230,11 @@ def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bo
     while GTSAM copies and eliminates P + 1 rows instead of 3N, and the
     blocks' temporaries stay in cache. Without a Jacobian, the residual is
     (0, ..., 0, |z|) (the same error). ``sums``: (|z|^2, J^T J, J^T z)
-    computed already (whitening.compiled_normal_sums), or None."""
+    computed already (whitening.compiled_normal_sums), or None. ``span``:
+    an orthonormal (P, m) basis T of a subspace holding J's rows up to
+    round-off (J annihilates its complement, e.g. a gauge), or None: the
+    Cholesky rows are then those of T^T H T, m of the P rows (H has rank m
+    at most, and the full-rank test would send it to the QR rows)."""
     P = dim
     if sums is not None:
         zz, H, g = sums
@@ -240,12 +254,19 @@ def compress(whitened, n: int, sqrt_w: np.ndarray | None, dim: int, jacobian: bo
         r[P] = np.sqrt(zz)
         return r, None
     A = np.zeros((P + 1, P))
-    w = np.linalg.eigvalsh(H) if np.isfinite(H).all() else np.array([0.0, 1.0])
+    Hr, gr, T = H, g, span
+    if T is not None and np.isfinite(H).all():
+        Hr, gr = T.T @ H @ T, T.T @ g
+        Hr = 0.5 * (Hr + Hr.T)
+        if not np.abs(T @ Hr @ T.T - H).max() <= _SPAN_LEAK_RTOL * np.abs(H).max():
+            Hr = np.full_like(Hr, np.nan)  # (to the QR rows)
+    w = np.linalg.eigvalsh(Hr) if np.isfinite(Hr).all() else np.array([0.0, 1.0])
     if w[0] > _COMPRESS_CHOLESKY_RTOL * w[-1]:
-        L = np.linalg.cholesky(H)
-        d = np.linalg.solve(L, g)  # (L lower triangular: L d = J^T z)
-        A[:P] = L.T
-        r[:P] = d
+        L = np.linalg.cholesky(Hr)
+        d = np.linalg.solve(L, gr)  # (L lower triangular: L d = J^T z)
+        m = len(d)
+        A[:m] = L.T if T is None else L.T @ T.T
+        r[:m] = d
         r[P] = np.sqrt(max(zz - float(d @ d), 0.0))
         return r, A
     # ill-conditioned: QR of [J z], block by block (the R factors of the
@@ -343,6 +364,14 @@ class GuardedFactor(gtsam.CustomFactor):
         super().__init__(noise_model, keys, error_func)
         self._model = model
         self._owner = owner
+        # what pickling needs to build the factor again (pickling.py; the
+        # graph's reducer finds it through the noise model)
+        pickling.register(self, error_func, (keys, dims, tuple(fetchers), model, noise_model, owner))
+
+    _guarded_init = __init__  # for pickling.rebuild_factor (the subclasses' __init__ take other arguments)
+
+    def __reduce__(self):
+        return pickling.rebuild_factor, pickling.recipe_of(self)
 
 
 class SetFactorMixin:

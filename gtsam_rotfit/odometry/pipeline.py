@@ -6,9 +6,12 @@ where the image has none, KLT stereo matches on the rows of the rectified
 pair, triangulation with covariances at the noise level estimated from the
 frame's own stereo residuals (:mod:`gtsam_rotfit.stereo.noise_level`), the
 frame-to-frame motion by RANSAC + the exact ML fit
-(:func:`gtsam_rotfit.odometry.motion.estimate_motion`), and the sliding-window
-back-end (:class:`gtsam_rotfit.odometry.backend.SlidingWindow`) on the
-inlier tracks.
+(:func:`gtsam_rotfit.odometry.motion.estimate_motion`), and the back-end on
+the inlier tracks (:class:`gtsam_rotfit.odometry.backend.SlidingWindow`, or
+ISAM2 on landmark tracks: :mod:`gtsam_rotfit.odometry.isam2`). By default
+(``OdometryConfig.second_order``) the final motion and the back-end use
+de-biased points with covariances at fused points, so that the steps are
+unbiased to O(sigma^2).
 
 Lost frames
 -----------
@@ -37,7 +40,7 @@ from ..core.rotation import invert_rigid
 from ..stereo import StereoRig
 from ..stereo.noise_level import estimate_noise_level
 from . import frontend as fe
-from .backend import SlidingWindow
+from .backend import make_backend
 from .motion import MotionEstimate, estimate_motion
 from .results import FrameCorrespondences, FrameReport, OdometryResult
 from .sequence import check_rectified
@@ -74,12 +77,20 @@ class OdometryConfig:
         the RANSAC generator; ``robust`` ("ransac": RANSAC inliers then
         ML refits until the inlier set is stable; "gnc-tls": ``fit_pose(...,
         robust="gnc-tls")`` from the RANSAC motion), see
-        :func:`~gtsam_rotfit.odometry.motion.estimate_motion`.
+        :func:`~gtsam_rotfit.odometry.motion.estimate_motion`;
+        ``second_order`` (True: on the settled inliers, the final motion from
+        de-biased points with covariances at the fused points, and the same
+        for the back-end's landmarks, so that the trajectory is unbiased to
+        O(sigma^2); False: the first-order engine, whose covariances at the
+        noisy points shorten every step by O(sigma^2), see
+        ``docs/odometry_engine.md``).
     Back-end
         ``window`` (3 frames; 0 or 1 disables it: poses = frame-to-frame;
         longer windows cost more and gain nothing measurable, see
         :mod:`~gtsam_rotfit.odometry.backend`);
-        ``backend_iterations`` (30) LM iterations per solve.
+        ``backend_iterations`` (30) LM iterations per solve;
+        ``backend`` ("window": the sliding window; "isam2": ISAM2 over all
+        frames on landmark tracks, :mod:`~gtsam_rotfit.odometry.isam2`).
     Lost frames
         ``max_gap`` (2): lost frames in a row before tracking restarts.
     Output
@@ -104,9 +115,11 @@ class OdometryConfig:
     ransac_iterations: int = 2000
     min_inliers: int = 12
     robust: str = "ransac"
+    second_order: bool = True
     seed: int = 0
     window: int = 3
     backend_iterations: int = 30
+    backend: str = "window"
     max_gap: int = 2
     keep_correspondences: bool = False
 
@@ -123,8 +136,12 @@ class OdometryConfig:
                 raise ValueError(f"Expected a positive `{name}`, got {getattr(self, name)!r}")
         if int(self.trend_degree) != self.trend_degree or self.trend_degree < -1:
             raise ValueError(f"Expected `trend_degree` to be an integer >= -1, got {self.trend_degree!r}")
+        if self.backend not in ("window", "isam2"):
+            raise ValueError(f"Expected `backend` to be 'window' or 'isam2', got {self.backend!r}")
         if self.robust not in ("ransac", "gnc-tls"):
             raise ValueError(f"Expected `robust` to be 'ransac' or 'gnc-tls', got {self.robust!r}")
+        if not isinstance(self.second_order, bool):
+            raise ValueError(f"Expected `second_order` to be True or False, got {self.second_order!r}")
         if self.sigma is not None and not (np.isfinite(self.sigma) and self.sigma > 0):
             raise ValueError(f"Expected `sigma` to be None or a positive number (px), got {self.sigma!r}")
         for name in ("flag_probability", "inlier_probability"):
@@ -143,6 +160,7 @@ class _Ref:
     points: np.ndarray   # (M, 3)
     cov: np.ndarray      # (M, 3, 3)
     sigma: float = float("nan")
+    stereo: object = None   # StereoPoints of the rows, de-biased (second order)
 
 
 class _Engine:
@@ -183,7 +201,7 @@ class _Engine:
         m, _ = self.stereo(left, right, x) if len(x) else (fe.triangulate_matches(self.rig, x, x, second_order=False), None)
         ids = np.arange(self.next_id, self.next_id + len(m))
         self.next_id += len(m)
-        return _Ref(index, left, m.x_left, ids, m.points, m.covariances, m.sigma), m.sigma
+        return _Ref(index, left, m.x_left, ids, m.points, m.covariances, m.sigma, m.stereo), m.sigma
 
     def project(self, points):
         p = points @ self.K.T
@@ -254,7 +272,7 @@ def run_odometry(frames, rig: StereoRig, config: OdometryConfig | None = None, *
         warnings.warn(f"run_odometry: {len(bad)} frames lost or not converged (frames {bad[:10]}); see `frames`",
                       ConvergenceWarning, stacklevel=2)
     return OdometryResult(poses, f2f, tuple(run.reports), sigma, time.perf_counter() - t_start, run.tm,
-                          tuple(run.corr) if cfg.keep_correspondences else None)
+                          tuple(run.corr) if cfg.keep_correspondences else None, tuple(run.backend_times))
 
 
 def _checked_config(config, rig) -> OdometryConfig:
@@ -278,7 +296,8 @@ class _Run:
     def __init__(self, rig: StereoRig, cfg: OdometryConfig):
         self.cfg = cfg
         self.eng = _Engine(rig, cfg)
-        self.window = SlidingWindow(size=cfg.window, max_iterations=cfg.backend_iterations) if cfg.window >= 2 else None
+        self.window = make_backend(cfg.backend, cfg.window, cfg.backend_iterations)
+        self.backend_times = []   # seconds of each frame's back-end update
         self.f2f = []          # chained frame-to-frame poses
         self.reports = []
         self.corr = []
@@ -333,7 +352,7 @@ class _Run:
             if window is not None:
                 t0 = time.perf_counter()
                 window.reset()
-                window.add(i, pose, ref.ids, ref.points, ref.cov)
+                window.add(i, pose, ref.ids, *self.landmarks(ref))
                 self.tm["backend"] += time.perf_counter() - t0
         else:
             self.carried[i] = (i - 1, self.velocity) if i > 0 else None
@@ -367,12 +386,21 @@ class _Run:
             mot: MotionEstimate = estimate_motion(
                 m.points[is_tracked], ref.points[ref_rows], m.covariances[is_tracked], ref.cov[ref_rows],
                 inlier_probability=cfg.inlier_probability, ransac_iterations=cfg.ransac_iterations, rng=self.eng.rng,
-                R0=T_pred[:3, :3], t0=T_pred[:3, 3], min_inliers=cfg.min_inliers, robust=cfg.robust)
+                R0=T_pred[:3, :3], t0=T_pred[:3, 3], min_inliers=cfg.min_inliers, robust=cfg.robust,
+                stereo=(m.stereo[is_tracked], ref.stereo[ref_rows]) if cfg.second_order else None)
         except (DegenerateGeometryError, np.linalg.LinAlgError, ValueError) as exc:
             # (a ValueError: data the fit refuses, e.g. covariances not numerically
             # positive definite; reported with its message, the run goes on)
             return None, f"{type(exc).__name__}: {exc}"
         return mot, ""
+
+    def landmarks(self, ref):
+        """The reference's (points, covariances[, stereo]) for the back-end:
+        second order, the de-biased points (their covariances re-evaluated
+        there at the fused landmarks); first order, the ML points."""
+        if self.cfg.second_order:
+            return ref.stereo.points, ref.cov, ref.stereo
+        return ref.points, ref.cov
 
     def lost(self, i, gap, n_match, sigma, why):
         """Frame i lost: its pose carried by constant velocity; the reference kept."""
@@ -413,11 +441,13 @@ class _Run:
         ids[new] = np.arange(eng.next_id, eng.next_id + int(new.sum()))
         eng.next_id += int(new.sum())
         keep |= new
-        self.ref = ref = _Ref(i, left, m.x_left[keep], ids[keep], m.points[keep], m.covariances[keep], m.sigma)
+        self.ref = ref = _Ref(i, left, m.x_left[keep], ids[keep], m.points[keep], m.covariances[keep], m.sigma,
+                              m.stereo[keep])
         if window is not None:
             t0 = time.perf_counter()
-            window.add(i, pose, ref.ids, ref.points, ref.cov)
-            self.tm["backend"] += time.perf_counter() - t0
+            window.add(i, pose, ref.ids, *self.landmarks(ref))
+            self.backend_times.append(time.perf_counter() - t0)
+            self.tm["backend"] += self.backend_times[-1]
             if not window.last_converged:
                 r = self.reports[-1]
                 self.reports[-1] = FrameReport(r.index, r.converged, r.lost, r.inliers, r.matches, r.sigma,

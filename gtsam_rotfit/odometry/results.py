@@ -90,6 +90,8 @@ class OdometryResult:
         Seconds spent in the ``"frontend"`` (features, matching,
         triangulation), ``"motion"`` (frame-to-frame fits) and ``"backend"``.
     correspondences : tuple of FrameCorrespondences or None
+    backend_times : tuple of float
+        Seconds of each frame's back-end update (empty without a back-end).
     """
 
     poses: np.ndarray
@@ -99,6 +101,7 @@ class OdometryResult:
     time: float = 0.0
     timings: dict = field(default_factory=dict)
     correspondences: tuple | None = field(default=None)
+    backend_times: tuple = ()
 
     @property
     def lost(self) -> np.ndarray:

@@ -5,6 +5,7 @@ exit statuses, bad input in one line)."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import warnings
 from types import SimpleNamespace
@@ -233,6 +234,18 @@ def test_cli_explicit_folders_and_options(rendered, tmp_path, capsys):
     np.testing.assert_allclose(P, read_kitti_poses(out / "frame_to_frame_kitti.txt"), atol=1e-12)
 
 
+def test_cli_isam2_backend_prints_its_per_frame_times(rendered, tmp_path, capsys):
+    seq, root = rendered
+    out = tmp_path / "out"
+    status, text, err = run(["odometry", str(root), "-o", str(out), "--backend", "isam2", "--no-plot",
+                             "--no-progress"], capsys)
+    assert status == 0, err
+    assert re.search(r"back-end \(isam2\): per frame median [0-9.]+ ms", text), text
+    P = read_kitti_poses(out / "trajectory_kitti.txt")
+    rpe = relative_pose_error(P, seq.poses)
+    assert rpe.translation_rms < 0.02 and rpe.rotation_rms_deg < 0.05  # as the window's, loosely
+
+
 def test_cli_lost_frame_exit_1(rendered, tmp_path, capsys):
     """A blank frame cannot be tracked: reported lost, outputs written, exit status 1."""
     _, root = rendered
@@ -274,6 +287,33 @@ def test_cli_not_converged_counts(rendered, tmp_path, capsys, monkeypatch):
     assert status == 1
     assert "1 of 5 frames lost (frames 3), 1 not converged (frames 1)" in err
     assert "odometry [" in err and "5/5" in err      # the progress bar
+
+
+def test_cli_first_order_switch(rendered, tmp_path, capsys, monkeypatch):
+    """--first-order passes OdometryConfig(second_order=False); without it the engine's
+    default (second order) is used (the engine stubbed)."""
+    _, root = rendered
+    import gtsam_rotfit.odometry.pipeline as pipeline
+
+    seen = []
+
+    def fake(frames, rig, config=None, *, progress=None):
+        seen.append(config)
+        n = len(frames)
+        F = [SimpleNamespace(index=i, converged=True, lost=False, inliers=40, matches=50, sigma=0.3,
+                             message="stub") for i in range(n)]
+        P = np.tile(np.eye(4), (n, 1, 1))
+        P[:, 2, 3] = 0.8 * np.arange(n)
+        return SimpleNamespace(poses=P, frame_to_frame=P, frames=tuple(F), sigma=0.3)
+
+    monkeypatch.setattr(pipeline, "run_odometry", fake)
+    for extra in (["--first-order"], [], ["--first-order", "--window", "0"]):
+        status, _, _ = run(["odometry", str(root), "-n", "3", "-o", str(tmp_path / "o"), "--no-plot",
+                            "--no-progress", *extra], capsys)
+        assert status == 0
+    assert seen[0] == OdometryConfig(second_order=False)
+    assert seen[1] is None and OdometryConfig().second_order is True
+    assert seen[2] == OdometryConfig(second_order=False, window=0)
 
 
 def _bad_cases():
