@@ -184,3 +184,35 @@ def test_registry_forgets_dead_factors():
     del g
     gc.collect()
     assert len(pickling._LIVE) == before
+
+
+# The package's CustomFactor classes that users never hold: the base of the
+# guarded factors, and the batched fit's per-problem factor, which lives in
+# a graph that fit_rotation on stacks builds and discards.
+_INTERNAL_FACTORS = {"GuardedFactor", "SharedRowsFactor"}
+
+
+def _package_factor_classes():
+    import importlib
+    import pkgutil
+
+    import gtsam_rotfit.factors as factors
+
+    found = set()
+    for info in pkgutil.iter_modules(factors.__path__, factors.__name__ + "."):
+        module = importlib.import_module(info.name)
+        for name, obj in vars(module).items():
+            if isinstance(obj, type) and issubclass(obj, gtsam.CustomFactor) and obj.__module__ == module.__name__:
+                found.add(obj)
+    return found
+
+
+def test_every_public_factor_class_is_round_tripped_here():
+    """A factor class added to the package without a round trip in
+    all_factors fails here (the internal ones are named above)."""
+    covered = {type(f) for f in all_factors(np.random.default_rng(0))}
+    classes = _package_factor_classes()
+    assert {c.__name__ for c in classes} >= _INTERNAL_FACTORS
+    missing = sorted(c.__name__ for c in classes - covered if c.__name__ not in _INTERNAL_FACTORS)
+    assert not missing, f"factor classes without a pickle round trip in all_factors: {missing}"
+    assert all(hasattr(gr, c.__name__) for c in covered)
