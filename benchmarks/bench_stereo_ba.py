@@ -83,8 +83,11 @@ import numpy as np
 
 import gtsam_rotfit as gr
 from gtsam_rotfit import stereo
-from gtsam_rotfit.odometry import kitti_like_tracks, read_gtsam_vo, stereo_ba_graph
+from gtsam_rotfit.odometry import kitti_like_tracks, read_gtsam_vo
+from gtsam_rotfit.core.rotation import invert_rigid
 from gtsam_rotfit.odometry.metrics import absolute_trajectory_error, relative_pose_error
+
+from ba_reference import perturbed, pose_distances, solve_ba
 
 X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L
 HAS_SECOND_ORDER = hasattr(stereo, "triangulate_rectified")
@@ -105,13 +108,6 @@ def frame_points(tracks, sigma, setting):
             sp = stereo.triangulate_rectified(rig, px, sigma, second_order=(setting in ("debias", "default")))
         out.append((tracks.landmark[idx], sp))
     return out
-
-
-def _inv(T):
-    Ti = np.eye(4)
-    Ti[:3, :3] = T[:3, :3].T
-    Ti[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return Ti
 
 
 def link_factor(frames, k, l, setting):
@@ -136,7 +132,7 @@ def chain_start(frames, T0):
         est = gr.pose_ml(a.points[ia], b.points[ib], a.covariances[ia], b.covariances[ib])
         M = np.eye(4)
         M[:3, :3], M[:3, 3] = est.R, est.t     # r_{k+1} = R r_k + t = T_{k+1}^-1 T_k r_k
-        T.append(T[-1] @ _inv(M))
+        T.append(T[-1] @ invert_rigid(M))
     return np.array(T)
 
 
@@ -163,21 +159,6 @@ def solve_links(frames, T0, setting, hops=(1,)):
     return poses, time.perf_counter() - t0
 
 
-def solve_ba(tracks, sigma, initial_poses, initial_landmarks=None, max_iter=100):
-    """GTSAM's stereo BA from the given start; returns (poses, landmarks, iterations, seconds, result, graph)."""
-    t0 = time.perf_counter()
-    graph, values = stereo_ba_graph(tracks, sigma=sigma, initial_poses=initial_poses,
-                                    initial_landmarks=initial_landmarks)
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(max_iter)
-    params.setRelativeErrorTol(1e-10)
-    params.setAbsoluteErrorTol(1e-12)
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    result = opt.optimize()
-    poses = np.array([result.atPose3(X(k)).matrix() for k in range(tracks.n_frames)])
-    return poses, opt.iterations(), time.perf_counter() - t0, result, graph
-
-
 def fused_landmarks(frames, poses, n_landmarks):
     """World landmarks: the information-weighted mean of each landmark's points over its frames."""
     info = np.zeros((n_landmarks, 3, 3))
@@ -201,15 +182,6 @@ def metrics(poses, truth):
     rpe = relative_pose_error(poses, truth)
     ate = absolute_trajectory_error(poses, truth)
     return step_errors(poses, truth), rpe.translation_rms, rpe.rotation_rms_deg, ate.rms
-
-
-def perturbed(truth, rng, pos=0.05, rot_deg=0.1):
-    out = truth.copy()
-    for k in range(1, truth.shape[0]):
-        d = gtsam.Pose3.Expmap(np.concatenate([np.radians(rot_deg) * rng.standard_normal(3),
-                                               pos * rng.standard_normal(3)]))
-        out[k] = truth[k] @ d.matrix()
-    return out
 
 
 # ------------------------------------------------------------------ synthetic
@@ -274,17 +246,6 @@ def synthetic(args):
 
 
 # ------------------------------------------------------------------ KITTI-00
-def pose_distances(poses, ref, covs):
-    """Per pose: 6-dof Mahalanobis d^2 of Local(ref, pose) in the ref's marginal covariance; metres; degrees."""
-    d2, dm, dd = [], [], []
-    for k in range(1, poses.shape[0]):
-        xi = gtsam.Pose3.Logmap(gtsam.Pose3(_inv(ref[k]) @ poses[k]))
-        d2.append(xi @ np.linalg.solve(covs[k], xi))
-        dm.append(np.linalg.norm(poses[k][:3, 3] - ref[k][:3, 3]))
-        dd.append(np.degrees(np.linalg.norm(xi[:3])))
-    return np.array(d2), np.array(dm), np.array(dd)
-
-
 def kitti(args):
     tracks = read_gtsam_vo()
     disp = tracks.pixels[:, 0] - tracks.pixels[:, 1]

@@ -41,8 +41,8 @@ import time
 import gtsam
 import numpy as np
 
-import bench_stereo_ba as sba
-from gtsam_rotfit.odometry import kitti_like_tracks
+import ba_reference as sba
+from gtsam_rotfit.odometry import kitti_like_tracks, stereo_ba_graph
 from gtsam_rotfit.odometry import track_graph as tg
 from gtsam_rotfit.odometry.isam2 import Isam2Tracks
 from gtsam_rotfit.odometry.metrics import absolute_trajectory_error
@@ -57,7 +57,7 @@ def _load() -> str:
 def _ba_default(tracks, sigma, start):
     """BA with GTSAM's default LM parameters: (poses, iterations, seconds)."""
     t0 = time.perf_counter()
-    graph, values = sba.stereo_ba_graph(tracks, sigma=sigma, initial_poses=start)
+    graph, values = stereo_ba_graph(tracks, sigma=sigma, initial_poses=start)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams())
     res = opt.optimize()
     return np.array([res.atPose3(X(k)).matrix() for k in range(tracks.n_frames)]), opt.iterations(), \
