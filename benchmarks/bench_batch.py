@@ -15,8 +15,16 @@ B, so it is timed on the first min(B, --loop) problems and scaled to B
 The problems are the test suite's stereo-like pairs (per-point
 covariances, depth error 5x lateral), one random rotation each.
 
-The issue's thresholds (printed as PASS/FAIL): batched fns at least 20x
-faster than the loop at B = 1e4, N = 10, and at least 5x at B = 1e3, N = 121.
+The thresholds (printed as PASS/FAIL): batched fns at least 20x faster
+than the loop at B = 1e4, N = 10, and at least 5x at B = 1e3, N = 121.
+
+``--experiment`` (after the table, or alone with ``--experiment-only``)
+times the experiment (``--trials`` per noise level, default the command's
+1000) on the local process pool (2 jobs) and on a Dask ``LocalCluster`` of
+2 worker processes (``pip install 'gtsam_rotfit[dask]'``), one after the
+other in this run, and says whether the two ``results.json`` are the same
+but for their timing. Its wall time against the unbatched code: pair
+``gtsam-rotfit experiment`` of two checkouts with ``farm-bench``.
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ import os
 import sys
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -51,6 +60,42 @@ def best_time(f, repeats: int) -> float:
     return min(ts)
 
 
+def experiment_on_executors(trials: int) -> None:
+    """The experiment on the local pool and on a Dask LocalCluster: wall
+    times and whether the results (without timing) are equal."""
+    import json
+    import tempfile
+
+    from gtsam_rotfit.experiment import ExperimentConfig, run_experiment
+
+    try:
+        import dask.distributed as distributed
+    except ImportError:
+        print("experiment on Dask: skipped, dask[distributed] is not installed (pip install 'gtsam_rotfit[dask]')")
+        return
+    cfg = ExperimentConfig(trials=trials)
+
+    def doc(res, folder):
+        res.save(folder)
+        d = json.loads((Path(folder) / "results.json").read_text())
+        d.pop("timing")
+        return d
+
+    t0 = time.perf_counter()
+    local = run_experiment(cfg, jobs=2)
+    t_local = time.perf_counter() - t0
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        t0 = time.perf_counter()
+        remote = run_experiment(cfg, executor=client.get_executor())
+        t_dask = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory() as tmp:
+        same = doc(local, Path(tmp) / "local") == doc(remote, Path(tmp) / "dask")
+    print(f"experiment, {trials} trials x {len(cfg.sigmas)} noise levels: local pool (2 jobs) {t_local:.1f} s, "
+          f"Dask LocalCluster (2 workers, started before the clock) {t_dask:.1f} s; "
+          f"results.json {'the same' if same else 'DIFFERENT'} but for timing; load average {os.getloadavg()}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batches", type=int, nargs="+", default=[100, 1000, 10000])
@@ -58,7 +103,14 @@ def main(argv=None):
     ap.add_argument("--loop", type=int, default=500, help="problems the loop is timed on (default 500)")
     ap.add_argument("--repeats", type=int, default=3, help="best of this many batched calls (default 3)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--experiment", action="store_true",
+                    help="also the experiment on the local pool and on a Dask LocalCluster")
+    ap.add_argument("--experiment-only", action="store_true", help="only that")
+    ap.add_argument("--trials", type=int, default=1000, help="the experiment's trials per noise level")
     args = ap.parse_args(argv)
+    if args.experiment_only:
+        experiment_on_executors(args.trials)
+        return
     warnings.simplefilter("ignore", gr.ConvergenceWarning)
     rng = np.random.default_rng(args.seed)
     methods = [("fns", gr.fns), ("renormalization", gr.renormalization), ("svd_rotation", gr.svd_rotation),
@@ -90,6 +142,8 @@ def main(argv=None):
                                     f"{'PASS' if ratio >= need else 'FAIL'}")
     for v in verdicts:
         print(v)
+    if args.experiment:
+        experiment_on_executors(args.trials)
 
 
 if __name__ == "__main__":
