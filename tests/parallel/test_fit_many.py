@@ -100,3 +100,34 @@ def test_write_table_csv_round_trip(tmp_path):
     path = write_table(rows, tmp_path / "t.csv")
     back = list(csv.DictReader(path.open()))
     assert [r["name"] for r in back] == ["0", "1"] and back[0]["method"] == "svd"
+
+
+def test_scheduler_option_runs_fit_and_experiment_on_a_dask_cluster(tmp_path, capsys):
+    """``--scheduler ADDRESS`` of ``fit`` (many files) and ``experiment``
+    gives what the local run gives; an unreachable address is a one-line
+    error with exit 1."""
+    try:
+        import dask.distributed as distributed
+    except ImportError:
+        import os
+
+        if os.environ.get("CI") == "true":  # CI installs the test extra, which carries dask[distributed]
+            pytest.fail("dask[distributed] missing in CI: the test extra should have installed it")
+        pytest.skip("dask[distributed] not installed (pip install 'gtsam_rotfit[dask]')")
+    folder = _files(tmp_path / "data")
+    exp = ["experiment", "-n", "6", "-s", "0.5,1", "-m", "svd", "fns", "--no-progress", "--no-plot", "--seed", "4"]
+    assert main(["fit", str(folder), "--table", str(tmp_path / "local.csv"), "--no-progress"]) == 1
+    assert main(exp + ["-o", str(tmp_path / "local")]) == 0
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        address = cluster.scheduler_address
+        assert main(["fit", str(folder), "--table", str(tmp_path / "dask.csv"), "--no-progress",
+                     "--scheduler", address]) == 1
+        assert main(exp + ["-o", str(tmp_path / "dask"), "--scheduler", address]) == 0
+    capsys.readouterr()
+    assert (tmp_path / "dask.csv").read_text() == (tmp_path / "local.csv").read_text()
+    local, remote = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("local", "dask"))
+    local.pop("timing"), remote.pop("timing")
+    assert remote == local
+    assert main(["fit", str(folder), "--no-progress", "--scheduler", "tcp://127.0.0.1:1"]) == 1
+    assert "cannot reach the Dask scheduler tcp://127.0.0.1:1" in capsys.readouterr().err
