@@ -14,8 +14,38 @@ from .results import PoseEstimate, RotationEstimate, frozen_array
 __all__ = ["RotationBatch", "PoseBatch", "matrices_to_quats"]
 
 
+class _Batch:
+    """What the batch results share: frozen arrays, a length, rows by index
+    (the subclass's row type) and iteration over them."""
+
+    _FLOATS: tuple = ()
+
+    def __post_init__(self):
+        for name in self._FLOATS:
+            object.__setattr__(self, name, frozen_array(getattr(self, name)))
+        object.__setattr__(self, "iterations", frozen_array(self.iterations, dtype=int))
+        object.__setattr__(self, "converged", frozen_array(self.converged, dtype=bool))
+        object.__setattr__(self, "failed", frozen_array(self.failed, dtype=bool))
+        object.__setattr__(self, "message", tuple(str(m) for m in self.message))
+
+    def __len__(self) -> int:
+        return self.R.shape[0]
+
+    def _solved(self, b):
+        """Index b as a row number, and problem b's covariance (None where
+        NaN); raises ValueError for a failed problem."""
+        b = range(len(self))[b]
+        if self.failed[b]:
+            raise ValueError(f"Expected a solved problem, got problem {b}, which failed: {self.message[b]}")
+        C = None if self.covariance is None or np.isnan(self.covariance[b]).any() else self.covariance[b]
+        return b, C
+
+    def __iter__(self):
+        return (self[b] for b in range(len(self)))
+
+
 @dataclass(frozen=True)
-class RotationBatch:
+class RotationBatch(_Batch):
     """Estimated rotations of B independent problems, r'_b = R_b r_b.
 
     Attributes
@@ -49,34 +79,18 @@ class RotationBatch:
     message: tuple
     failed: np.ndarray
 
-    def __post_init__(self):
-        for name in ("R", "q", "cost", "covariance"):
-            object.__setattr__(self, name, frozen_array(getattr(self, name)))
-        object.__setattr__(self, "iterations", frozen_array(self.iterations, dtype=int))
-        object.__setattr__(self, "converged", frozen_array(self.converged, dtype=bool))
-        object.__setattr__(self, "failed", frozen_array(self.failed, dtype=bool))
-        object.__setattr__(self, "message", tuple(str(m) for m in self.message))
-
-    def __len__(self) -> int:
-        return self.R.shape[0]
+    _FLOATS = ("R", "q", "cost", "covariance")
 
     def __getitem__(self, b) -> RotationEstimate:
         """Problem b's estimate as a :class:`RotationEstimate` (its covariance
         None where NaN here); raises ValueError for a failed problem."""
-        b = range(len(self))[b]
-        if self.failed[b]:
-            raise ValueError(f"Expected a solved problem, got problem {b}, which failed: {self.message[b]}")
-        C = None if self.covariance is None or np.isnan(self.covariance[b]).any() else self.covariance[b]
+        b, C = self._solved(b)
         return RotationEstimate(R=self.R[b], q=self.q[b], cost=self.cost[b], iterations=self.iterations[b],
                                 converged=self.converged[b], method=self.method, covariance=C,
                                 message=self.message[b])
 
-    def __iter__(self):
-        return (self[b] for b in range(len(self)))
-
-
 @dataclass(frozen=True)
-class PoseBatch:
+class PoseBatch(_Batch):
     """Estimated rigid motions of B independent problems, r'_b = R_b r_b + t_b.
 
     Attributes
@@ -111,16 +125,7 @@ class PoseBatch:
     message: tuple
     failed: np.ndarray
 
-    def __post_init__(self):
-        for name in ("R", "t", "cost", "covariance"):
-            object.__setattr__(self, name, frozen_array(getattr(self, name)))
-        object.__setattr__(self, "iterations", frozen_array(self.iterations, dtype=int))
-        object.__setattr__(self, "converged", frozen_array(self.converged, dtype=bool))
-        object.__setattr__(self, "failed", frozen_array(self.failed, dtype=bool))
-        object.__setattr__(self, "message", tuple(str(m) for m in self.message))
-
-    def __len__(self) -> int:
-        return self.R.shape[0]
+    _FLOATS = ("R", "t", "cost", "covariance")
 
     @property
     def q(self) -> np.ndarray:
@@ -130,15 +135,9 @@ class PoseBatch:
     def __getitem__(self, b) -> PoseEstimate:
         """Problem b's estimate as a :class:`PoseEstimate` (its covariance
         None where NaN here); raises ValueError for a failed problem."""
-        b = range(len(self))[b]
-        if self.failed[b]:
-            raise ValueError(f"Expected a solved problem, got problem {b}, which failed: {self.message[b]}")
-        C = None if np.isnan(self.covariance[b]).any() else self.covariance[b]
+        b, C = self._solved(b)
         return PoseEstimate(R=self.R[b], t=self.t[b], cost=self.cost[b], iterations=self.iterations[b],
                             converged=self.converged[b], method=self.method, covariance=C, message=self.message[b])
-
-    def __iter__(self):
-        return (self[b] for b in range(len(self)))
 
 
 def matrices_to_quats(R: np.ndarray) -> np.ndarray:
