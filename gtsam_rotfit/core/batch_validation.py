@@ -20,14 +20,15 @@ import numpy as np
 
 from .covariance_checks import SINGULAR_RTOL, SYMMETRY_RTOL, shape_of
 from .exceptions import DegenerateGeometryError
-from .validation import FUSED, PairData, check_sides_not_collinear, validate_pairs
+from .validation import FUSED, PairData, as_rotation_matrix, check_sides_not_collinear, validate_pairs
 
 try:  # the optional compiled pass (as .validation)
     from . import _fastcheck
 except ImportError:  # pragma: no cover - depends on the install
     _fastcheck = None
 
-__all__ = ["BatchData", "validate_batch", "batch_points", "group_by_size", "problem_error", "collinearity_screen"]
+__all__ = ["BatchData", "validate_batch", "batch_points", "group_by_size", "problem_error", "collinearity_screen",
+           "rotation_stack"]
 
 
 @dataclass(frozen=True)
@@ -241,3 +242,20 @@ def group_by_size(problems) -> list:
         out.append((np.array(idx), (stack(0, (n, 3)), stack(1, (n, 3)), stack(2, (n, 3, 3)), stack(3, (n, 3, 3)))))
     return out
 
+
+def rotation_stack(initial, B: int, accepted: str) -> np.ndarray:
+    """A given stack of B start rotations as a float64 (B, 3, 3) copy, each
+    checked as :func:`.validation.as_rotation_matrix` checks one (the error
+    names the problem); ``accepted`` names what else the caller takes
+    (e.g. ``"None or"``), for the message of a wrong shape."""
+    a = None if isinstance(initial, str) else np.asarray(initial, dtype=float)
+    if a is None or a.shape != (B, 3, 3):
+        got = initial if isinstance(initial, str) else np.shape(initial)
+        raise ValueError(f"Expected `initial` for a batch to be {accepted} a ({B}, 3, 3) stack of rotations, "
+                         f"got {got!r}")
+    for b in range(B):
+        try:
+            as_rotation_matrix(a[b], "initial")
+        except ValueError as exc:
+            raise ValueError(f"problem {b}: {exc}") from None
+    return a.copy()

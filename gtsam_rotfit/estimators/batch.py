@@ -38,7 +38,7 @@ import numpy as np
 
 from ..core import linalg as la
 from ..core.batch_results import RotationBatch, matrices_to_quats
-from ..core.batch_validation import BatchData, batch_points, check_batch_geometry, validate_batch
+from ..core.batch_validation import BatchData, batch_points, check_batch_geometry, rotation_stack, validate_batch
 from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
 from ..core.results import KCRBound
 from ..core.validation import SINGULAR_RTOL, as_rotation_matrix
@@ -60,16 +60,7 @@ def _starts(data: BatchData, initial) -> np.ndarray:
     """R0 (B, 3, 3): the SVD starts, or a given rotation stack (B, 3, 3)."""
     if initial is None or (isinstance(initial, str) and initial == "svd"):
         return bk.svd_starts(data.r, data.rp)
-    R0 = np.asarray(initial, dtype=float) if not isinstance(initial, str) else None
-    if R0 is None or R0.shape != (data.b, 3, 3):
-        raise ValueError(f"Expected `initial` for a batch to be None, 'svd' or a ({data.b}, 3, 3) stack of rotations, "
-                         f"got {initial if isinstance(initial, str) else np.shape(initial)!r}")
-    for b in range(data.b):
-        try:
-            as_rotation_matrix(R0[b], "initial")
-        except ValueError as exc:
-            raise ValueError(f"problem {b}: {exc}") from None
-    return R0.copy()
+    return rotation_stack(initial, data.b, "None, 'svd' or")
 
 
 def solve_validated_batch(data: BatchData, degenerate: dict, initial, tol, max_iter, method: str, single) -> RotationBatch:

@@ -34,10 +34,10 @@ import numpy as np
 
 from ..core import linalg as la
 from ..core.batch_results import PoseBatch
-from ..core.batch_validation import BatchData, collinearity_screen, validate_batch
+from ..core.batch_validation import BatchData, collinearity_screen, rotation_stack, validate_batch
 from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
 from ..core.rotation import expmap
-from ..core.validation import SINGULAR_RTOL, as_rotation_matrix, check_sides_not_collinear
+from ..core.validation import SINGULAR_RTOL, check_sides_not_collinear
 from . import batch_kernels as bk
 from .cost import INFO_RTOL
 from .roundoff import STATIONARITY_TOL
@@ -275,16 +275,7 @@ def _starts(centred: BatchData, initial):
     """(R0 (B, 3, 3), how): the SVD starts on the centred points, or a given stack."""
     if initial is None or (isinstance(initial, str) and initial == "svd"):
         return bk.svd_starts(centred.r, centred.rp), "svd"
-    R0 = None if isinstance(initial, str) else np.asarray(initial, dtype=float)
-    if R0 is None or R0.shape != (centred.b, 3, 3):
-        raise ValueError(f"Expected `initial` for a batch to be None, 'svd' or a ({centred.b}, 3, 3) stack of "
-                         f"rotations, got {initial if isinstance(initial, str) else np.shape(initial)!r}")
-    for b in range(centred.b):
-        try:
-            as_rotation_matrix(R0[b], "initial")
-        except ValueError as exc:
-            raise ValueError(f"problem {b}: {exc}") from None
-    return R0.copy(), "given"
+    return rotation_stack(initial, centred.b, "None, 'svd' or"), "given"
 
 
 def _single(single, data: BatchData, b: int, R0, tol, max_iter):

@@ -42,9 +42,8 @@ import gtsam
 import numpy as np
 
 from ..core.batch_results import RotationBatch, matrices_to_quats
-from ..core.batch_validation import validate_batch
+from ..core.batch_validation import rotation_stack, validate_batch
 from ..core.exceptions import ConvergenceWarning, DegenerateGeometryError
-from ..core.validation import as_rotation_matrix
 from ..estimators import batch_kernels as bk
 from ..estimators.roundoff import FLOOR_FACTOR
 from .batch_rows import BatchRows, SharedRowsFactor, roundoff_floor_batch
@@ -74,17 +73,7 @@ def _starts(data, degenerate, initial):
         single |= res.failed
         R0 = np.where(single[:, None, None], np.eye(3), res.R)
         return R0, single
-    a = initial if isinstance(initial, np.ndarray) else np.asarray(initial, dtype=float)
-    if a.shape != (B, 3, 3):
-        raise ValueError(f"Expected `initial` for a batch to be None or a ({B}, 3, 3) stack of rotation matrices, "
-                         f"got shape {a.shape}")
-    R0 = np.empty((B, 3, 3))
-    for b in range(B):
-        try:
-            R0[b] = as_rotation_matrix(a[b], "initial")
-        except ValueError as exc:
-            raise ValueError(f"problem {b}: {exc}") from None
-    return R0, single
+    return rotation_stack(initial, B, "None or"), single
 
 
 class _State:
